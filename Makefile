@@ -1,0 +1,25 @@
+# `make test` and `make demo` set themselves up on a fresh machine: a virtual environment from the
+# pinned requirements.txt and Debian's libllvm19 for Mitsuba's LLVM backend.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: test llvm benchmark clean-venv
+
+$(STAMP): requirements.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	touch $(STAMP)
+
+llvm:
+	@scripts/ensure_libllvm19.sh > /dev/null
+
+test: $(STAMP) llvm
+	$(PY) -m pytest -q tests
+
+benchmark: $(STAMP) llvm
+	$(PY) benchmarks/benchmark_network.py
+
+clean-venv:
+	rm -rf $(VENV)

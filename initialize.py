@@ -1,0 +1,187 @@
+"""Flags and defaults (the release's `initialize.py`), and the resolved run configuration.
+
+Every command-line option is an absl flag, named as in the original KPCN release where the release
+had one. `Config` is the resolved, validated set of values a run uses: it is built from the flags
+(`Config.from_flags`) or from the JSON a run wrote beside its outputs (`Config.load`), and it is
+the one place where values that follow from others are derived (`finalLayerSize`, `layers`, ...).
+Library code takes a `Config` (or plain arguments), never the global FLAGS, so it can be used and
+tested without parsing a command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from typing import Any
+
+from absl import flags
+
+FLAGS = flags.FLAGS
+
+# --- Data (release names) ----------------------------------------------------------------------
+flags.DEFINE_string("inputDir", "data/train/input", "Folder of noisy buffer files (EXR).")
+flags.DEFINE_string("gtDir", "data/train/gt", "Folder of reference buffer files, same names as inputDir.")
+flags.DEFINE_string("outputDir", "data/tfrecords", "Folder the TFRecord patches are written to.")
+flags.DEFINE_string("dataName", "TrainData", "Base name of the TFRecord files.")
+flags.DEFINE_integer("numPatchSamples", 400, "Patches sampled per frame.")
+flags.DEFINE_boolean("shuffleFiles", True, "Shuffle the frames before sampling patches.")
+flags.DEFINE_boolean("discardBlackPatches", True, "Drop patches whose noisy colour is all zero.")
+flags.DEFINE_boolean("saveImages", False, "Save debug images of the sampled patches.")
+flags.DEFINE_string("debugDir", "data/debug", "Folder for debug images.")
+flags.DEFINE_integer("patchSize", 65, "Side of a training patch in pixels.")
+flags.DEFINE_integer("reconPatchSize", 21, "Side k of the predicted reconstruction kernel (KPCN).")
+flags.DEFINE_integer("inputChannels", 27, "Network input channels per component (eq. 6).")
+flags.DEFINE_integer("outputChannels", 3, "Colour channels of each component.")
+flags.DEFINE_enum("specularVarianceMode", "paper", ["paper", "delta"],
+                  "Specular variance after the log transform: 'paper' (eq. 5, divide by the mean "
+                  "log colour squared) or 'delta' (first-order exact, divide by (1 + colour)^2).")
+
+# --- Network (SPEC section 4) ------------------------------------------------------------------
+flags.DEFINE_enum("model", "KPCN", ["KPCN", "DPCN"],
+                  "KPCN predicts a kernel per pixel (eq. 2-3); DPCN predicts the colour (eq. 1).")
+flags.DEFINE_integer("numLayers", 9, "Convolution layers per network (L).")
+flags.DEFINE_integer("numKernels", 100, "Width (channels) of the hidden layers.")
+flags.DEFINE_integer("kernelSize", 5, "Side of every convolution kernel.")
+flags.DEFINE_enum("precision", "mixed_bfloat16", ["float32", "mixed_bfloat16"],
+                  "Keras dtype policy of the convolutions; softmax and kernel application stay float32.")
+
+# --- Training ----------------------------------------------------------------------------------
+flags.DEFINE_enum("errorFunc", "L1", ["L1", "L2", "relL2"], "Loss function.")
+flags.DEFINE_float("learningRate", 1e-5, "Adam learning rate of the component networks.")
+flags.DEFINE_float("fineTuneLearningRate", 1e-6, "Adam learning rate of the joint fine-tuning.")
+flags.DEFINE_integer("trainBatchSize", 5, "Patches per training step.")
+flags.DEFINE_integer("seed", 0, "Seed of patch sampling, shuffling and weight initialisation.")
+
+FINAL_LAYER_SIZE_DPCN = 3  # DPCN predicts RGB directly.
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The resolved values of one run. Field names are the flag names; defaults are the flags'."""
+
+    inputDir: str
+    gtDir: str
+    outputDir: str
+    dataName: str
+    numPatchSamples: int
+    shuffleFiles: bool
+    discardBlackPatches: bool
+    saveImages: bool
+    debugDir: str
+    patchSize: int
+    reconPatchSize: int
+    inputChannels: int
+    outputChannels: int
+    specularVarianceMode: str
+    model: str
+    numLayers: int
+    numKernels: int
+    kernelSize: int
+    precision: str
+    errorFunc: str
+    learningRate: float
+    fineTuneLearningRate: float
+    trainBatchSize: int
+    seed: int
+
+    def __post_init__(self):
+        problems = []
+        for name in ("numPatchSamples", "patchSize", "reconPatchSize", "inputChannels",
+                     "outputChannels", "numLayers", "numKernels", "kernelSize", "trainBatchSize"):
+            if getattr(self, name) < 1:
+                problems.append(f"--{name} must be at least 1 (got {getattr(self, name)})")
+        if self.reconPatchSize % 2 == 0:
+            problems.append(f"--reconPatchSize must be odd (got {self.reconPatchSize})")
+        if self.kernelSize % 2 == 0:
+            problems.append(f"--kernelSize must be odd (got {self.kernelSize})")
+        if self.model == "KPCN" and self.patchSize < self.reconPatchSize:
+            problems.append(f"--patchSize ({self.patchSize}) must be at least "
+                            f"--reconPatchSize ({self.reconPatchSize})")
+        if self.numLayers < 2:
+            problems.append(f"--numLayers must be at least 2 (got {self.numLayers})")
+        if self.learningRate <= 0 or self.fineTuneLearningRate <= 0:
+            problems.append("learning rates must be positive")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+    # --- derived values: the only place they are computed ---------------------------------------
+    @property
+    def finalLayerSize(self) -> int:
+        """Output channels of the last layer: k*k kernel logits (KPCN) or RGB (DPCN)."""
+        return self.reconPatchSize ** 2 if self.model == "KPCN" else FINAL_LAYER_SIZE_DPCN
+
+    @property
+    def layers(self) -> list[int]:
+        """Channel widths [in, hidden x (L-1), out] (the release's `layersDiffuse`)."""
+        return [self.inputChannels] + [self.numKernels] * (self.numLayers - 1) + [self.finalLayerSize]
+
+    @property
+    def cropSize(self) -> int:
+        """Side of the valid output region of a patch: patch - k + 1 for both KPCN and DPCN."""
+        return self.patchSize - self.reconPatchSize + 1
+
+    def derived(self) -> dict[str, Any]:
+        return {"finalLayerSize": self.finalLayerSize, "layers": self.layers, "cropSize": self.cropSize}
+
+    # --- construction -------------------------------------------------------------------------
+    @classmethod
+    def from_flags(cls, flag_values: flags.FlagValues = FLAGS) -> "Config":
+        """The values of parsed flags (unparsed flags give their defaults)."""
+        values = {}
+        for field in dataclasses.fields(cls):
+            flag = flag_values[field.name]
+            values[field.name] = flag.value if flag_values.is_parsed() else flag.default
+        return cls(**values)
+
+    @classmethod
+    def defaults(cls, **overrides) -> "Config":
+        """The flag defaults, with `overrides` (for tests and library use)."""
+        values = {f.name: FLAGS[f.name].default for f in dataclasses.fields(cls)}
+        unknown = set(overrides) - set(values)
+        if unknown:
+            raise ValueError(f"unknown config values: {sorted(unknown)}")
+        values.update(overrides)
+        return cls(**values)
+
+    def replace(self, **changes) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"flags": dataclasses.asdict(self), "derived": self.derived()}
+
+    def save(self, path: str) -> None:
+        """Write the resolved config as JSON (atomically: a temporary file, then a rename)."""
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+    @classmethod
+    def load(cls, path: str) -> "Config":
+        """Rebuild the config a run saved; refuses a file whose derived values disagree."""
+        try:
+            with open(path) as f:
+                data = json.load(f)
+            config = cls(**data["flags"])
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{path}: not a valid run config ({e})") from e
+        if "derived" in data and data["derived"] != config.derived():
+            raise ValueError(f"{path}: derived values {data['derived']} disagree with the flags "
+                             f"(expected {config.derived()})")
+        return config
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write `text` to `path` so that `path` is either the old file or the complete new one."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

@@ -1,0 +1,83 @@
+import json
+
+import pytest
+
+import initialize
+from initialize import Config
+
+
+def test_defaults_are_the_release_values():
+    config = Config.defaults()
+    assert (config.patchSize, config.reconPatchSize, config.inputChannels, config.outputChannels) == (65, 21, 27, 3)
+    assert config.numPatchSamples == 400 and config.dataName == "TrainData"
+    assert config.finalLayerSize == 441
+    assert config.layers == [27] + [100] * 8 + [441]
+    assert config.cropSize == 45
+
+
+def test_dpcn_final_layer_is_rgb():
+    config = Config.defaults(model="DPCN")
+    assert config.finalLayerSize == 3 and config.layers[-1] == 3
+
+
+def test_derived_values_follow_their_inputs():
+    config = Config.defaults(reconPatchSize=5, numLayers=3, numKernels=8, patchSize=17)
+    assert config.finalLayerSize == 25
+    assert config.layers == [27, 8, 8, 25]
+    assert config.cropSize == 13
+
+
+def test_config_save_load_round_trip(tmp_path):
+    config = Config.defaults(model="DPCN", learningRate=3e-4, numKernels=12)
+    path = tmp_path / "run" / "config.json"
+    config.save(str(path))
+    assert Config.load(str(path)) == config
+    saved = json.loads(path.read_text())
+    assert saved["derived"]["finalLayerSize"] == 3
+    assert not [p for p in path.parent.iterdir() if p.name != "config.json"]  # no temporary left
+
+
+def test_load_refuses_inconsistent_derived_values(tmp_path):
+    path = tmp_path / "config.json"
+    data = Config.defaults().to_dict()
+    data["derived"]["finalLayerSize"] = 3
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="config.json.*disagree"):
+        Config.load(str(path))
+
+
+def test_load_names_the_file_of_a_broken_config(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="config.json"):
+        Config.load(str(path))
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"patchSize": 15}, "patchSize"),
+    ({"reconPatchSize": 20}, "odd"),
+    ({"kernelSize": 4}, "odd"),
+    ({"trainBatchSize": 0}, "trainBatchSize"),
+    ({"learningRate": -1.0}, "learning rate"),
+])
+def test_invalid_values_are_refused_with_the_flag_name(changes, message):
+    with pytest.raises(ValueError, match=message):
+        Config.defaults(**changes)
+
+
+def test_unknown_override_is_refused():
+    with pytest.raises(ValueError, match="unknown"):
+        Config.defaults(notAFlag=1)
+
+
+def test_from_flags_reads_parsed_command_line():
+    flag_values = initialize.FLAGS
+    saved = {name: flag_values[name].value for name in ("model", "patchSize")}
+    try:
+        flag_values(["prog", "--model=DPCN", "--patchSize=33"])
+        config = Config.from_flags(flag_values)
+        assert config.model == "DPCN" and config.patchSize == 33
+    finally:
+        for name, value in saved.items():
+            flag_values[name].value = value
+        flag_values.unparse_flags()
