@@ -1,0 +1,141 @@
+"""The KPCN / DPCN networks (the release's `model.py`; ../shared/SPEC.md sections 3-4).
+
+Two identical convolution stacks, one per component (diffuse, specular), read the 27-channel input
+of eq. 6 and predict either a k x k kernel per pixel (KPCN, eq. 2-3) or the colour (DPCN, eq. "1")
+in the component's transformed space; eq. 4 recombines the components into the final image.
+Tensors are NHWC. For an H x W input the outputs cover the central (H-k+1) x (W-k+1) region,
+for KPCN because each kernel needs its whole neighbourhood, for DPCN so both are compared alike.
+"""
+
+from __future__ import annotations
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+import utilities
+from initialize import Config
+from weighted_average import weighted_average
+
+COMPONENTS = ("diffuse", "specular")
+# Largest log-space specular value whose exp is finite in float32 (exp(88) = 1.7e38); only an
+# unconstrained DPCN output can reach it, a KPCN output is a convex combination of its inputs.
+MAX_LOG_SPECULAR = 88.0
+
+
+def set_precision(precision: str) -> None:
+    """Keras dtype policy for the layers built after this call: 'float32' or 'mixed_bfloat16'."""
+    keras.mixed_precision.set_dtype_policy(precision)
+
+
+def FeedForward(config: Config, name: str) -> keras.Model:
+    """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (SPEC section 4).
+
+    Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
+    Glorot-uniform weights and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] float32
+    (under mixed_bfloat16 the convolutions run in bfloat16 and the output is cast to float32).
+    """
+    policy = keras.mixed_precision.dtype_policy()
+    inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
+    x = inputs
+    widths = config.layers[1:]
+    for index, width in enumerate(widths):
+        last = index == len(widths) - 1
+        x = keras.layers.Conv2D(width, config.kernelSize, padding="same",
+                                activation=None if last else "relu",
+                                kernel_initializer="glorot_uniform", bias_initializer="zeros",
+                                dtype=policy, name=f"{name}_conv{index + 1}")(x)
+    outputs = keras.layers.Activation("linear", dtype="float32", name=f"{name}_output")(x)
+    return keras.Model(inputs, outputs, name=name)
+
+
+def crop_to_valid(tensor: tf.Tensor, k: int) -> tf.Tensor:
+    """The central (H-k+1) x (W-k+1) region of a [B, H, W, C] tensor."""
+    r = (k - 1) // 2
+    return tensor[:, r:tf.shape(tensor)[1] - r, r:tf.shape(tensor)[2] - r, :]
+
+
+def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor) -> tf.Tensor:
+    """Kernel prediction (eq. 2-3): softmax the central logits and apply them to the noisy colour.
+
+    logits: [B, H, W, k*k] for an H x W input; colour: [B, H, W, C].
+    Returns [B, H-k+1, W-k+1, C] float32. Softmax and weighted sum run in float32.
+    """
+    k = int(round(np.sqrt(logits.shape[-1])))
+    weights = tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32), axis=-1)
+    return weighted_average(colour, weights)
+
+
+def ReconstructComponent(network_output: tf.Tensor, colour: tf.Tensor, config: Config) -> tf.Tensor:
+    """A component's denoised colour in its transformed space, [B, H-k+1, W-k+1, 3] float32:
+    ApplyKernel for KPCN, the cropped network output for DPCN."""
+    if config.model == "KPCN":
+        return ApplyKernel(network_output, colour)
+    return tf.cast(crop_to_valid(network_output, config.reconPatchSize), tf.float32)
+
+
+def CombineComponents(diffuse: tf.Tensor, specular: tf.Tensor, albedo: tf.Tensor) -> tf.Tensor:
+    """Eq. 4: c^ = (albedo + eps) * c^_diffuse + exp(c^_specular) - 1, all [B, h, w, 3] float32.
+
+    The inverses of utilities.DemodulateAlbedo and utilities.LogTransform, applied to tensors.
+    """
+    specular = tf.minimum(specular, MAX_LOG_SPECULAR)
+    return utilities.ApplyAlbedo(diffuse, albedo) + utilities.ExpTransform(specular)
+
+
+def EvaluateNetwork(data: dict[str, tf.Tensor], diffuseNetwork: keras.Model, specularNetwork: keras.Model,
+                    config: Config, training: bool = False) -> dict[str, tf.Tensor]:
+    """Both networks on a batch and eq. 4.
+
+    data: diffInput, specInput [B, H, W, 27]; albedo [B, H, W, 3] (the noisy albedo).
+    Returns diffuse, specular (transformed spaces) and final (linear radiance), each
+    [B, H-k+1, W-k+1, 3] float32, on the central region (the crop of the targets).
+    """
+    k = config.reconPatchSize
+    outputs = {}
+    for component, network, key in (("diffuse", diffuseNetwork, "diffInput"),
+                                    ("specular", specularNetwork, "specInput")):
+        network_input = data[key]
+        colour = network_input[..., 0:config.outputChannels]  # c~, channels 0-2 (SPEC section 2)
+        outputs[component] = ReconstructComponent(network(network_input, training=training), colour, config)
+    albedo = crop_to_valid(tf.cast(data["albedo"], tf.float32), k)
+    outputs["final"] = CombineComponents(outputs["diffuse"], outputs["specular"], albedo)
+    return outputs
+
+
+def Loss(output: tf.Tensor, target: tf.Tensor, errorFunc: str = "L1") -> tf.Tensor:
+    """Mean loss over all pixels and channels, float32.
+
+    L1: |x - r|; L2: (x - r)^2; relL2: (x - r)^2 / (r^2 + 0.01), the SPEC section 5 relMSE.
+    """
+    output, target = tf.cast(output, tf.float32), tf.cast(target, tf.float32)
+    difference = output - target
+    if errorFunc == "L1":
+        return tf.reduce_mean(tf.abs(difference))
+    if errorFunc == "L2":
+        return tf.reduce_mean(tf.square(difference))
+    if errorFunc == "relL2":
+        return tf.reduce_mean(tf.square(difference) / (tf.square(target) + 0.01))
+    raise ValueError(f"unknown errorFunc '{errorFunc}' (expected L1, L2 or relL2)")
+
+
+class Denoiser(keras.Model):
+    """The diffuse and specular networks as one Keras model (one weights file, one checkpoint).
+
+    call(data) -> EvaluateNetwork(data, ...) outputs. Built under the dtype policy of config.precision.
+    """
+
+    def __init__(self, config: Config, **kwargs):
+        super().__init__(**kwargs)
+        self.config = config
+        previous = keras.mixed_precision.dtype_policy()
+        set_precision(config.precision)
+        try:
+            self.diffuseNetwork = FeedForward(config, "diffuse")
+            self.specularNetwork = FeedForward(config, "specular")
+        finally:
+            keras.mixed_precision.set_dtype_policy(previous)
+        self.built = True  # both networks are functional models, built with their inputs
+
+    def call(self, data, training=False):
+        return EvaluateNetwork(data, self.diffuseNetwork, self.specularNetwork, self.config, training)

@@ -1,0 +1,163 @@
+"""FeedForward, ApplyKernel, EvaluateNetwork and Loss (SPEC sections 3-5)."""
+
+import keras
+import numpy as np
+import pytest
+import tensorflow as tf
+
+import model as M
+import utilities as U
+from conftest import random_layers
+from initialize import Config
+
+TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, patchSize=13, precision="float32")
+
+
+def batch_from_layers(layers_list, mode="paper"):
+    inputs = [U.MakeNetworkInputs(layers, mode) for layers in layers_list]
+    return {key: tf.constant(np.stack([x[key] for x in inputs])) for key in ("diffInput", "specInput", "albedo")}
+
+
+def neighbourhood_min_max(colour, k):
+    windows = np.lib.stride_tricks.sliding_window_view(colour, (k, k), axis=(1, 2))  # B,h,w,C,k,k
+    return windows.min(axis=(-1, -2)), windows.max(axis=(-1, -2))
+
+
+def test_full_size_network_parameters_and_shapes():
+    config = Config.defaults(precision="float32")
+    network = M.FeedForward(config, "diffuse")
+    assert network.count_params() == 2_921_241
+    convs = [layer for layer in network.layers if isinstance(layer, keras.layers.Conv2D)]
+    assert [c.filters for c in convs] == [100] * 8 + [441]
+    assert all(c.kernel_size == (5, 5) and c.padding == "same" for c in convs)
+    assert [c.activation.__name__ for c in convs] == ["relu"] * 8 + ["linear"]
+    assert all(not np.any(c.bias.numpy()) for c in convs)
+    # Glorot uniform: |w| <= sqrt(6 / (fan_in + fan_out)).
+    limit = np.sqrt(6 / (25 * 100 + 25 * 100))
+    assert np.abs(convs[3].kernel.numpy()).max() <= limit + 1e-7
+
+    denoiser = M.Denoiser(config)
+    assert denoiser.count_params() == 5_842_482
+    data = {"diffInput": tf.random.uniform([2, 65, 65, 27]), "specInput": tf.random.uniform([2, 65, 65, 27]),
+            "albedo": tf.random.uniform([2, 65, 65, 3])}
+    logits = network(data["diffInput"])
+    assert logits.shape == (2, 65, 65, 441)
+    assert M.ApplyKernel(logits, data["diffInput"][..., :3]).shape == (2, 45, 45, 3)
+    outputs = denoiser(data)
+    assert {k: tuple(v.shape) for k, v in outputs.items()} == {c: (2, 45, 45, 3) for c in ("diffuse", "specular", "final")}
+
+
+def test_dpcn_outputs_colour_on_the_same_crop():
+    config = Config.defaults(model="DPCN", precision="float32")
+    denoiser = M.Denoiser(config)
+    assert denoiser.diffuseNetwork.output_shape == (None, None, None, 3)
+    data = {"diffInput": tf.random.uniform([1, 65, 65, 27]), "specInput": tf.random.uniform([1, 65, 65, 27]),
+            "albedo": tf.random.uniform([1, 65, 65, 3])}
+    outputs = denoiser(data)
+    assert outputs["diffuse"].shape == (1, 45, 45, 3)
+    # DPCN's component output is the network output on the central crop.
+    raw = denoiser.diffuseNetwork(data["diffInput"]).numpy()
+    np.testing.assert_allclose(outputs["diffuse"].numpy(), raw[:, 10:-10, 10:-10], rtol=1e-6)
+
+
+def test_kernel_weights_sum_to_one_and_output_stays_in_the_neighbourhood():
+    k = 5
+    rng = np.random.default_rng(0)
+    logits = tf.constant(5 * rng.normal(size=(2, 11, 9, k * k)), tf.float32)
+    colour = rng.normal(size=(2, 11, 9, 3)).astype(np.float32)
+    weights = tf.nn.softmax(M.crop_to_valid(logits, k))
+    np.testing.assert_allclose(tf.reduce_sum(weights, -1).numpy(), 1, rtol=1e-6)
+    out = M.ApplyKernel(logits, colour).numpy()
+    low, high = neighbourhood_min_max(colour, k)
+    assert out.shape == low.shape
+    assert np.all(out >= low - 1e-5) and np.all(out <= high + 1e-5)
+
+
+def test_kpcn_returns_a_constant_image():
+    config = Config.defaults(**TINY)
+    denoiser = M.Denoiser(config)
+    layers = random_layers(13, 15, seed=2)
+    data = batch_from_layers([layers])
+    constant = {key: tf.concat([tf.fill(value.shape[:-1] + [3], 0.7), value[..., 3:]], -1)
+                if key != "albedo" else value for key, value in data.items()}
+    outputs = denoiser(constant)
+    np.testing.assert_allclose(outputs["diffuse"].numpy(), 0.7, rtol=1e-5)
+    np.testing.assert_allclose(outputs["specular"].numpy(), 0.7, rtol=1e-5)
+
+
+def test_eq4_inverts_the_input_transforms():
+    """Feeding the (cropped) transformed components to eq. 4 gives back default = diffuse + specular."""
+    layers = random_layers(9, 9, seed=3)
+    x = U.MakeNetworkInputs(layers)
+    k = 3
+    crop = lambda a: M.crop_to_valid(tf.constant(a[None]), k)  # noqa: E731
+    final = M.CombineComponents(crop(x["diffInput"][..., :3]), crop(x["specInput"][..., :3]), crop(x["albedo"]))
+    np.testing.assert_allclose(final.numpy()[0], layers["default"][1:-1, 1:-1], rtol=1e-5, atol=1e-6)
+
+
+def test_bfloat16_agrees_with_float32():
+    layers = [random_layers(21, 19, seed=s) for s in (4, 5)]
+    # 'delta' variances: the 'paper' mode divides by the squared mean log specular, which puts
+    # values of 1e9 into channel 26 where specular is near 0; the softmax of an untrained network
+    # is then an argmax that any rounding can flip.
+    data = batch_from_layers(layers, mode="delta")
+    reference = M.Denoiser(Config.defaults(**TINY))
+    reference(data)
+    mixed = M.Denoiser(Config.defaults(**{**TINY, "precision": "mixed_bfloat16"}))
+    mixed(data)
+    mixed.set_weights(reference.get_weights())
+    assert mixed.diffuseNetwork.layers[1].compute_dtype == "bfloat16"
+    out32, out16 = reference(data), mixed(data)
+    for key in ("diffuse", "specular", "final"):
+        assert out16[key].dtype == tf.float32
+        a, b = out32[key].numpy(), out16[key].numpy()
+        # bfloat16 keeps 8 significant bits (relative step 2^-8 = 0.4%); three layers and the
+        # softmax compound it: a few percent at worst, well under 1% on average.
+        error = np.abs(b - a)
+        assert error.max() < 0.05 * np.abs(a).max(), key
+        assert error.mean() < 0.01 * np.abs(a).mean(), key
+    # and float32 itself is exact to float32 rounding: the comparison above is not vacuous
+    assert np.abs(out32["final"].numpy() - reference(data)["final"].numpy()).max() == 0
+
+
+def test_extreme_logits_and_colours_give_finite_output():
+    k = 5
+    logits = np.zeros((1, 9, 9, k * k), np.float32)
+    logits[..., ::2] = 1e4
+    logits[..., 1::2] = -1e4
+    colour = np.full((1, 9, 9, 3), 1e5, np.float32)
+    out = M.ApplyKernel(tf.constant(logits), tf.constant(colour)).numpy()
+    assert np.isfinite(out).all()
+    np.testing.assert_allclose(out, 1e5, rtol=1e-5)
+    final = M.CombineComponents(tf.constant(out), tf.fill(out.shape, 1e4), tf.ones(out.shape))
+    assert np.isfinite(final.numpy()).all()
+
+
+def test_gradients_reach_every_weight():
+    config = Config.defaults(**TINY)
+    denoiser = M.Denoiser(config)
+    layers = [random_layers(13, 13, seed=s) for s in (6, 7)]
+    data = batch_from_layers(layers)
+    target = tf.random.uniform([2, 9, 9, 3])
+    with tf.GradientTape() as tape:
+        loss = M.Loss(denoiser(data, training=True)["final"], target, "relL2")
+    grads = tape.gradient(loss, denoiser.trainable_variables)
+    assert len(grads) == 2 * 2 * config.numLayers
+    assert all(g is not None and np.isfinite(g.numpy()).all() and np.any(g.numpy()) for g in grads)
+
+
+@pytest.mark.parametrize("name, reference", [
+    ("L1", lambda x, r: np.abs(x - r)),
+    ("L2", lambda x, r: (x - r) ** 2),
+    ("relL2", lambda x, r: (x - r) ** 2 / (r ** 2 + 0.01)),
+])
+def test_losses(name, reference):
+    rng = np.random.default_rng(8)
+    x, r = rng.normal(size=(2, 4, 5, 3)), rng.normal(size=(2, 4, 5, 3))
+    got = M.Loss(tf.constant(x, tf.float32), tf.constant(r, tf.float32), name).numpy()
+    np.testing.assert_allclose(got, reference(x, r).mean(), rtol=1e-5)
+
+
+def test_unknown_loss_is_refused():
+    with pytest.raises(ValueError, match="errorFunc 'L3'"):
+        M.Loss(tf.zeros([1]), tf.zeros([1]), "L3")

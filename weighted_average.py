@@ -1,0 +1,105 @@
+"""The kernel application op of KPCN (eq. 3; ../shared/SPEC.md section 3).
+
+    out[b, y, x, c] = sum_{i, j < k} weights[b, y, x, i*k + j] * image[b, y + i, x + j, c]
+
+image [B, H, W, C], weights [B, H-k+1, W-k+1, k*k] -> out [B, H-k+1, W-k+1, C]. No normalisation
+(the softmax of eq. 2 is applied by model.ApplyKernel).
+
+The sum is accumulated over the k*k shifted views of the image, so no [B, H', W', k*k, C] patch
+tensor is ever built: the forward pass holds the inputs and one [B, H', W', C] accumulator. Each
+pass is an XLA-compiled function, so the k*k multiply-adds fuse into one loop over the output
+(without XLA, TensorFlow would run 2*k*k separate kernels, about 6x slower). The gradient is
+written by hand for the same reason: the automatic gradient of k*k slices pads each of them to
+full size, which is k*k times the memory and was measured 200x slower. Both gradients are again
+sums of shifted views:
+
+    d image[b, Y, X, c] = sum_{i, j} weights[b, Y-i, X-j, i*k+j] * g[b, Y-i, X-j, c]
+    d weights[b, y, x, i*k+j] = sum_c g[b, y, x, c] * image[b, y+i, x+j, c]
+
+Inputs may be float32 or bfloat16; products are accumulated in float32 and the output is float32.
+"""
+
+from __future__ import annotations
+
+import math
+
+import tensorflow as tf
+
+
+def kernel_size(weights: tf.Tensor) -> int:
+    """The odd kernel side k of a [B, H', W', k*k] weights tensor (from its static last axis)."""
+    kk = weights.shape[-1]
+    if kk is None:
+        raise ValueError("weighted_average: the last axis of weights (k*k) must be known statically")
+    k = math.isqrt(kk)
+    if k * k != kk or k % 2 == 0:
+        raise ValueError(f"weighted_average: the last axis of weights must be k*k for an odd k, got {kk}")
+    return k
+
+
+@tf.function(jit_compile=True)
+def _shifted_sum(image: tf.Tensor, weights: tf.Tensor) -> tf.Tensor:
+    """sum_{i,j} weights[..., i*k+j, None] * image[:, i:i+H', j:j+W', :] (the forward pass)."""
+    k = kernel_size(weights)
+    height, width = tf.shape(weights)[1], tf.shape(weights)[2]
+    out = tf.zeros(tf.concat([tf.shape(weights)[:3], tf.shape(image)[3:]], axis=0), tf.float32)
+    for i in range(k):
+        for j in range(k):
+            out += weights[..., i * k + j, None] * image[:, i:i + height, j:j + width, :]
+    return out
+
+
+@tf.function(jit_compile=True)
+def _weights_gradient(image: tf.Tensor, grad: tf.Tensor, k: int) -> tf.Tensor:
+    """d weights [B, H', W', k*k] = sum_c grad * shifted image."""
+    height, width = tf.shape(grad)[1], tf.shape(grad)[2]
+    planes = [tf.reduce_sum(grad * image[:, i:i + height, j:j + width, :], axis=-1)
+              for i in range(k) for j in range(k)]
+    return tf.stack(planes, axis=-1)
+
+
+@tf.function(jit_compile=True)
+def _image_gradient(weights: tf.Tensor, grad: tf.Tensor) -> tf.Tensor:
+    """d image [B, H, W, C]: the forward sum run backwards, over views of zero-padded inputs."""
+    k = kernel_size(weights)
+    pad = [[0, 0], [k - 1, k - 1], [k - 1, k - 1], [0, 0]]
+    weights_padded, grad_padded = tf.pad(weights, pad), tf.pad(grad, pad)
+    height, width = tf.shape(grad)[1] + k - 1, tf.shape(grad)[2] + k - 1  # the image size
+    out = tf.zeros(tf.concat([[tf.shape(grad)[0], height, width], tf.shape(grad)[3:]], axis=0), tf.float32)
+    for i in range(k):
+        for j in range(k):
+            y, x = k - 1 - i, k - 1 - j
+            out += (weights_padded[:, y:y + height, x:x + width, i * k + j, None]
+                    * grad_padded[:, y:y + height, x:x + width, :])
+    return out
+
+
+@tf.custom_gradient
+def _weighted_average_f32(image: tf.Tensor, weights: tf.Tensor):
+    k = kernel_size(weights)
+
+    def gradient(grad):
+        grad = tf.cast(grad, tf.float32)
+        return _image_gradient(weights, grad), _weights_gradient(image, grad, k)
+
+    return _shifted_sum(image, weights), gradient
+
+
+def weighted_average(image: tf.Tensor, weights: tf.Tensor) -> tf.Tensor:
+    """Apply per-pixel k x k kernels (SPEC section 3).
+
+    image: [B, H, W, C] float32 or bfloat16. weights: [B, H-k+1, W-k+1, k*k], k odd.
+    Returns [B, H-k+1, W-k+1, C] float32. Gradients flow to both inputs (returned in their dtypes).
+    """
+    image = tf.convert_to_tensor(image)
+    weights = tf.convert_to_tensor(weights)
+    if image.shape.rank != 4 or weights.shape.rank != 4:
+        raise ValueError(f"weighted_average: image and weights must be rank 4, got {image.shape} and {weights.shape}")
+    k = kernel_size(weights)
+    for axis, name in ((1, "height"), (2, "width")):
+        if image.shape[axis] is not None and weights.shape[axis] is not None \
+                and weights.shape[axis] != image.shape[axis] - k + 1:
+            raise ValueError(f"weighted_average: weights {name} {weights.shape[axis]} must be image {name} "
+                             f"{image.shape[axis]} - k + 1 = {image.shape[axis] - k + 1} (k = {k})")
+    # The casts sit outside the custom gradient, so TensorFlow casts the gradients back.
+    return _weighted_average_f32(tf.cast(image, tf.float32), tf.cast(weights, tf.float32))
