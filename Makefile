@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test llvm benchmark clean-venv
+.PHONY: test llvm native benchmark clean-venv
 
 $(STAMP): requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -15,10 +15,14 @@ $(STAMP): requirements.txt
 llvm:
 	@scripts/ensure_libllvm19.sh > /dev/null
 
-test: $(STAMP) llvm
+# The native kernel-application op (optional at run time: the XLA implementation is the fallback).
+native: $(STAMP)
+	TF_CPP_MIN_LOG_LEVEL=3 $(PY) native/build.py
+
+test: $(STAMP) llvm native
 	$(PY) -m pytest -q tests
 
-benchmark: $(STAMP) llvm
+benchmark: $(STAMP) llvm native
 	$(PY) benchmarks/benchmark_network.py
 
 clean-venv:

@@ -10,12 +10,11 @@ for KPCN because each kernel needs its whole neighbourhood, for DPCN so both are
 from __future__ import annotations
 
 import keras
-import numpy as np
 import tensorflow as tf
 
 import utilities
 from initialize import Config
-from weighted_average import weighted_average
+from weighted_average import crop_to_valid, softmax_weighted_average
 
 COMPONENTS = ("diffuse", "specular")
 # Largest log-space specular value whose exp is finite in float32 (exp(88) = 1.7e38); only an
@@ -32,8 +31,8 @@ def FeedForward(config: Config, name: str) -> keras.Model:
     """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (SPEC section 4).
 
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
-    Glorot-uniform weights and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] float32
-    (under mixed_bfloat16 the convolutions run in bfloat16 and the output is cast to float32).
+    Glorot-uniform weights and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
+    compute dtype (bfloat16 under mixed_bfloat16, whose variables stay float32).
     """
     policy = keras.mixed_precision.dtype_policy()
     inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
@@ -45,14 +44,9 @@ def FeedForward(config: Config, name: str) -> keras.Model:
                                 activation=None if last else "relu",
                                 kernel_initializer="glorot_uniform", bias_initializer="zeros",
                                 dtype=policy, name=f"{name}_conv{index + 1}")(x)
-    outputs = keras.layers.Activation("linear", dtype="float32", name=f"{name}_output")(x)
-    return keras.Model(inputs, outputs, name=name)
-
-
-def crop_to_valid(tensor: tf.Tensor, k: int) -> tf.Tensor:
-    """The central (H-k+1) x (W-k+1) region of a [B, H, W, C] tensor."""
-    r = (k - 1) // 2
-    return tensor[:, r:tf.shape(tensor)[1] - r, r:tf.shape(tensor)[2] - r, :]
+    # The logits stay in the compute dtype (bfloat16 under mixed precision): ApplyKernel widens
+    # them to float32 inside its softmax, which saves a float32 copy of 441 channels.
+    return keras.Model(inputs, x, name=name)
 
 
 def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor) -> tf.Tensor:
@@ -60,10 +54,10 @@ def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor) -> tf.Tensor:
 
     logits: [B, H, W, k*k] for an H x W input; colour: [B, H, W, C].
     Returns [B, H-k+1, W-k+1, C] float32. Softmax and weighted sum run in float32.
+    The crop, softmax and weighted_average are fused (weighted_average.softmax_weighted_average),
+    so bfloat16 logits are read once, with no float32 copy or softmax tensor in memory.
     """
-    k = int(round(np.sqrt(logits.shape[-1])))
-    weights = tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32), axis=-1)
-    return weighted_average(colour, weights)
+    return softmax_weighted_average(colour, logits)
 
 
 def ReconstructComponent(network_output: tf.Tensor, colour: tf.Tensor, config: Config) -> tf.Tensor:

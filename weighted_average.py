@@ -17,13 +17,51 @@ sums of shifted views:
     d weights[b, y, x, i*k+j] = sum_c g[b, y, x, c] * image[b, y+i, x+j, c]
 
 Inputs may be float32 or bfloat16; products are accumulated in float32 and the output is float32.
+
+Two implementations of the forward pass, chosen by `implementation`:
+  'xla'    the shifted sums above, XLA-compiled; runs anywhere, also inside jit_compile functions.
+  'native' native/weighted_average_op.cc, a TensorFlow CPU op built by `make` (native/build.py):
+           one pass over the weights, with the softmax of eq. 2 fused in for `softmax_weighted_average`
+           (2.5x faster than XLA + tf.nn.softmax at 1 Mpx, k = 21, on the 2-core CPU). It has no
+           XLA kernel, so code compiled with jit_compile must ask for 'xla'.
+  'auto'   (default) 'native' when the library is built and KPCN_NATIVE is not 0, else 'xla'.
+Both use the same hand-written gradients.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 
 import tensorflow as tf
+
+_LIBRARY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native", "_weighted_average_op.so")
+IMPLEMENTATIONS = ("auto", "native", "xla")
+
+
+@functools.lru_cache(maxsize=None)
+def native_op():
+    """The loaded native op module, or None when it is not built or KPCN_NATIVE=0."""
+    if os.environ.get("KPCN_NATIVE", "1") == "0" or not os.path.exists(_LIBRARY):
+        return None
+    return tf.load_op_library(_LIBRARY)
+
+
+def _resolve(implementation: str) -> str:
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"weighted_average: implementation must be one of {IMPLEMENTATIONS}, got '{implementation}'")
+    if implementation == "auto":
+        return "native" if native_op() is not None else "xla"
+    if implementation == "native" and native_op() is None:
+        raise RuntimeError(f"weighted_average: the native op is not built ({_LIBRARY}); run `make native`")
+    return implementation
+
+
+def crop_to_valid(tensor: tf.Tensor, k: int) -> tf.Tensor:
+    """The central (H-k+1) x (W-k+1) region of a [B, H, W, C] tensor."""
+    r = (k - 1) // 2
+    return tensor[:, r:tf.shape(tensor)[1] - r, r:tf.shape(tensor)[2] - r, :]
 
 
 def kernel_size(weights: tf.Tensor) -> int:
@@ -74,21 +112,59 @@ def _image_gradient(weights: tf.Tensor, grad: tf.Tensor) -> tf.Tensor:
     return out
 
 
-@tf.custom_gradient
-def _weighted_average_f32(image: tf.Tensor, weights: tf.Tensor):
-    k = kernel_size(weights)
+def _weighted_average_f32(image: tf.Tensor, weights: tf.Tensor, implementation: str) -> tf.Tensor:
+    @tf.custom_gradient
+    def forward(image, weights):
+        k = kernel_size(weights)
 
-    def gradient(grad):
-        grad = tf.cast(grad, tf.float32)
-        return _image_gradient(weights, grad), _weights_gradient(image, grad, k)
+        def gradient(grad):
+            grad = tf.cast(grad, tf.float32)
+            return _image_gradient(weights, grad), _weights_gradient(image, grad, k)
 
-    return _shifted_sum(image, weights), gradient
+        if implementation == "native":
+            return native_op().kpcn_weighted_average(image, weights, crop=0, normalize=False), gradient
+        return _shifted_sum(image, weights), gradient
+
+    return forward(image, weights)
 
 
-def weighted_average(image: tf.Tensor, weights: tf.Tensor) -> tf.Tensor:
+def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation: str = "auto") -> tf.Tensor:
+    """weighted_average(image, softmax(central crop of logits)): eq. 2 and 3 (model.ApplyKernel).
+
+    image: [B, H, W, C]; logits: [B, H, W, k*k] (float32 or bfloat16), one kernel per input pixel
+    of which the central (H-k+1) x (W-k+1) are used. Returns [B, H-k+1, W-k+1, C] float32; the
+    softmax is taken in float32. The native implementation never builds the softmax tensor; its
+    gradient recomputes it.
+    """
+    image = tf.cast(tf.convert_to_tensor(image), tf.float32)
+    logits = tf.convert_to_tensor(logits)
+    k = kernel_size(logits)
+    if _resolve(implementation) == "xla":
+        return weighted_average(image, tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32)), "xla")
+    r = (k - 1) // 2
+
+    @tf.custom_gradient
+    def forward(image, logits):
+        def gradient(grad):
+            grad = tf.cast(grad, tf.float32)
+            weights = tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32))
+            d_weights = _weights_gradient(image, grad, k)
+            # softmax backward: dz = w * (dw - sum_q w dw); then the crop's gradient pads with 0
+            d_crop = weights * (d_weights - tf.reduce_sum(weights * d_weights, axis=-1, keepdims=True))
+            d_logits = tf.pad(d_crop, [[0, 0], [r, r], [r, r], [0, 0]])
+            return _image_gradient(weights, grad), tf.cast(d_logits, logits.dtype)
+
+        out = native_op().kpcn_weighted_average(image, logits, crop=r, normalize=True)
+        return out, gradient
+
+    return forward(image, logits)
+
+
+def weighted_average(image: tf.Tensor, weights: tf.Tensor, implementation: str = "auto") -> tf.Tensor:
     """Apply per-pixel k x k kernels (SPEC section 3).
 
     image: [B, H, W, C] float32 or bfloat16. weights: [B, H-k+1, W-k+1, k*k], k odd.
+    implementation: 'auto', 'native' or 'xla' (module docstring).
     Returns [B, H-k+1, W-k+1, C] float32. Gradients flow to both inputs (returned in their dtypes).
     """
     image = tf.convert_to_tensor(image)
@@ -102,4 +178,4 @@ def weighted_average(image: tf.Tensor, weights: tf.Tensor) -> tf.Tensor:
             raise ValueError(f"weighted_average: weights {name} {weights.shape[axis]} must be image {name} "
                              f"{image.shape[axis]} - k + 1 = {image.shape[axis] - k + 1} (k = {k})")
     # The casts sit outside the custom gradient, so TensorFlow casts the gradients back.
-    return _weighted_average_f32(tf.cast(image, tf.float32), tf.cast(weights, tf.float32))
+    return _weighted_average_f32(tf.cast(image, tf.float32), tf.cast(weights, tf.float32), _resolve(implementation))

@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from weighted_average import weighted_average
+import weighted_average as WA
+from weighted_average import softmax_weighted_average, weighted_average
+
+IMPLEMENTATIONS = ["native", "xla"]
 
 
 def naive_weighted_average(image, weights):
@@ -21,6 +24,12 @@ def naive_weighted_average(image, weights):
     return out
 
 
+def test_native_op_is_built():
+    """`make test` builds it (native/build.py); without it everything silently runs on XLA."""
+    assert WA.native_op() is not None, "native op missing: run `make native`"
+
+
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
 @pytest.mark.parametrize("k, batch, height, width, channels", [
     (1, 1, 4, 5, 3),
     (3, 2, 7, 5, 3),
@@ -29,16 +38,17 @@ def naive_weighted_average(image, weights):
     (5, 2, 8, 7, 4),
     (7, 1, 7, 9, 2),
 ])
-def test_matches_naive_loop(k, batch, height, width, channels):
+def test_matches_naive_loop(k, batch, height, width, channels, implementation):
     rng = np.random.default_rng(k * 100 + channels)
     image = rng.normal(size=(batch, height, width, channels)).astype(np.float32)
     weights = rng.normal(size=(batch, height - k + 1, width - k + 1, k * k)).astype(np.float32)
-    out = weighted_average(image, weights).numpy()
+    out = weighted_average(image, weights, implementation).numpy()
     assert out.shape == (batch, height - k + 1, width - k + 1, channels) and out.dtype == np.float32
     np.testing.assert_allclose(out, naive_weighted_average(image, weights), rtol=1e-5, atol=1e-5)
 
 
-def test_one_hot_kernel_returns_the_input_pixel():
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_one_hot_kernel_returns_the_input_pixel(implementation):
     k = 5
     rng = np.random.default_rng(1)
     image = rng.random((2, 10, 9, 3)).astype(np.float32)
@@ -46,21 +56,23 @@ def test_one_hot_kernel_returns_the_input_pixel():
     # Each output pixel picks a random tap (i, j) of its neighbourhood.
     taps = rng.integers(0, k * k, size=(2, ho, wo))
     weights = np.eye(k * k, dtype=np.float32)[taps]
-    out = weighted_average(image, weights).numpy()
+    out = weighted_average(image, weights, implementation).numpy()
     b, y, x = np.meshgrid(np.arange(2), np.arange(ho), np.arange(wo), indexing="ij")
     expected = image[b, y + taps // k, x + taps % k]
     np.testing.assert_array_equal(out, expected)
     # The centre tap returns the centre pixel: the identity on the valid region.
     centre = np.zeros((2, ho, wo, k * k), np.float32)
     centre[..., (k * k) // 2] = 1
-    np.testing.assert_array_equal(weighted_average(image, centre).numpy(), image[:, 2:-2, 2:-2])
+    np.testing.assert_array_equal(weighted_average(image, centre, implementation).numpy(), image[:, 2:-2, 2:-2])
 
 
-def test_gradients_match_finite_differences():
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_gradients_match_finite_differences(implementation):
     rng = np.random.default_rng(2)
     image = tf.constant(rng.normal(size=(2, 6, 7, 2)), tf.float32)
     weights = tf.constant(rng.normal(size=(2, 4, 5, 9)), tf.float32)
-    theoretical, numerical = tf.test.compute_gradient(weighted_average, [image, weights], delta=1e-2)
+    theoretical, numerical = tf.test.compute_gradient(lambda a, b: weighted_average(a, b, implementation),
+                                                      [image, weights], delta=1e-2)
     for t, n in zip(theoretical, numerical):
         np.testing.assert_allclose(t, n, rtol=1e-3, atol=1e-3)
 
@@ -109,11 +121,14 @@ def test_works_inside_tf_function_and_xla(jit):
     image = tf.constant(rng.random((2, 7, 9, 3)), tf.float32)
     weights = tf.constant(rng.random((2, 5, 7, 9)), tf.float32)
 
+    # The native op has no XLA kernel: jit-compiled code asks for the XLA implementation.
+    implementation = "xla" if jit else "auto"
+
     @tf.function(jit_compile=jit)
     def value_and_grad(image, weights):
         with tf.GradientTape() as tape:
             tape.watch(weights)
-            out = weighted_average(image, weights)
+            out = weighted_average(image, weights, implementation)
             loss = tf.reduce_sum(out ** 2)
         return out, tape.gradient(loss, weights)
 
@@ -129,3 +144,56 @@ def test_bad_shapes_are_refused():
         weighted_average(tf.zeros([1, 6, 6, 3]), tf.zeros([1, 5, 4, 9]))
     with pytest.raises(ValueError, match="rank 4"):
         weighted_average(tf.zeros([6, 6, 3]), tf.zeros([1, 4, 4, 9]))
+
+
+def softmax_reference(image, logits):
+    k = int(round(np.sqrt(logits.shape[-1])))
+    r = (k - 1) // 2
+    central = logits[:, r:logits.shape[1] - r, r:logits.shape[2] - r].astype(np.float64)
+    e = np.exp(central - central.max(-1, keepdims=True))
+    return naive_weighted_average(image, e / e.sum(-1, keepdims=True))
+
+
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+@pytest.mark.parametrize("k, shape", [(3, (2, 7, 6, 3)), (5, (1, 9, 11, 3)), (5, (2, 8, 7, 2)), (1, (1, 3, 4, 3))])
+def test_softmax_weighted_average_matches_reference(k, shape, implementation):
+    rng = np.random.default_rng(k)
+    image = rng.normal(size=shape).astype(np.float32)
+    logits = (3 * rng.normal(size=shape[:3] + (k * k,))).astype(np.float32)
+    out = softmax_weighted_average(image, logits, implementation).numpy()
+    np.testing.assert_allclose(out, softmax_reference(image, logits), rtol=1e-5, atol=1e-6)
+
+
+def test_native_softmax_gradients_match_xla():
+    rng = np.random.default_rng(11)
+    image = tf.constant(rng.normal(size=(2, 9, 8, 3)), tf.float32)
+    logits = tf.constant(rng.normal(size=(2, 9, 8, 25)), tf.float32)
+    upstream = tf.constant(rng.normal(size=(2, 5, 4, 3)), tf.float32)
+    grads = {}
+    for implementation in IMPLEMENTATIONS:
+        with tf.GradientTape() as tape:
+            tape.watch([image, logits])
+            loss = tf.reduce_sum(softmax_weighted_average(image, logits, implementation) * upstream)
+        grads[implementation] = tape.gradient(loss, [image, logits])
+    for native, xla in zip(grads["native"], grads["xla"]):
+        np.testing.assert_allclose(native.numpy(), xla.numpy(), rtol=1e-4, atol=1e-6)
+    assert not np.any(grads["native"][1].numpy()[:, :2]), "logits outside the central crop get no gradient"
+
+
+def test_native_softmax_reads_bfloat16_logits_in_float32():
+    rng = np.random.default_rng(12)
+    image = rng.random((1, 9, 9, 3)).astype(np.float32)
+    logits = tf.cast(tf.constant(rng.normal(size=(1, 9, 9, 25)), tf.float32), tf.bfloat16)
+    widened = tf.cast(logits, tf.float32).numpy()
+    out = softmax_weighted_average(image, logits, "native")
+    assert out.dtype == tf.float32
+    np.testing.assert_allclose(out.numpy(), softmax_reference(image, widened), rtol=1e-5)
+    with tf.GradientTape() as tape:
+        tape.watch(logits)
+        loss = tf.reduce_sum(softmax_weighted_average(image, logits, "native"))
+    assert tape.gradient(loss, logits).dtype == tf.bfloat16
+
+
+def test_unknown_implementation_is_refused():
+    with pytest.raises(ValueError, match="implementation must be one of"):
+        weighted_average(tf.zeros([1, 3, 3, 3]), tf.zeros([1, 1, 1, 9]), "cuda")

@@ -1,0 +1,138 @@
+"""Benchmark of the network on this machine: prints figures and ratios measured in one run.
+
+  kernel application (weighted_average, and ApplyKernel = crop + softmax + weighted_average) at
+  1 Mpx with k = 21: seconds and peak memory against the size of its weights tensor;
+  the two-network forward pass per Mpx in float32 and mixed_bfloat16, each against the bare
+  convolution stack of the same shapes (the ratio is the overhead of everything that is not
+  convolution: casts, crop, softmax, kernel application, eq. 4).
+
+Targets (issue 4, 2-core CPU): forward <= 10 s/Mpx in bfloat16; non-convolution <= 15% of it;
+kernel application peak memory <= 1.5x its weights tensor.
+
+Usage: python benchmarks/benchmark_network.py [--size=1000] [--float32Size=512] [--repeats=2]
+Each memory figure is measured in a fresh subprocess (peak resident set above the inputs).
+"""
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import numpy as np  # noqa: E402
+import tensorflow as tf  # noqa: E402
+
+K = 21
+
+
+def peak_rss_bytes():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def best_time(fn, repeats):
+    """Best of `repeats` timed calls after one warm-up call (which compiles)."""
+    start = time.perf_counter()
+    fn()
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times), first
+
+
+def kernel_inputs(size):
+    image = tf.random.uniform([1, size + K - 1, size + K - 1, 3])
+    logits = tf.random.normal([1, size + K - 1, size + K - 1, K * K])
+    return image, logits
+
+
+def measure_kernel(size, which):
+    """Run in a subprocess: time and peak memory of one kernel-application variant."""
+    from model import ApplyKernel
+    from weighted_average import weighted_average
+    image, logits = kernel_inputs(size)
+    if which == "weighted_average":
+        weights = tf.nn.softmax(logits[:, 10:-10, 10:-10, :])
+        del logits
+        fn = lambda: weighted_average(image, weights).numpy()  # noqa: E731
+        weights_bytes = int(np.prod(weights.shape)) * 4
+    else:
+        fn = lambda: ApplyKernel(logits, image).numpy()  # noqa: E731
+        weights_bytes = size * size * K * K * 4
+    baseline = peak_rss_bytes()
+    seconds, first = best_time(fn, 2)
+    return {"seconds": seconds, "first_call": first, "peak_above_inputs": peak_rss_bytes() - baseline,
+            "weights_bytes": weights_bytes}
+
+
+def forward_timings(size, precision, repeats):
+    import keras
+    import model as M
+    from initialize import Config
+    config = Config.defaults(precision=precision)
+    denoiser = M.Denoiser(config)
+    pad = size + K - 1
+    data = {"diffInput": tf.random.uniform([1, pad, pad, 27]), "specInput": tf.random.uniform([1, pad, pad, 27]),
+            "albedo": tf.random.uniform([1, pad, pad, 3])}
+    full = tf.function(lambda d: denoiser(d)["final"])
+    # The bare stack: the same Conv2D layers, without the output cast or anything after them.
+    convs = [[layer for layer in net.layers if isinstance(layer, keras.layers.Conv2D)]
+             for net in (denoiser.diffuseNetwork, denoiser.specularNetwork)]
+
+    def bare_fn(d):
+        outs = []
+        for stack, key in zip(convs, ("diffInput", "specInput")):
+            x = d[key]
+            for layer in stack:
+                x = layer(x)
+            outs.append(tf.reduce_sum(x[:1, :1, :1, :1]))
+        return outs
+
+    bare = tf.function(bare_fn)
+    full_s, _ = best_time(lambda: full(data).numpy(), repeats)
+    bare_s, _ = best_time(lambda: [o.numpy() for o in bare(data)], repeats)
+    mpx = size * size / 1e6
+    return {"size": size, "full_s_per_mpx": full_s / mpx, "bare_s_per_mpx": bare_s / mpx,
+            "overhead_fraction": (full_s - bare_s) / full_s}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=1000, help="output side for 1 Mpx figures")
+    parser.add_argument("--float32Size", type=int, default=512, help="output side of the float32 forward pass")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--measure", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.measure:
+        print(json.dumps(measure_kernel(args.size, args.measure)))
+        return
+
+    print(f"TensorFlow {tf.__version__}, {os.cpu_count()} CPUs")
+    mpx = args.size ** 2 / 1e6
+    for which in ("weighted_average", "ApplyKernel"):
+        out = subprocess.run([sys.executable, __file__, f"--size={args.size}", f"--measure={which}"],
+                             capture_output=True, text=True, check=True)
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        print(f"{which:16s} {args.size}x{args.size} k={K}: {r['seconds']:.3f} s ({r['seconds'] / mpx:.3f} s/Mpx; "
+              f"first call {r['first_call']:.1f} s), peak memory above inputs {r['peak_above_inputs'] / 2**30:.2f} GiB "
+              f"= {r['peak_above_inputs'] / r['weights_bytes']:.2f}x its weights tensor "
+              f"({r['weights_bytes'] / 2**30:.2f} GiB; target <= 1.5x)")
+
+    for precision, size in (("mixed_bfloat16", args.size), ("float32", args.float32Size)):
+        r = forward_timings(size, precision, args.repeats)
+        print(f"forward {precision:15s} at {size}x{size}: two networks {r['full_s_per_mpx']:.2f} s/Mpx, "
+              f"bare convolution stack {r['bare_s_per_mpx']:.2f} s/Mpx, ratio {r['full_s_per_mpx'] / r['bare_s_per_mpx']:.3f}, "
+              f"non-convolution {100 * r['overhead_fraction']:.1f}% of the forward pass"
+              + (" (targets: <= 10 s/Mpx, <= 15%)" if precision == "mixed_bfloat16" else ""))
+
+
+if __name__ == "__main__":
+    main()
