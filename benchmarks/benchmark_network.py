@@ -10,15 +10,16 @@ Targets (issue 4, 2-core CPU): forward <= 10 s/Mpx in bfloat16; non-convolution 
 kernel application peak memory <= 1.5x its weights tensor.
 
 Usage: python benchmarks/benchmark_network.py [--size=1000] [--float32Size=512] [--repeats=2]
-Each memory figure is measured in a fresh subprocess (peak resident set above the inputs).
+Each memory figure is measured in a fresh subprocess: the peak resident set above the one with the
+inputs allocated, first (compiling) call included.
 """
 
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
+import threading
 import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -31,8 +32,31 @@ import tensorflow as tf  # noqa: E402
 K = 21
 
 
-def peak_rss_bytes():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+def rss_bytes():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class PeakMemory:
+    """Peak resident set while the block runs, above the resident set when it started (5 ms samples)."""
+
+    def __enter__(self):
+        self.start = self.peak = rss_bytes()
+        self.running = True
+        self.thread = threading.Thread(target=self._sample, daemon=True)
+        self.thread.start()
+        return self
+
+    def _sample(self):
+        while self.running:
+            self.peak = max(self.peak, rss_bytes())
+            time.sleep(0.005)
+
+    def __exit__(self, *exc):
+        self.running = False
+        self.thread.join()
+        self.peak = max(self.peak, rss_bytes())
+        self.above = self.peak - self.start
 
 
 def best_time(fn, repeats):
@@ -49,28 +73,30 @@ def best_time(fn, repeats):
 
 
 def kernel_inputs(size):
-    image = tf.random.uniform([1, size + K - 1, size + K - 1, 3])
-    logits = tf.random.normal([1, size + K - 1, size + K - 1, K * K])
+    """Inputs made by NumPy (float32 directly), so no freed temporaries sit in TensorFlow's
+    allocator, where later allocations would reuse them unseen by the resident-set measurement."""
+    rng = np.random.default_rng(0)
+    image = tf.constant(rng.random((1, size + K - 1, size + K - 1, 3), dtype=np.float32))
+    logits = tf.constant(rng.standard_normal((1, size + K - 1, size + K - 1, K * K), dtype=np.float32))
     return image, logits
 
 
-def measure_kernel(size, which):
+def measure_kernel(size, which, implementation):
     """Run in a subprocess: time and peak memory of one kernel-application variant."""
-    from model import ApplyKernel
-    from weighted_average import weighted_average
+    from weighted_average import softmax_weighted_average, weighted_average
     image, logits = kernel_inputs(size)
     if which == "weighted_average":
-        weights = tf.nn.softmax(logits[:, 10:-10, 10:-10, :])
+        weights = tf.constant(np.random.default_rng(1).random((1, size, size, K * K), dtype=np.float32))
         del logits
-        fn = lambda: weighted_average(image, weights).numpy()  # noqa: E731
-        weights_bytes = int(np.prod(weights.shape)) * 4
-    else:
-        fn = lambda: ApplyKernel(logits, image).numpy()  # noqa: E731
-        weights_bytes = size * size * K * K * 4
-    baseline = peak_rss_bytes()
-    seconds, first = best_time(fn, 2)
-    return {"seconds": seconds, "first_call": first, "peak_above_inputs": peak_rss_bytes() - baseline,
-            "weights_bytes": weights_bytes}
+        fn = lambda: weighted_average(image, weights, implementation).numpy()  # noqa: E731
+    else:  # model.ApplyKernel: crop + softmax + weighted_average
+        fn = lambda: softmax_weighted_average(image, logits, implementation).numpy()  # noqa: E731
+    weights_bytes = size * size * K * K * 4
+    # The first call is inside the measurement: TensorFlow's allocator keeps freed blocks, so
+    # later calls reuse them without growing the resident set.
+    with PeakMemory() as memory:
+        seconds, first = best_time(fn, 2)
+    return {"seconds": seconds, "peak_above_inputs": memory.above, "weights_bytes": weights_bytes}
 
 
 def forward_timings(size, precision, repeats):
@@ -110,21 +136,26 @@ def main():
     parser.add_argument("--float32Size", type=int, default=512, help="output side of the float32 forward pass")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--measure", help=argparse.SUPPRESS)
+    parser.add_argument("--implementation", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.measure:
-        print(json.dumps(measure_kernel(args.size, args.measure)))
+        print(json.dumps(measure_kernel(args.size, args.measure, args.implementation)))
         return
 
     print(f"TensorFlow {tf.__version__}, {os.cpu_count()} CPUs")
     mpx = args.size ** 2 / 1e6
+    seconds = {}
     for which in ("weighted_average", "ApplyKernel"):
-        out = subprocess.run([sys.executable, __file__, f"--size={args.size}", f"--measure={which}"],
-                             capture_output=True, text=True, check=True)
-        r = json.loads(out.stdout.strip().splitlines()[-1])
-        print(f"{which:16s} {args.size}x{args.size} k={K}: {r['seconds']:.3f} s ({r['seconds'] / mpx:.3f} s/Mpx; "
-              f"first call {r['first_call']:.1f} s), peak memory above inputs {r['peak_above_inputs'] / 2**30:.2f} GiB "
-              f"= {r['peak_above_inputs'] / r['weights_bytes']:.2f}x its weights tensor "
-              f"({r['weights_bytes'] / 2**30:.2f} GiB; target <= 1.5x)")
+        for implementation in ("native", "xla"):
+            out = subprocess.run([sys.executable, __file__, f"--size={args.size}", f"--measure={which}",
+                                  f"--implementation={implementation}"], capture_output=True, text=True, check=True)
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            seconds[which, implementation] = r["seconds"]
+            print(f"{which:16s} {implementation:6s} {args.size}x{args.size} k={K}: {r['seconds'] / mpx:.3f} s/Mpx, "
+                  f"peak memory above inputs {r['peak_above_inputs'] / 2**30:.2f} GiB = "
+                  f"{r['peak_above_inputs'] / r['weights_bytes']:.2f}x the float32 weights tensor "
+                  f"({r['weights_bytes'] / 2**30:.2f} GiB; target <= 1.5x)")
+        print(f"{which:16s} native speed-up over xla: {seconds[which, 'xla'] / seconds[which, 'native']:.2f}x")
 
     for precision, size in (("mixed_bfloat16", args.size), ("float32", args.float32Size)):
         r = forward_timings(size, precision, args.repeats)
