@@ -197,3 +197,17 @@ def test_native_softmax_reads_bfloat16_logits_in_float32():
 def test_unknown_implementation_is_refused():
     with pytest.raises(ValueError, match="implementation must be one of"):
         weighted_average(tf.zeros([1, 3, 3, 3]), tf.zeros([1, 1, 1, 9]), "cuda")
+
+
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_extreme_logits_and_colours_stay_finite(implementation):
+    logits = np.zeros((1, 7, 7, 9), np.float32)
+    logits[..., ::2], logits[..., 1::2] = 1e4, -1e4
+    image = np.full((1, 7, 7, 3), 1e5, np.float32)
+    image[0, 3, 3] = 3e38  # near the float32 maximum; its weight is one of the 1e4 logits
+    out = softmax_weighted_average(image, logits, implementation).numpy()
+    assert np.isfinite(out).all()
+    # The five taps with logit 1e4 share the weight equally; pixels whose even tap reaches the
+    # bright pixel give 3e38 / 5, still finite.
+    np.testing.assert_allclose(out, softmax_reference(image, logits), rtol=1e-5)
+    assert out.max() == pytest.approx(6e37, rel=1e-5)
