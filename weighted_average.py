@@ -139,6 +139,12 @@ def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation
     image = tf.cast(tf.convert_to_tensor(image), tf.float32)
     logits = tf.convert_to_tensor(logits)
     k = kernel_size(logits)
+    if image.shape.rank != 4 or logits.shape.rank != 4:
+        raise ValueError(f"softmax_weighted_average: image and logits must be rank 4, got {image.shape} and {logits.shape}")
+    if image.shape[1:3].is_fully_defined() and logits.shape[1:3].is_fully_defined() \
+            and image.shape[1:3] != logits.shape[1:3]:
+        raise ValueError(f"softmax_weighted_average: logits cover {logits.shape[1]}x{logits.shape[2]} pixels, "
+                         f"the image is {image.shape[1]}x{image.shape[2]}: they must be the same")
     if _resolve(implementation) == "xla":
         return weighted_average(image, tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32)), "xla")
     r = (k - 1) // 2

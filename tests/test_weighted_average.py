@@ -194,6 +194,11 @@ def test_native_softmax_reads_bfloat16_logits_in_float32():
     assert tape.gradient(loss, logits).dtype == tf.bfloat16
 
 
+def test_softmax_weighted_average_refuses_logits_of_another_size():
+    with pytest.raises(ValueError, match="logits cover 6x5 pixels, the image is 6x6"):
+        softmax_weighted_average(tf.zeros([1, 6, 6, 3]), tf.zeros([1, 6, 5, 9]))
+
+
 def test_unknown_implementation_is_refused():
     with pytest.raises(ValueError, match="implementation must be one of"):
         weighted_average(tf.zeros([1, 3, 3, 3]), tf.zeros([1, 1, 1, 9]), "cuda")
