@@ -16,15 +16,9 @@ import utilities
 from initialize import Config
 from weighted_average import crop_to_valid, softmax_weighted_average
 
-COMPONENTS = ("diffuse", "specular")
 # Largest log-space specular value whose exp is finite in float32 (exp(88) = 1.7e38); only an
 # unconstrained DPCN output can reach it, a KPCN output is a convex combination of its inputs.
 MAX_LOG_SPECULAR = 88.0
-
-
-def set_precision(precision: str) -> None:
-    """Keras dtype policy for the layers built after this call: 'float32' or 'mixed_bfloat16'."""
-    keras.mixed_precision.set_dtype_policy(precision)
 
 
 def FeedForward(config: Config, name: str) -> keras.Model:
@@ -122,8 +116,9 @@ class Denoiser(keras.Model):
     def __init__(self, config: Config, **kwargs):
         super().__init__(**kwargs)
         self.config = config
+        # The dtype policy applies to layers built while it is set; restore the caller's after.
         previous = keras.mixed_precision.dtype_policy()
-        set_precision(config.precision)
+        keras.mixed_precision.set_dtype_policy(config.precision)
         try:
             self.diffuseNetwork = FeedForward(config, "diffuse")
             self.specularNetwork = FeedForward(config, "specular")

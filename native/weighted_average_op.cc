@@ -7,8 +7,9 @@
 // entries first (attr `normalize`, eq. 2). With crop = (k-1)/2 and normalize = true this is
 // ApplyKernel on the uncropped logits, without building the cropped copy or the softmax tensor.
 // One pass over the weights: each output pixel reads its k*k weights once, the softmax uses
-// Eigen's vectorised exp, and pixels are spread over TensorFlow's CPU thread pool. Gradients are defined in Python
-// (weighted_average.py) with the XLA implementation; this op is the forward pass only.
+// Eigen's vectorised exp, and pixels are spread over TensorFlow's CPU thread pool.
+// Gradients are defined in Python (weighted_average.py) with the XLA implementation; this op is
+// the forward pass only.
 #include <algorithm>
 #include <type_traits>
 #include <cmath>
