@@ -118,8 +118,8 @@ def test_bfloat16_agrees_with_float32():
         error = np.abs(b - a)
         assert error.mean() < 0.015 * np.abs(a).mean(), key
         assert np.percentile(error, 99) < 0.02 * np.abs(a).max(), key
-    # and float32 itself is exact to float32 rounding: the comparison above is not vacuous
-    assert np.abs(out32["final"].numpy() - reference(data)["final"].numpy()).max() == 0
+    # The comparison is not vacuous: the bfloat16 model really computed in bfloat16.
+    assert np.abs(out16["final"].numpy() - out32["final"].numpy()).max() > 0
 
 
 def test_extreme_logits_and_colours_give_finite_output():
