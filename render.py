@@ -1,0 +1,256 @@
+"""Training data from Mitsuba 3: the buffer file of SPEC section 1, rendered in one pass.
+
+    python render.py --scene=cornell --spp=16 --passes=4 --seed=1 --width=256 --height=256 \
+        --output=out/cornell.exr
+    python render.py --scene=path/to/scene.xml --spp=64 --output=out/scene.exr
+
+`SplitPathIntegrator` is a unidirectional path tracer with next-event estimation and multiple
+importance sampling (the estimator of Mitsuba's built-in `path`) that also writes, per sample, the
+diffuse/specular split, albedo, shading normal and depth. The pixel variance of every layer comes
+from `passes` independent renders with distinct seeds (or, with --varianceMethod=moments, from
+per-sample second moments). The pixel filter is always a box (SPEC section 1).
+
+The dataset command (noisy/reference pairs of randomized scene variants) is `make_dataset.py`;
+the scene families are in `scenes.py`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+import utilities
+
+VARIANT = "llvm_ad_rgb"
+RENDERER_NAME = "kpcn-split-path (Mitsuba {version}, {variant})"
+
+VARIANCE_METHODS = ("passes", "moments")
+DEFAULT_SIZE = (256, 256)
+
+
+class RenderError(ValueError):
+    """A render that cannot be made as asked (bad scene, bad setting); the message says why."""
+
+
+# ================================================================================================
+# Mitsuba set-up
+# ================================================================================================
+
+_mitsuba = None
+
+
+def libllvm_path() -> str:
+    """The libLLVM.so.19.1 that drjit needs (DRJIT_LIBLLVM_PATH, else Debian's libllvm19)."""
+    path = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if path:
+        return path
+    try:
+        files = subprocess.run(["dpkg", "-L", "libllvm19"], capture_output=True, text=True,
+                               check=True).stdout.split()
+        path = next(f for f in files if f.endswith("/libLLVM.so.19.1"))
+    except (OSError, subprocess.CalledProcessError, StopIteration) as e:
+        raise RenderError("Mitsuba's LLVM backend needs LLVM 19: install Debian's libllvm19 "
+                          "(`make llvm`) or set DRJIT_LIBLLVM_PATH to libLLVM.so.19.1") from e
+    return path
+
+
+def mitsuba():
+    """Import Mitsuba with the LLVM variant (once), pointing drjit at LLVM 19 first."""
+    global _mitsuba
+    if _mitsuba is None:
+        os.environ["DRJIT_LIBLLVM_PATH"] = libllvm_path()
+        import mitsuba as mi
+        mi.set_variant(VARIANT)
+        import split_path_integrator  # defines and registers the integrator; needs the variant set
+        split_path_integrator.register()
+        _mitsuba = mi
+    return _mitsuba
+
+
+def stream_seed(*parts) -> int:
+    """A 31-bit render seed from any parts (scene, variant, "noisy"/"reference", pass index).
+
+    Mitsuba seeds each sample's random stream from (seed, sample index), so two renders with the
+    same seed reuse their streams. Seeds derived from different parts differ (up to a 2^-31
+    chance), which keeps noisy input, reference and the variance passes independent.
+    """
+    digest = hashlib.sha256(repr(parts).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+# ================================================================================================
+# Rendering a scene into the layers of a buffer file
+# ================================================================================================
+
+def make_sensor(mi, camera: dict, width: int, height: int, spp: int):
+    """A perspective sensor with a box-filtered float32 film and an independent sampler.
+
+    camera: {"fov": degrees (horizontal), "to_world": mi.ScalarTransform4f,
+             optional "near_clip", "far_clip"}.
+    """
+    sensor = {
+        "type": "perspective",
+        "fov": float(camera["fov"]),
+        "fov_axis": camera.get("fov_axis", "x"),
+        "to_world": camera["to_world"],
+        "film": {"type": "hdrfilm", "width": int(width), "height": int(height),
+                 "rfilter": {"type": "box"}, "pixel_format": "rgb", "component_format": "float32"},
+        "sampler": {"type": "independent", "sample_count": int(spp)},
+    }
+    for key in ("near_clip", "far_clip"):
+        if key in camera:
+            sensor[key] = float(camera[key])
+    return mi.load_dict(sensor)
+
+
+def _split_channels(image: np.ndarray, moments: bool) -> dict[str, np.ndarray]:
+    """The mi.render output (H x W x C) as named per-sample-mean layers."""
+    from split_path_integrator import MOMENT_LAYERS, SAMPLE_LAYERS
+
+    out = {"default": image[..., 0:3]}
+    offset = 3
+    for layer, channels in SAMPLE_LAYERS:
+        out[layer] = image[..., offset:offset + channels]
+        offset += channels
+    out["specular"] = out["default"] - out["diffuse"]
+    if moments:
+        for layer in MOMENT_LAYERS:
+            out["m2." + layer] = image[..., offset:offset + 1]
+            offset += 1
+    if offset != image.shape[-1]:
+        raise RuntimeError(f"the film returned {image.shape[-1]} channels, expected {offset}")
+    return out
+
+
+def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes: int, seed: int,
+                  variance_method: str = "passes", max_depth: int = -1) -> dict[str, np.ndarray]:
+    """Render every SPEC section 1 layer; returns name -> float32 H x W x 3 or H x W x 1.
+
+    passes: with variance_method "passes", the spp are split over `passes` renders with distinct
+        seeds (stream_seed(seed, p)); the variance of the pixel mean of each layer is the spread
+        of the pass means, var / passes (passes - 1 degrees of freedom). With "moments", one render
+        with per-sample second moments: var = (E[x^2] - E[x]^2) / (spp - 1) (spp - 1 degrees of
+        freedom; 0 at 1 spp).
+    Each layer's variance is the mean over its channels (SPEC section 1).
+    """
+    mi = mitsuba()
+    if variance_method not in VARIANCE_METHODS:
+        raise RenderError(f"--varianceMethod must be one of {VARIANCE_METHODS} (got {variance_method!r})")
+    if spp < 1:
+        raise RenderError(f"--spp must be at least 1 (got {spp})")
+    if width < 1 or height < 1:
+        raise RenderError(f"--width and --height must be at least 1 (got {width}x{height})")
+    if variance_method == "moments":
+        passes = 1
+    elif passes < 2 or spp % passes:
+        raise RenderError(f"--passes must be at least 2 and divide --spp (got spp={spp}, "
+                          f"passes={passes}); or use --varianceMethod=moments")
+    moments = variance_method == "moments"
+    integrator = mi.load_dict({"type": "kpcn_split_path", "max_depth": int(max_depth),
+                               "moments": moments})
+    pass_spp = spp // passes
+    sensor = make_sensor(mi, camera, width, height, pass_spp)
+
+    means = []
+    for p in range(passes):
+        image = mi.render(scene, sensor=sensor, integrator=integrator, spp=pass_spp,
+                          seed=stream_seed(seed, p))
+        means.append(_split_channels(np.array(image, dtype=np.float64), moments))
+
+    layers = {}
+    for name in utilities.FEATURE_LAYERS:
+        stack = np.stack([m[name] for m in means])          # passes x H x W x C
+        layers[name] = stack.mean(axis=0)
+        if moments:
+            second = means[0]["m2." + name][..., 0] / stack.shape[-1]     # mean_c E[x_c^2]
+            spread = second - np.mean(np.square(layers[name]), axis=-1)
+            variance = np.maximum(spread, 0) / max(spp - 1, 1) if spp > 1 else np.zeros_like(spread)
+        else:
+            variance = stack.var(axis=0, ddof=1).mean(axis=-1) / passes
+        layers[name + "Variance"] = variance[..., None]
+    return {name: value.astype(np.float32) for name, value in layers.items()}
+
+
+def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: int, width: int | None,
+                   height: int | None, variance_method: str = "passes", max_depth: int = -1,
+                   assets_dir: str | None = None, variant: int = 0) -> dict:
+    """Render `scene_name` (a built-in family or an XML path) into the buffer file `output`.
+
+    width, height: None keeps an XML scene's film size (DEFAULT_SIZE for a family).
+    Returns a summary {"seconds", "samples_per_second", "width", "height", "attributes"}.
+    """
+    import scenes
+
+    mi = mitsuba()
+    scene, camera, label = scenes.load(scene_name, variant=variant, assets_dir=assets_dir)
+    default_width, default_height = camera.get("size", DEFAULT_SIZE)
+    width, height = width or default_width, height or default_height
+    start = time.perf_counter()
+    layers = render_layers(scene, camera, width, height, spp, passes, seed, variance_method,
+                           max_depth)
+    seconds = time.perf_counter() - start
+    attributes = {"kpcn.spp": int(spp), "kpcn.passes": int(passes if variance_method == "passes" else 1),
+                  "kpcn.seed": int(seed), "kpcn.scene": label,
+                  "kpcn.renderer": RENDERER_NAME.format(version=mi.__version__, variant=VARIANT)}
+    utilities.WriteBuffers(output, layers, attributes)
+    return {"seconds": seconds, "samples_per_second": width * height * spp / seconds,
+            "width": width, "height": height, "attributes": attributes}
+
+
+# ================================================================================================
+# Command line
+# ================================================================================================
+
+def _define_flags(flag_values):
+    from absl import flags
+
+    flags.DEFINE_string("scene", "cornell", "A built-in scene family (see scenes.py) or a Mitsuba 3 "
+                        "XML file.", flag_values=flag_values)
+    flags.DEFINE_integer("variant", 0, "Randomized variant of a built-in family.", flag_values=flag_values)
+    flags.DEFINE_integer("spp", 16, "Samples per pixel (all passes together).", flag_values=flag_values)
+    flags.DEFINE_integer("passes", 4, "Independent passes for the variance (must divide spp).",
+                         flag_values=flag_values)
+    flags.DEFINE_enum("varianceMethod", "passes", list(VARIANCE_METHODS),
+                      "Pixel variance from independent passes or from per-sample second moments.",
+                      flag_values=flag_values)
+    flags.DEFINE_integer("seed", 0, "Seed of the render (each pass derives its own).", flag_values=flag_values)
+    flags.DEFINE_integer("width", None, "Image width in pixels (default: the XML film's, or 256).",
+                         flag_values=flag_values)
+    flags.DEFINE_integer("height", None, "Image height in pixels (default: the XML film's, or 256).",
+                         flag_values=flag_values)
+    flags.DEFINE_integer("maxDepth", -1, "Longest path (-1: unlimited, Russian roulette ends paths).",
+                         flag_values=flag_values)
+    flags.DEFINE_string("assetsDir", None, "Folder of meshes/ and textures/ for the built-in "
+                        "families (default: ../shared/assets when it exists).", flag_values=flag_values)
+    flags.DEFINE_string("output", "out/render.exr", "Buffer file to write.", flag_values=flag_values)
+
+
+def main(argv: list[str]) -> int:
+    from absl import flags
+
+    flag_values = flags.FlagValues()
+    _define_flags(flag_values)
+    try:
+        flag_values(argv)
+    except flags.Error as e:
+        print(f"render.py: {e}", file=sys.stderr)
+        return 2
+    f = flag_values
+    try:
+        summary = render_to_file(f.output, f.scene, f.spp, f.passes, f.seed, f.width, f.height,
+                                 f.varianceMethod, f.maxDepth, f.assetsDir, f.variant)
+    except (RenderError, utilities.BufferFileError, OSError) as e:
+        print(f"render.py: {e}", file=sys.stderr)
+        return 1
+    print(f"{f.output}: {summary['width']}x{summary['height']}, {f.spp} spp in {summary['seconds']:.1f} s "
+          f"({summary['samples_per_second'] / 1e6:.2f} M samples/s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

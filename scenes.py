@@ -1,0 +1,351 @@
+"""Scenes for the renderer: Mitsuba 3 XML files, and built-in procedural families.
+
+Each family is a function `family(rng, assets) -> (scene dict, camera dict)` that draws one
+randomized variant from a seeded NumPy generator, the way the paper varied its training scenes
+(materials and roughness, textures, lights and their size and power, environment maps and their
+rotation, camera). Together the families cover:
+
+| family     | what it exercises                                                              |
+|------------|--------------------------------------------------------------------------------|
+| `cornell`  | closed room, large area light, diffuse walls, mixed objects (interreflection)  |
+| `studio`   | objects on a ground plane under a rotated environment map (+ optional key light)|
+| `caustics` | glass and mirror objects lit by a small bright light: caustics and fireflies   |
+| `textured` | textured walls, floor and objects, several large area lights                   |
+| `clutter`  | dozens of small objects at many depths under sun and sky (depth complexity)    |
+| `gallery`  | rough conductors and plastics over a range of roughness, mirror panels          |
+
+The families use ../shared/assets (meshes, environment maps, textures) when that folder is found,
+and procedural stand-ins (spheres, cubes, generated skies and textures) when it is not, so every
+family renders on a bare checkout.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from render import RenderError, mitsuba, stream_seed
+
+DEFAULT_ASSETS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "shared", "assets")
+CONDUCTORS = ("Au", "Ag", "Al", "Cu", "Cr")
+
+
+class Assets:
+    """Meshes, environment maps and textures found in an assets folder (possibly none)."""
+
+    def __init__(self, directory: str | None):
+        directory = directory if directory is not None else DEFAULT_ASSETS_DIR
+        if not os.path.isdir(directory):
+            directory = None
+        self.directory = directory
+
+        def files(sub, extensions, exclude=()):
+            if directory is None or not os.path.isdir(os.path.join(directory, sub)):
+                return []
+            return sorted(os.path.join(directory, sub, f) for f in os.listdir(os.path.join(directory, sub))
+                          if f.lower().endswith(extensions) and f not in exclude)
+
+        self.meshes = files("meshes", (".ply", ".obj"))
+        self.envmaps = files("textures", (".exr", ".hdr"))
+        self.textures = files("textures", (".png", ".jpg", ".jpeg"))
+
+
+# ================================================================================================
+# Random building blocks
+# ================================================================================================
+
+def _colour(rng, low=0.05, high=0.9):
+    return [float(c) for c in rng.uniform(low, high, 3)]
+
+
+def _procedural_texture(rng, size=128) -> np.ndarray:
+    """An RGB texture: checkerboard, stripes or smooth noise, in two or three random colours."""
+    y, x = np.mgrid[0:size, 0:size] / size
+    kind = rng.integers(3)
+    if kind == 0:
+        n = rng.integers(2, 12)
+        mask = ((np.floor(x * n) + np.floor(y * n)) % 2)[..., None]
+    elif kind == 1:
+        angle, n = rng.uniform(0, np.pi), rng.integers(3, 20)
+        mask = (np.sin((x * np.cos(angle) + y * np.sin(angle)) * n * np.pi) > 0)[..., None]
+    else:
+        coarse = rng.uniform(0, 1, (8, 8))
+        mask = np.kron(coarse, np.ones((size // 8, size // 8)))[..., None]
+    a, b = np.array(_colour(rng)), np.array(_colour(rng))
+    return (a * mask + b * (1 - mask)).astype(np.float32)
+
+
+def _texture(rng, assets: Assets):
+    mi = mitsuba()
+    if assets.textures and rng.uniform() < 0.5:
+        return {"type": "bitmap", "filename": str(rng.choice(assets.textures)),
+                "to_uv": mi.ScalarTransform4f().scale([float(rng.uniform(1, 4))] * 3)}
+    return {"type": "bitmap", "bitmap": mi.Bitmap(_procedural_texture(rng)), "filter_type": "bilinear"}
+
+
+def _material(rng, assets: Assets, kinds=None):
+    """A random BSDF: diffuse, textured, roughplastic, plastic, roughconductor, mirror or glass."""
+    kinds = kinds or ("diffuse", "textured", "roughplastic", "plastic", "roughconductor",
+                      "mirror", "glass")
+    kind = str(rng.choice(kinds))
+    if kind == "diffuse":
+        bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": _colour(rng)}}
+    elif kind == "textured":
+        bsdf = {"type": "diffuse", "reflectance": _texture(rng, assets)}
+    elif kind == "roughplastic":
+        bsdf = {"type": "roughplastic", "distribution": "ggx", "alpha": float(rng.uniform(0.05, 0.5)),
+                "diffuse_reflectance": {"type": "rgb", "value": _colour(rng)}}
+    elif kind == "plastic":
+        bsdf = {"type": "plastic", "diffuse_reflectance": {"type": "rgb", "value": _colour(rng)}}
+    elif kind == "roughconductor":
+        bsdf = {"type": "roughconductor", "material": str(rng.choice(CONDUCTORS)),
+                "distribution": "ggx", "alpha": float(rng.uniform(0.03, 0.5))}
+    elif kind == "mirror":
+        bsdf = {"type": "conductor", "material": "none"}
+    elif kind == "glass":
+        bsdf = {"type": "dielectric", "int_ior": float(rng.uniform(1.3, 1.8))}
+    else:
+        raise ValueError(kind)
+    return {"type": "twosided", "bsdf": bsdf} if kind in ("diffuse", "textured") else bsdf
+
+
+def _object(rng, assets: Assets, position, size, bsdf):
+    """A sphere, cube or (when assets are there) a mesh of about `size` centred at `position`."""
+    mi = mitsuba()
+    T = mi.ScalarTransform4f
+    kinds = ["sphere", "cube", "cylinder"] + (["mesh"] * 3 if assets.meshes else [])
+    kind = str(rng.choice(kinds))
+    rotation = float(rng.uniform(0, 360))
+    if kind == "sphere":
+        return {"type": "sphere", "center": list(position), "radius": size, "bsdf": bsdf}
+    place = T().translate(list(position)).rotate([0, 1, 0], rotation)
+    if kind == "cube":
+        return {"type": "cube", "to_world": place.scale(size * 0.8), "bsdf": bsdf}
+    if kind == "cylinder":
+        return {"type": "cylinder", "to_world": place.rotate([1, 0, 0], -90).translate([0, 0, -size])
+                .scale([size * 0.7, size * 0.7, 2 * size]), "bsdf": bsdf}
+    mesh = str(rng.choice(assets.meshes))
+    return {"type": "ply" if mesh.endswith(".ply") else "obj", "filename": mesh,
+            "to_world": place.scale(size), "bsdf": bsdf}
+
+
+def _procedural_sky(rng, width=256) -> np.ndarray:
+    """A lat-long HDR sky: horizon-to-zenith gradient, dark ground and a bright sun disc."""
+    height = width // 2
+    theta = (np.arange(height) + 0.5) / height * np.pi            # 0 at the zenith
+    phi = (np.arange(width) + 0.5) / width * 2 * np.pi
+    elevation = np.pi / 2 - theta[:, None] + 0 * phi[None, :]
+    zenith, horizon = np.array(_colour(rng, 0.1, 0.6)), np.array(_colour(rng, 0.5, 1.0))
+    t = np.clip(elevation / (np.pi / 2), 0, 1)[..., None]
+    sky = horizon * (1 - t) + zenith * t
+    sky = np.where(elevation[..., None] > 0, sky, 0.2 * np.array(_colour(rng, 0.2, 0.6)))
+    sun_theta, sun_phi = rng.uniform(0.2, 1.2), rng.uniform(0, 2 * np.pi)
+    direction = lambda th, ph: np.stack(np.broadcast_arrays(np.sin(th) * np.cos(ph),
+                                                            np.sin(th) * np.sin(ph), np.cos(th)), -1)
+    cos = np.sum(direction(theta[:, None], phi[None, :]) * direction(sun_theta, sun_phi), -1)
+    sky = sky + (cos > np.cos(0.05))[..., None] * rng.uniform(500, 5000)
+    return (sky * rng.uniform(0.5, 2.0)).astype(np.float32)
+
+
+def _environment(rng, assets: Assets, scale=(0.5, 2.0)):
+    mi = mitsuba()
+    rotation = mi.ScalarTransform4f().rotate([0, 1, 0], float(rng.uniform(0, 360)))
+    if assets.envmaps and rng.uniform() < 0.6:
+        return {"type": "envmap", "filename": str(rng.choice(assets.envmaps)), "to_world": rotation,
+                "scale": float(rng.uniform(*scale))}
+    return {"type": "envmap", "bitmap": mi.Bitmap(_procedural_sky(rng)), "to_world": rotation}
+
+
+def _area_light(centre, normal_target, size, power, colour=None):
+    mi = mitsuba()
+    T = mi.ScalarTransform4f
+    radiance = np.array(colour or [1.0, 1.0, 1.0]) * power
+    return {"type": "rectangle",
+            "to_world": T().look_at(origin=list(centre), target=list(normal_target), up=[0, 0, 1]
+                                    if abs(centre[0] - normal_target[0]) + abs(centre[2] - normal_target[2]) < 1e-6
+                                    else [0, 1, 0]).scale([size[0], size[1], 1]),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [float(v) for v in radiance]}},
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}}
+
+
+def _camera(rng, origin, target, fov):
+    mi = mitsuba()
+    jitter = rng.normal(0, 0.05, 3) * np.linalg.norm(np.subtract(origin, target))
+    return {"fov": float(fov), "to_world": mi.ScalarTransform4f().look_at(
+        origin=[float(v) for v in np.add(origin, jitter)], target=[float(v) for v in target], up=[0, 1, 0])}
+
+
+def _floor(bsdf, size=20.0, height=0.0):
+    T = mitsuba().ScalarTransform4f
+    return {"type": "rectangle", "to_world": T().translate([0, height, 0]).rotate([1, 0, 0], -90).scale(size),
+            "bsdf": bsdf}
+
+
+# ================================================================================================
+# The families
+# ================================================================================================
+
+def cornell(rng, assets):
+    T = mitsuba().ScalarTransform4f
+    walls = {"floor": ([0, -1, 0], [-90, 0]), "ceiling": ([0, 1, 0], [90, 0]),
+             "back": ([0, 0, -1], [0, 0]), "left": ([-1, 0, 0], [0, 90]), "right": ([1, 0, 0], [0, -90])}
+    scene = {}
+    for name, (position, (rx, ry)) in walls.items():
+        bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": _colour(rng, 0.1, 0.85)}}
+        scene[name] = {"type": "rectangle", "bsdf": bsdf,
+                       "to_world": T().translate(position).rotate([0, 1, 0], ry).rotate([1, 0, 0], rx)}
+    size = rng.uniform(0.15, 0.7, 2)
+    scene["light"] = _area_light([float(rng.uniform(-0.3, 0.3)), 0.99, float(rng.uniform(-0.3, 0.3))],
+                                 [0, 0, 0], size, rng.uniform(3, 15) / np.prod(size) * 0.1,
+                                 _colour(rng, 0.7, 1.0))
+    for i in range(rng.integers(1, 4)):
+        s = float(rng.uniform(0.15, 0.4))
+        position = [float(rng.uniform(-0.6, 0.6)), -1 + s, float(rng.uniform(-0.6, 0.5))]
+        scene[f"object{i}"] = _object(rng, assets, position, s, _material(rng, assets))
+    return scene, _camera(rng, [0, 0, 3.9], [0, 0, 0], rng.uniform(35, 45))
+
+
+def studio(rng, assets):
+    scene = {"environment": _environment(rng, assets),
+             "floor": _floor(_material(rng, assets, ("diffuse", "textured", "roughplastic")))}
+    for i in range(rng.integers(1, 5)):
+        s = float(rng.uniform(0.3, 0.8))
+        position = [float(rng.uniform(-2, 2)), s, float(rng.uniform(-2, 1))]
+        scene[f"object{i}"] = _object(rng, assets, position, s, _material(rng, assets))
+    if rng.uniform() < 0.5:
+        size = rng.uniform(0.5, 2.0, 2)
+        scene["key"] = _area_light([float(rng.uniform(-4, 4)), float(rng.uniform(3, 6)), 3], [0, 0, 0],
+                                   size, rng.uniform(2, 20) / np.prod(size))
+    distance = rng.uniform(5, 8)
+    return scene, _camera(rng, [0, rng.uniform(1.0, 3.0), distance], [0, 0.5, 0], rng.uniform(35, 55))
+
+
+def caustics(rng, assets):
+    scene = {"floor": _floor(_material(rng, assets, ("diffuse", "textured"))),
+             "back": {"type": "rectangle", "bsdf": _material(rng, assets, ("diffuse",)),
+                      "to_world": mitsuba().ScalarTransform4f().translate([0, 0, -3]).scale(10)}}
+    for i in range(rng.integers(2, 5)):
+        s = float(rng.uniform(0.3, 0.7))
+        position = [float(rng.uniform(-1.8, 1.8)), s, float(rng.uniform(-1.5, 1))]
+        scene[f"object{i}"] = _object(rng, assets, position, s,
+                                      _material(rng, assets, ("glass", "glass", "mirror", "roughconductor")))
+    light_position = [float(rng.uniform(-3, 3)), float(rng.uniform(2.5, 5)), float(rng.uniform(-1, 3))]
+    if rng.uniform() < 0.5:
+        radius = float(rng.uniform(0.02, 0.1))
+        scene["light"] = {"type": "sphere", "center": light_position, "radius": radius,
+                          "emitter": {"type": "area", "radiance": {"type": "rgb", "value":
+                                      [float(rng.uniform(20, 200) / radius ** 2 * 0.01)] * 3}}}
+    else:
+        scene["light"] = {"type": "spot", "cutoff_angle": float(rng.uniform(20, 45)),
+                          "to_world": mitsuba().ScalarTransform4f().look_at(
+                              origin=light_position, target=[0, 0, 0], up=[0, 1, 0]),
+                          "intensity": {"type": "rgb", "value": [float(rng.uniform(30, 200))] * 3}}
+    scene["fill"] = {"type": "constant", "radiance": {"type": "rgb", "value": [float(rng.uniform(0.01, 0.1))] * 3}}
+    return scene, _camera(rng, [0, rng.uniform(1.5, 3.0), 6], [0, 0.4, 0], rng.uniform(35, 50))
+
+
+def textured(rng, assets):
+    T = mitsuba().ScalarTransform4f
+    textured_bsdf = lambda: {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _texture(rng, assets)}}
+    scene = {"floor": _floor(textured_bsdf()),
+             "back": {"type": "rectangle", "bsdf": textured_bsdf(), "to_world": T().translate([0, 0, -3]).scale(10)},
+             "side": {"type": "rectangle", "bsdf": textured_bsdf(),
+                      "to_world": T().translate([-4, 0, 0]).rotate([0, 1, 0], 90).scale(10)}}
+    for i in range(rng.integers(2, 6)):
+        s = float(rng.uniform(0.3, 0.7))
+        position = [float(rng.uniform(-2, 2)), s, float(rng.uniform(-2, 1))]
+        scene[f"object{i}"] = _object(rng, assets, position, s,
+                                      _material(rng, assets, ("textured", "textured", "diffuse", "roughplastic")))
+    for i in range(rng.integers(1, 3)):
+        size = rng.uniform(1, 3, 2)
+        scene[f"light{i}"] = _area_light([float(rng.uniform(-3, 3)), float(rng.uniform(3, 5)), float(rng.uniform(0, 4))],
+                                         [0, 0, 0], size, rng.uniform(3, 10) / np.prod(size), _colour(rng, 0.6, 1.0))
+    return scene, _camera(rng, [rng.uniform(-1, 1), rng.uniform(1.5, 3), 6], [0, 0.5, 0], rng.uniform(40, 55))
+
+
+def clutter(rng, assets):
+    mi = mitsuba()
+    scene = {"floor": _floor(_material(rng, assets, ("diffuse", "textured")), size=40),
+             "sky": {"type": "constant", "radiance": {"type": "rgb", "value": _colour(rng, 0.2, 0.8)}},
+             "sun": {"type": "directional", "direction": [float(rng.uniform(-1, 1)), -1.0, float(rng.uniform(-1, 1))],
+                     "irradiance": {"type": "rgb", "value": [float(rng.uniform(1, 6))] * 3}}}
+    for i in range(rng.integers(20, 50)):
+        s = float(rng.uniform(0.1, 0.5))
+        position = [float(rng.uniform(-6, 6)), s, float(rng.uniform(-25, 3))]
+        scene[f"object{i}"] = _object(rng, assets, position, s,
+                                      _material(rng, assets, ("diffuse", "textured", "roughplastic", "roughconductor")))
+    del mi
+    return scene, _camera(rng, [0, rng.uniform(0.6, 2.0), 6], [0, 0.3, -5], rng.uniform(40, 60))
+
+
+def gallery(rng, assets):
+    T = mitsuba().ScalarTransform4f
+    scene = {"floor": _floor({"type": "roughplastic", "alpha": float(rng.uniform(0.05, 0.3)),
+                              "diffuse_reflectance": {"type": "rgb", "value": _colour(rng)}}),
+             "back": {"type": "rectangle", "bsdf": {"type": "conductor", "material": "none"},
+                      "to_world": T().translate([0, 2, -3]).scale([6, 2, 1])}}
+    for i in range(rng.integers(3, 7)):
+        s = float(rng.uniform(0.3, 0.6))
+        position = [float(rng.uniform(-2.5, 2.5)), s, float(rng.uniform(-2, 1.5))]
+        bsdf = ({"type": "roughconductor", "material": str(rng.choice(CONDUCTORS)),
+                 "alpha": float(rng.uniform(0.02, 0.6))} if rng.uniform() < 0.5 else
+                {"type": "roughplastic", "alpha": float(rng.uniform(0.02, 0.6)),
+                 "diffuse_reflectance": {"type": "rgb", "value": _colour(rng)}})
+        scene[f"object{i}"] = _object(rng, assets, position, s, bsdf)
+    size = rng.uniform(1, 4, 2)
+    scene["light"] = _area_light([0, float(rng.uniform(4, 6)), float(rng.uniform(0, 3))], [0, 0, 0],
+                                 size, rng.uniform(3, 12) / np.prod(size))
+    scene["environment"] = _environment(rng, assets, scale=(0.1, 0.5))
+    return scene, _camera(rng, [rng.uniform(-2, 2), rng.uniform(1, 2.5), 6.5], [0, 0.5, 0], rng.uniform(40, 55))
+
+
+FAMILIES = {f.__name__: f for f in (cornell, studio, caustics, textured, clutter, gallery)}
+
+
+# ================================================================================================
+# Loading
+# ================================================================================================
+
+def _camera_from_sensor(sensor, path: str) -> dict:
+    mi = mitsuba()
+    description = sensor.to_string()
+    if not description.startswith("PerspectiveCamera"):
+        raise RenderError(f"{path}: only perspective sensors are supported, the scene has "
+                          f"{description.split('[')[0]}")
+    params = mi.traverse(sensor)
+    matrix = np.array(params["to_world"].matrix, dtype=np.float64).reshape(4, 4)
+    return {"fov": float(np.array(params["x_fov"]).ravel()[0]), "fov_axis": "x",
+            "to_world": mi.ScalarTransform4f(matrix),
+            "near_clip": float(params["near_clip"]), "far_clip": float(params["far_clip"]),
+            "size": tuple(int(v) for v in sensor.film().size())}
+
+
+def load(name: str, variant: int = 0, assets_dir: str | None = None):
+    """The scene `name` (a family of FAMILIES, or a Mitsuba 3 XML file) as (scene, camera, label).
+
+    camera: {"fov", "to_world", ...; "size": (width, height) of an XML scene's film}. For a family
+    the variant's random draws come from stream_seed(name, variant). Raises RenderError with the
+    reason for an unknown name or a file Mitsuba cannot load.
+    """
+    mi = mitsuba()
+    if name in FAMILIES:
+        rng = np.random.default_rng(stream_seed("scene", name, variant))
+        scene_dict, camera = FAMILIES[name](rng, Assets(assets_dir))
+        scene_dict = {"type": "scene", **scene_dict}
+        try:
+            scene = mi.load_dict(scene_dict)
+        except Exception as e:
+            raise RenderError(f"scene family '{name}' variant {variant}: Mitsuba refused it ({e})") from e
+        return scene, camera, f"{name}/{variant}"
+    if name.lower().endswith(".xml") or os.path.sep in name:
+        if not os.path.isfile(name):
+            raise RenderError(f"{name}: no such scene file")
+        try:
+            scene = mi.load_file(name)
+        except Exception as e:
+            raise RenderError(f"{name}: Mitsuba cannot load this scene ({str(e).strip().splitlines()[-1]})") from e
+        if not scene.sensors():
+            raise RenderError(f"{name}: the scene has no sensor")
+        return scene, _camera_from_sensor(scene.sensors()[0], name), os.path.basename(name)
+    raise RenderError(f"unknown scene '{name}': give a Mitsuba 3 XML file or one of {', '.join(FAMILIES)}")

@@ -1,0 +1,151 @@
+"""The renderer's integrator: a Mitsuba 3 path tracer that writes every SPEC section 1 layer.
+
+Imported by render.mitsuba() after the variant is set (Mitsuba's Python types depend on it).
+"""
+
+import drjit as dr
+import mitsuba as mi
+
+INTEGRATOR_NAME = "kpcn_split_path"
+# Per-sample channels after the beauty RGB, in this order (the integrator's aov_names()).
+SAMPLE_LAYERS = (("diffuse", 3), ("albedo", 3), ("normal", 3), ("depth", 1))
+# With `moments`: per layer, the per-sample sum over channels of x^2.
+MOMENT_LAYERS = ("default", "diffuse", "specular", "albedo", "normal", "depth")
+
+def mis_weight(pdf_a, pdf_b):
+    """Balance heuristic, as in Mitsuba's `path` (power 2)."""
+    a2 = dr.square(pdf_a)
+    return dr.detach(dr.select(pdf_a > 0, a2 / dr.fma(pdf_b, pdf_b, a2), 0))
+
+
+class SplitPathIntegrator(mi.SamplingIntegrator):
+    """Path tracer (NEE + MIS) writing every SPEC section 1 layer per sample.
+
+    Channels per sample: the beauty `L` (RGB), then `diffuse` RGB, `albedo` RGB, `normal` XYZ,
+    `depth`, and with `moments` the per-layer sums of squares (MOMENT_LAYERS order).
+
+    The split happens at the first visible non-delta surface ("split vertex": the first hit
+    whose BSDF has a diffuse or glossy lobe, after following mirror and glass bounces):
+    - emission seen before it (emitters, the environment, through mirrors/glass) is specular;
+    - next-event estimation at it adds the diffuse-lobe value f_d to `diffuse`;
+    - its BSDF sample with weight f/p continues the path; the path's later contributions go
+      to `diffuse` in the proportion f_d/f per channel (0 for a delta sample), which keeps both
+      components unbiased: E[f/p * f_d/f * L] = integral of f_d L.
+    `specular` = L - diffuse. Albedo is the split vertex's diffuse reflectance (0 for BSDFs
+    without a diffuse lobe, e.g. rough conductors; not scaled by the mirror/glass throughput).
+    Normal (world-space shading normal) and depth (distance along the camera ray) are those of
+    the first hit, 0 where the camera ray leaves the scene.
+    """
+
+    def __init__(self, props):
+        super().__init__(props)
+        self.max_depth = props.get("max_depth", -1)
+        self.rr_depth = props.get("rr_depth", 5)
+        self.moments = props.get("moments", False)
+        self.max_depth = 0xFFFFFFFF if self.max_depth < 0 else self.max_depth
+
+    def aov_names(self):
+        import os
+        if os.environ.get("NOAOV"):
+            return []
+        names = []
+        for layer, channels in SAMPLE_LAYERS:
+            names += [f"{layer}.{c}" for c in ("RGB" if channels == 3 else "Y")[:channels]]
+        if self.moments:
+            names += [f"m2.{layer}" for layer in MOMENT_LAYERS]
+        return names
+
+    @dr.syntax
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        ctx = mi.BSDFContext()
+        ctx_diffuse = mi.BSDFContext()
+        ctx_diffuse.type_mask = mi.BSDFFlags.Diffuse
+
+        ray = mi.Ray3f(ray)
+        depth = mi.UInt32(0)
+        L = mi.Spectrum(0)
+        L_diffuse = mi.Spectrum(0)
+        beta = mi.Spectrum(1)
+        eta = mi.Float(1)
+        active = mi.Bool(active)
+        split_done = mi.Bool(False)      # the split vertex is behind us
+        diffuse_share = mi.Spectrum(0)   # f_d / f of the split vertex's BSDF sample
+        albedo = mi.Spectrum(0)
+        normal = mi.Vector3f(0)
+        distance = mi.Float(0)
+        prev_si = dr.zeros(mi.Interaction3f)
+        prev_pdf = mi.Float(1)
+        prev_delta = mi.Bool(True)
+
+        while dr.hint(active, label="SplitPathIntegrator"):
+            si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=(depth == 0))
+            first_hit = (depth == 0) & si.is_valid()
+            normal[first_hit] = si.sh_frame.n
+            distance[first_hit] = si.t
+
+            # Emission found by the previous vertex's BSDF sample (or by the camera ray).
+            ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
+            em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_delta)
+            Le = beta * mis_weight(prev_pdf, em_pdf) * ds.emitter.eval(si, prev_pdf > 0)
+            L += Le
+            L_diffuse += diffuse_share * Le
+
+            active_next = (depth + 1 < self.max_depth) & si.is_valid()
+            bsdf = si.bsdf(ray)
+            smooth = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            split_here = active_next & smooth & ~split_done
+            has_diffuse = split_here & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Diffuse)
+            albedo[has_diffuse] = bsdf.eval_diffuse_reflectance(si, has_diffuse)
+
+            # Next-event estimation and the BSDF sample in one BSDF call, as `path` does.
+            active_em = active_next & smooth
+            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True, active_em)
+            active_em &= ds.pdf != 0
+            wo = si.to_local(ds.d)
+            sample_1, sample_2 = sampler.next_1d(), sampler.next_2d()
+            value_em, pdf_em, bs, bsdf_weight = bsdf.eval_pdf_sample(ctx, si, wo, sample_1, sample_2,
+                                                                     active_next)
+            weight_em = beta * em_weight * dr.select(ds.delta, 1, mis_weight(ds.pdf, pdf_em))
+            L[active_em] += weight_em * value_em
+
+            # At the split vertex only: the diffuse lobe's share of both estimates.
+            value_em_diffuse = bsdf.eval(ctx_diffuse, si, wo, active_em & split_here)
+            L_diffuse[active_em] += weight_em * dr.select(split_here, value_em_diffuse,
+                                                          diffuse_share * value_em)
+            # f_d / f per channel for the BSDF sample (f = weight * pdf, as sample() returns
+            # f / p); 0 for a delta sample, which is specular.
+            split_sample = split_here & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+            value_diffuse = bsdf.eval(ctx_diffuse, si, bs.wo, split_sample)
+            value_all = bsdf_weight * bs.pdf
+            share = dr.clip(dr.select(value_all > 0, value_diffuse / value_all, 0), 0, 1)
+            diffuse_share[split_here] = dr.select(split_sample, share, 0)
+            split_done |= split_here
+
+            # Follow the BSDF sample, with Russian roulette as in `path`.
+            ray = si.spawn_ray(si.to_world(bs.wo))
+            beta *= bsdf_weight
+            eta *= bs.eta
+            prev_si = mi.Interaction3f(si)
+            prev_pdf = bs.pdf
+            prev_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+            depth[si.is_valid()] += 1
+            beta_max = dr.max(beta)
+            rr_active = depth >= self.rr_depth
+            rr_prob = dr.minimum(beta_max * dr.square(eta), 0.95)
+            beta[rr_active] *= dr.rcp(rr_prob)
+            rr_continue = sampler.next_1d() < rr_prob
+            active = active_next & (~rr_active | rr_continue) & (beta_max != 0)
+
+        channels = [L_diffuse[0], L_diffuse[1], L_diffuse[2],
+                    albedo[0], albedo[1], albedo[2],
+                    normal[0], normal[1], normal[2], distance]
+        if dr.hint(self.moments, mode="scalar"):
+            L_specular = L - L_diffuse
+            for value in (L, L_diffuse, L_specular, albedo, normal):
+                channels.append(dr.squared_norm(value))
+            channels.append(dr.square(distance))
+        return L, mi.Bool(True), channels
+
+
+def register():
+    mi.register_integrator(INTEGRATOR_NAME, lambda props: SplitPathIntegrator(props))
