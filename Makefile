@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test llvm native benchmark clean-venv
+.PHONY: test llvm native benchmark benchmark-renderer contact-sheet clean-venv
 
 $(STAMP): requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,17 @@ test: $(STAMP) llvm native
 
 benchmark: $(STAMP) llvm native
 	$(PY) benchmarks/benchmark_network.py
+	$(PY) benchmarks/benchmark_renderer.py
+
+benchmark-renderer: $(STAMP) llvm
+	$(PY) benchmarks/benchmark_renderer.py
+
+# One variant of every scene family, noisy (16 spp) and reference, as PNG contact sheets in docs/.
+contact-sheet: $(STAMP) llvm
+	$(PY) make_dataset.py --outputDir=out/contact_sheet --families=cornell,studio,caustics,textured,clutter,gallery \
+		--variants=1 --firstVariant=7 --spp=16 --referenceSpp=1024 --width=160 --height=120
+	$(PY) contact_sheet.py --output=docs/contact_sheet_noisy.png out/contact_sheet/input/*.exr
+	$(PY) contact_sheet.py --output=docs/contact_sheet_reference.png out/contact_sheet/gt/*.exr
 
 clean-venv:
 	rm -rf $(VENV)

@@ -244,7 +244,7 @@ def main(argv: list[str]) -> int:
     try:
         summary = render_to_file(f.output, f.scene, f.spp, f.passes, f.seed, f.width, f.height,
                                  f.varianceMethod, f.maxDepth, f.assetsDir, f.variant)
-    except (RenderError, utilities.BufferFileError, OSError) as e:
+    except (ValueError, OSError) as e:  # RenderError, BufferFileError, unwritable output
         print(f"render.py: {e}", file=sys.stderr)
         return 1
     print(f"{f.output}: {summary['width']}x{summary['height']}, {f.spp} spp in {summary['seconds']:.1f} s "
@@ -253,4 +253,5 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv))
+    import render  # one module object for this file, so RenderError is the class scenes.py raises
+    sys.exit(render.main(sys.argv))

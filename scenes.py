@@ -197,7 +197,7 @@ def cornell(rng, assets):
                        "to_world": T().translate(position).rotate([0, 1, 0], ry).rotate([1, 0, 0], rx)}
     size = rng.uniform(0.15, 0.7, 2)
     scene["light"] = _area_light([float(rng.uniform(-0.3, 0.3)), 0.99, float(rng.uniform(-0.3, 0.3))],
-                                 [0, 0, 0], size, rng.uniform(3, 15) / np.prod(size) * 0.1,
+                                 [0, 0, 0], size, rng.uniform(1.5, 6) / np.prod(size),
                                  _colour(rng, 0.7, 1.0))
     for i in range(rng.integers(1, 4)):
         s = float(rng.uniform(0.15, 0.4))
@@ -240,7 +240,7 @@ def caustics(rng, assets):
         scene["light"] = {"type": "spot", "cutoff_angle": float(rng.uniform(20, 45)),
                           "to_world": mitsuba().ScalarTransform4f().look_at(
                               origin=light_position, target=[0, 0, 0], up=[0, 1, 0]),
-                          "intensity": {"type": "rgb", "value": [float(rng.uniform(30, 200))] * 3}}
+                          "intensity": {"type": "rgb", "value": [float(rng.uniform(5, 40))] * 3}}
     scene["fill"] = {"type": "constant", "radiance": {"type": "rgb", "value": [float(rng.uniform(0.01, 0.1))] * 3}}
     return scene, _camera(rng, [0, rng.uniform(1.5, 3.0), 6], [0, 0.4, 0], rng.uniform(35, 50))
 
@@ -269,7 +269,7 @@ def clutter(rng, assets):
     scene = {"floor": _floor(_material(rng, assets, ("diffuse", "textured")), size=40),
              "sky": {"type": "constant", "radiance": {"type": "rgb", "value": _colour(rng, 0.2, 0.8)}},
              "sun": {"type": "directional", "direction": [float(rng.uniform(-1, 1)), -1.0, float(rng.uniform(-1, 1))],
-                     "irradiance": {"type": "rgb", "value": [float(rng.uniform(1, 6))] * 3}}}
+                     "irradiance": {"type": "rgb", "value": [float(rng.uniform(0.5, 3))] * 3}}}
     for i in range(rng.integers(20, 50)):
         s = float(rng.uniform(0.1, 0.5))
         position = [float(rng.uniform(-6, 6)), s, float(rng.uniform(-25, 3))]
@@ -309,7 +309,7 @@ FAMILIES = {f.__name__: f for f in (cornell, studio, caustics, textured, clutter
 
 def _camera_from_sensor(sensor, path: str) -> dict:
     mi = mitsuba()
-    description = sensor.to_string()
+    description = str(sensor)
     if not description.startswith("PerspectiveCamera"):
         raise RenderError(f"{path}: only perspective sensors are supported, the scene has "
                           f"{description.split('[')[0]}")

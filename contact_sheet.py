@@ -1,0 +1,92 @@
+"""A PNG contact sheet of every layer of some buffer files (one row per file).
+
+    python contact_sheet.py --output=out/contact_sheet.png data/train/input/*.exr
+
+Colour layers are shown as the LDR image of SPEC section 5 (clip to [0, 1], gamma 1/2.2), normals
+as 0.5 n + 0.5, depth divided by its maximum, and variances as log10, spread over the file's range.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+import utilities
+
+SHOWN_LAYERS = utilities.ALL_LAYERS
+
+
+def layer_image(name: str, array: np.ndarray) -> np.ndarray:
+    """One layer (H x W x C) as displayable RGB in [0, 1]."""
+    if name.endswith("Variance"):
+        values = np.log10(np.maximum(array[..., 0], 1e-12))
+        finite = values[array[..., 0] > 0]
+        low, high = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+        grey = (values - low) / max(high - low, 1e-6)
+        return np.repeat(np.clip(grey, 0, 1)[..., None], 3, axis=-1)
+    if name == "normal":
+        return np.clip(0.5 * array + 0.5, 0, 1)
+    if name == "depth":
+        peak = array.max()
+        return np.repeat(array / peak if peak > 0 else array, 3, axis=-1)
+    return np.clip(array, 0, 1) ** (1 / 2.2)
+
+
+def contact_sheet(paths: list[str], output: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    buffers = [utilities.ReadBuffers(p, required=()) for p in paths]
+    columns = [name for name in SHOWN_LAYERS if any(name in b.layers for b in buffers)]
+    height, width = buffers[0].shape
+    scale = 1.6 / max(height, width) * max(width, height)
+    figure, axes = plt.subplots(len(buffers), len(columns), squeeze=False,
+                                figsize=(len(columns) * scale * width / max(height, width) + 0.2,
+                                         len(buffers) * scale * height / max(height, width) + 0.6))
+    for row, buffer in enumerate(buffers):
+        for column, name in enumerate(columns):
+            ax = axes[row, column]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if name in buffer.layers:
+                ax.imshow(layer_image(name, buffer.layers[name]), interpolation="nearest")
+            if row == 0:
+                ax.set_title(name, fontsize=7)
+            if column == 0:
+                label = buffer.attributes.get("kpcn.scene", os.path.basename(buffer.path))
+                ax.set_ylabel(f"{label}\n{buffer.attributes.get('kpcn.spp', '?')} spp", fontsize=6)
+    figure.tight_layout(pad=0.2)
+    os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
+    tmp = output + ".tmp.png"
+    figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+    os.replace(tmp, output)
+
+
+def main(argv: list[str]) -> int:
+    from absl import flags
+
+    flag_values = flags.FlagValues()
+    flags.DEFINE_string("output", "out/contact_sheet.png", "PNG to write.", flag_values=flag_values)
+    try:
+        paths = flag_values(argv)[1:]
+    except flags.Error as e:
+        print(f"contact_sheet.py: {e}", file=sys.stderr)
+        return 2
+    if not paths:
+        print("contact_sheet.py: give one or more buffer files", file=sys.stderr)
+        return 2
+    try:
+        contact_sheet(paths, flag_values.output)
+    except utilities.BufferFileError as e:
+        print(f"contact_sheet.py: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {flag_values.output} ({len(paths)} files)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

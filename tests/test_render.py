@@ -1,0 +1,272 @@
+"""The renderer: layer semantics, agreement with Mitsuba's `path`, variance, scenes, CLI, dataset."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import render
+import scenes
+import utilities
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def mi():
+    return render.mitsuba()
+
+
+def box_scene(mi, objects: dict, walls_bsdf=None, light_radiance=8.0):
+    """A closed 2x2x2 box with a ceiling light; `objects` are added as given."""
+    T = mi.ScalarTransform4f
+    walls_bsdf = walls_bsdf or {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.5, 0.4]}}
+    scene = {"type": "scene"}
+    for name, (position, axis, angle) in {"floor": ([0, -1, 0], [1, 0, 0], -90),
+                                          "ceiling": ([0, 1, 0], [1, 0, 0], 90),
+                                          "back": ([0, 0, -1], [0, 1, 0], 0),
+                                          "left": ([-1, 0, 0], [0, 1, 0], 90),
+                                          "right": ([1, 0, 0], [0, 1, 0], -90)}.items():
+        scene[name] = {"type": "rectangle", "to_world": T().translate(position).rotate(axis, angle),
+                       "bsdf": walls_bsdf}
+    scene["light"] = {"type": "rectangle",
+                      "to_world": T().translate([0, 0.99, 0]).rotate([1, 0, 0], 90).scale(0.4),
+                      "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [light_radiance] * 3}}}
+    scene.update(objects)
+    camera = {"fov": 45, "to_world": T().look_at(origin=[0, 0, 3.5], target=[0, 0, 0], up=[0, 1, 0])}
+    return mi.load_dict(scene), camera
+
+
+def mixed_scene(mi):
+    """Glass, a mirror and roughplastic: the scene of the agreement test."""
+    return box_scene(mi, {
+        "glass": {"type": "sphere", "center": [-0.45, -0.6, 0.2], "radius": 0.35,
+                  "bsdf": {"type": "dielectric", "int_ior": 1.5}},
+        "mirror": {"type": "sphere", "center": [0.45, -0.6, -0.3], "radius": 0.35,
+                   "bsdf": {"type": "conductor", "material": "none"}},
+        "plastic": {"type": "sphere", "center": [0.0, 0.1, -0.5], "radius": 0.3,
+                    "bsdf": {"type": "roughplastic", "alpha": 0.2,
+                             "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.5, 0.8]}}},
+    })
+
+
+def pass_means(mi, scene, camera, integrator, size, spp, seeds):
+    """Per-seed image of `integrator` (passes x H x W x 3, float64)."""
+    sensor = render.make_sensor(mi, camera, size, size, spp)
+    return np.stack([np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=spp, seed=s),
+                              dtype=np.float64)[..., :3] for s in seeds])
+
+
+def test_image_mean_agrees_with_mitsuba_path(mi):
+    scene, camera = mixed_scene(mi)
+    ours = pass_means(mi, scene, camera, mi.load_dict({"type": "kpcn_split_path"}), 24, 256, range(100, 108))
+    path = pass_means(mi, scene, camera, mi.load_dict({"type": "path"}), 24, 256, range(200, 208))
+    # z-test per colour channel on the image mean, with the spread of the independent passes.
+    for c in range(3):
+        a, b = ours[..., c].mean(axis=(1, 2)), path[..., c].mean(axis=(1, 2))
+        z = (a.mean() - b.mean()) / np.sqrt(a.var(ddof=1) / a.size + b.var(ddof=1) / b.size)
+        assert abs(z) < 4.5, f"channel {c}: ours {a.mean():.5f}, path {b.mean():.5f}, z = {z:.2f}"
+    # ... and it is not a vacuous test: the image is lit and a bias of 1% would show (z > 4.5).
+    standard_error = ours.mean(axis=(1, 2, 3)).std(ddof=1) / np.sqrt(len(ours))
+    assert ours.mean() > 0.05 and standard_error < 0.01 / 4.5 * ours.mean()
+
+
+def test_components_add_up_and_specular_is_not_negative(mi):
+    scene, camera = mixed_scene(mi)
+    layers = render.render_layers(scene, camera, 20, 20, spp=16, passes=2, seed=3)
+    np.testing.assert_allclose(layers["diffuse"] + layers["specular"], layers["default"], rtol=1e-5, atol=1e-6)
+    assert layers["specular"].min() > -1e-5 * max(1.0, layers["default"].max())
+    assert layers["diffuse"].min() >= 0
+    assert layers["diffuse"].mean() > 0.01 and layers["specular"].mean() > 0.01
+
+
+def test_lambertian_scene_is_all_diffuse_except_the_visible_light(mi):
+    scene, camera = box_scene(mi, {})
+    layers = render.render_layers(scene, camera, 24, 24, spp=16, passes=2, seed=5)
+    light_only = layers["albedo"].max(axis=-1) == 0     # the emitter has no diffuse reflectance
+    walls_only = np.all(np.abs(layers["albedo"] - [0.6, 0.5, 0.4]) < 1e-6, axis=-1)
+    assert light_only.any() and walls_only.mean() > 0.8
+    assert np.abs(layers["specular"][walls_only]).max() < 1e-5
+    assert layers["diffuse"][light_only].max() == 0
+    assert layers["specular"][light_only].min() > 7.9     # the light's radiance, 8
+
+
+def test_conductor_scene_has_no_diffuse_component(mi):
+    conductor = {"type": "roughconductor", "material": "Cu", "alpha": 0.3}
+    scene, camera = box_scene(mi, {}, walls_bsdf=conductor)
+    layers = render.render_layers(scene, camera, 16, 16, spp=8, passes=2, seed=6)
+    assert layers["diffuse"].max() == 0 and layers["albedo"].max() == 0
+    assert layers["specular"].mean() > 0
+
+
+def test_albedo_is_followed_through_a_mirror(mi):
+    T = mi.ScalarTransform4f
+    scene, camera = box_scene(mi, {"mirror": {"type": "rectangle", "bsdf": {"type": "conductor", "material": "none"},
+                                              "to_world": T().translate([0, 0, -0.9]).rotate([0, 1, 0], 25)
+                                              .scale(0.5)}})
+    layers = render.render_layers(scene, camera, 16, 16, spp=4, passes=2, seed=7)
+    centre = layers["albedo"][8, 8]
+    np.testing.assert_allclose(centre, [0.6, 0.5, 0.4], rtol=1e-5)   # the right wall, seen in the mirror
+    angle = np.radians(25)
+    np.testing.assert_allclose(layers["normal"][8, 8], [np.sin(angle), 0, np.cos(angle)], atol=1e-5)
+    assert abs(layers["depth"][8, 8, 0] - 4.4) < 0.05
+    assert layers["diffuse"][8, 8].mean() > 0
+
+
+@pytest.mark.parametrize("method", ["passes", "moments"])
+def test_variance_layers_match_the_spread_of_independent_renders(mi, method):
+    scene, camera = mixed_scene(mi)
+    renders = [render.render_layers(scene, camera, 16, 16, spp=16, passes=4, seed=1000 + r,
+                                    variance_method=method) for r in range(12)]
+    for layer in ("default", "diffuse", "normal", "depth"):
+        values = np.stack([r[layer] for r in renders])                          # R x H x W x C
+        empirical = values.var(axis=0, ddof=1).mean(axis=-1)                      # H x W
+        estimated = np.mean([r[layer + "Variance"][..., 0] for r in renders], axis=0)
+        ratio = empirical.mean() / estimated.mean()
+        assert 0.7 < ratio < 1.4, f"{method} {layer}: empirical / estimated variance = {ratio:.3f}"
+
+
+def test_distinct_seeds_give_independent_noise_and_equal_seeds_repeat(mi):
+    scene, camera = mixed_scene(mi)
+    a = render.render_layers(scene, camera, 12, 12, spp=4, passes=2, seed=1)
+    b = render.render_layers(scene, camera, 12, 12, spp=4, passes=2, seed=1)
+    c = render.render_layers(scene, camera, 12, 12, spp=4, passes=2, seed=2)
+    np.testing.assert_array_equal(a["default"], b["default"])
+    assert not np.allclose(a["default"], c["default"])
+    seeds = {render.stream_seed("cornell", 0, "reference")} | {
+        render.stream_seed("cornell", 0, "noisy", spp) for spp in (4, 16, 64)}
+    assert len(seeds) == 4
+
+
+@pytest.mark.parametrize("family", sorted(scenes.FAMILIES))
+def test_every_family_renders_finite_layers(mi, family, tmp_path):
+    path = str(tmp_path / f"{family}.exr")
+    summary = render.render_to_file(path, family, spp=4, passes=2, seed=0, width=12, height=8, variant=3)
+    buffer = utilities.ReadBuffers(path)
+    assert buffer.shape == (8, 12) and not buffer.nonfinite
+    assert buffer.attributes["kpcn.scene"] == f"{family}/3" and buffer.attributes["kpcn.spp"] == 4
+    assert summary["samples_per_second"] > 0
+    assert buffer.layers["default"].mean() > 0
+
+
+def test_family_variants_differ_and_repeat(mi):
+    draw = lambda v: repr(scenes.FAMILIES["cornell"](np.random.default_rng(render.stream_seed("scene", "cornell", v)),
+                                                     scenes.Assets(None))[0])
+    assert draw(1) == draw(1) and draw(1) != draw(2)
+
+
+XML = """<scene version="3.0.0">
+  <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+  <sensor type="perspective">
+    <float name="fov" value="40"/>
+    <transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="20"/><integer name="height" value="10"/></film>
+  </sensor>
+  <emitter type="constant"><rgb name="radiance" value="1.0"/></emitter>
+  <shape type="sphere"><bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf></shape>
+</scene>
+"""
+
+
+def test_xml_scene_keeps_its_film_size_and_uses_our_integrator(mi, tmp_path):
+    xml = tmp_path / "scene.xml"
+    xml.write_text(XML)
+    out = str(tmp_path / "xml.exr")
+    render.render_to_file(out, str(xml), spp=8, passes=2, seed=0, width=None, height=None)
+    buffer = utilities.ReadBuffers(out)
+    assert buffer.shape == (10, 20)
+    centre = buffer.layers["albedo"][5, 10]
+    np.testing.assert_allclose(centre, [0.5, 0.5, 0.5], rtol=1e-5)
+    assert buffer.layers["depth"][5, 10, 0] == pytest.approx(3.0, abs=0.05)
+    assert buffer.layers["depth"][0, 0, 0] == 0 and buffer.layers["normal"][0, 0].tolist() == [0, 0, 0]
+    # the environment seen directly is specular, the lit sphere diffuse (unit sky, albedo 0.5)
+    assert buffer.layers["specular"][0, 0].mean() == pytest.approx(1.0, rel=1e-4)
+    assert 0.2 < buffer.layers["diffuse"][5, 10].mean() < 0.6
+    render.render_to_file(out, str(xml), spp=4, passes=2, seed=0, width=8, height=6)
+    assert utilities.ReadBuffers(out).shape == (6, 8)
+
+
+def run_cli(*args):
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+
+
+@pytest.mark.parametrize("args, rc, message", [
+    (["--scene=/no/such/scene.xml"], 1, "/no/such/scene.xml: no such scene file"),
+    (["--scene=nosuchfamily"], 1, "unknown scene 'nosuchfamily'"),
+    (["--spp=-3"], 1, "--spp must be at least 1"),
+    (["--spp=6", "--passes=4"], 1, "--passes must be at least 2 and divide --spp"),
+    (["--spp=many"], 2, "spp"),
+    (["--nosuchflag=1"], 2, "nosuchflag"),
+])
+def test_cli_bad_arguments_give_one_clear_line(tmp_path, args, rc, message):
+    result = run_cli("render.py", f"--output={tmp_path}/x.exr", "--width=4", "--height=4", *args)
+    assert result.returncode == rc, result.stderr
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not os.path.exists(tmp_path / "x.exr")
+
+
+def test_cli_renders_a_buffer_file(tmp_path):
+    out = tmp_path / "sub" / "cli.exr"
+    result = run_cli("render.py", "--scene=studio", "--spp=4", "--passes=2", "--seed=9", "--width=10",
+                     "--height=6", f"--output={out}")
+    assert result.returncode == 0, result.stderr
+    buffer = utilities.ReadBuffers(str(out))
+    assert buffer.shape == (6, 10)
+    assert buffer.attributes["kpcn.seed"] == 9 and buffer.attributes["kpcn.passes"] == 2
+    assert buffer.attributes["kpcn.renderer"].startswith("kpcn-split-path")
+
+
+# --- the dataset command -------------------------------------------------------------------------
+
+import make_dataset  # noqa: E402
+
+
+def small_dataset(output_dir, **overrides):
+    args = dict(output_dir=str(output_dir), families=["cornell", "studio"], variants=2, first_variant=0,
+                spp_list=[2, 4], passes=2, reference_spp=8, width=8, height=6, progress=False)
+    args.update(overrides)
+    return make_dataset.make_dataset(**args)
+
+
+def test_dataset_layout_and_resume(mi, tmp_path):
+    first = small_dataset(tmp_path, num_shards=2, shard=0)
+    second = small_dataset(tmp_path, num_shards=2, shard=1)
+    assert first["rendered"] + second["rendered"] == 2 * 2 * 3 and first["skipped"] == 0
+    inputs = sorted(os.listdir(tmp_path / "input"))
+    assert inputs == sorted(f"{f}_{v:04d}_{s}spp.exr" for f in ("cornell", "studio") for v in (0, 1) for s in (2, 4))
+    assert sorted(os.listdir(tmp_path / "gt")) == sorted(f"{f}_{v:04d}.exr" for f in ("cornell", "studio") for v in (0, 1))
+    reference = utilities.ReadBuffers(str(tmp_path / "gt" / "cornell_0001.exr"))
+    noisy = utilities.ReadBuffers(str(tmp_path / "input" / "cornell_0001_2spp.exr"))
+    assert reference.attributes["kpcn.spp"] == 8 and noisy.attributes["kpcn.spp"] == 2
+    assert reference.attributes["kpcn.seed"] != noisy.attributes["kpcn.seed"]
+    assert noisy.attributes["kpcn.passes"] == 2
+
+    # A killed run leaves at most a temporary file; rerunning renders exactly what is missing.
+    os.remove(tmp_path / "input" / "studio_0000_4spp.exr")
+    (tmp_path / "input" / ".studio_0000_4spp.exr.abc.tmp.exr").write_bytes(b"partial")
+    mtime = os.path.getmtime(tmp_path / "gt" / "cornell_0000.exr")
+    again = small_dataset(tmp_path)
+    assert again == {"rendered": 1, "skipped": 11, "seconds": again["seconds"]}
+    assert os.path.getmtime(tmp_path / "gt" / "cornell_0000.exr") == mtime
+    assert utilities.ReadBuffers(str(tmp_path / "input" / "studio_0000_4spp.exr")).shape == (6, 8)
+
+
+def test_dataset_refuses_other_settings_and_bad_shards(mi, tmp_path):
+    small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2])
+    with pytest.raises(render.RenderError, match="other settings"):
+        small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2], width=16)
+    with pytest.raises(render.RenderError, match="--shard"):
+        small_dataset(tmp_path, shard=2, num_shards=2)
+    with pytest.raises(render.RenderError, match="unknown scene 'nope'"):
+        small_dataset(tmp_path, families=["nope"])
+
+
+def test_dataset_jobs_are_dealt_to_shards_without_overlap():
+    jobs = make_dataset.jobs(["a", "b"], 3, 5, [4, 16])
+    assert len(jobs) == len(set(jobs)) == 2 * 3 * 3
+    shards = [[j for i, j in enumerate(jobs) if i % 3 == s] for s in range(3)]
+    assert set(sum(shards, [])) == set(jobs)
