@@ -54,6 +54,30 @@ flags.DEFINE_float("fineTuneLearningRate", 1e-6, "Adam learning rate of the join
 flags.DEFINE_integer("trainBatchSize", 5, "Patches per training step.")
 flags.DEFINE_integer("seed", 0, "Seed of patch sampling, shuffling and weight initialisation.")
 
+flags.DEFINE_integer("framesPerShard", 8, "Frames per TFRecord shard (a killed --mode=data run "
+                     "resumes after the last complete shard).")
+flags.DEFINE_string("validationDir", None, "Folder of validation TFRecords (made like outputDir's); "
+                    "none: no validation.")
+flags.DEFINE_string("checkpointDir", "runs/kpcn", "Training run folder: checkpoints, TensorBoard logs, "
+                    "the resolved config, the exported weights.")
+flags.DEFINE_integer("numIterations", 20000, "Steps of the first phase (each network on its own loss).")
+flags.DEFINE_integer("fineTuneIterations", 2000, "Steps of the second phase (both networks on the final loss).")
+flags.DEFINE_integer("shuffleBuffer", 1000, "Patches in the tf.data shuffle buffer.")
+flags.DEFINE_integer("summaryEvery", 50, "Steps between TensorBoard scalars.")
+flags.DEFINE_integer("checkpointEvery", 500, "Steps between checkpoints.")
+flags.DEFINE_integer("validationEvery", 1000, "Steps between validation passes (with --validationDir).")
+flags.DEFINE_integer("maxTrainSeconds", 0, "Stop (with a checkpoint) after this many seconds; 0: no limit.")
+
+# --- Evaluation ------------------------------------------------------------------------------
+flags.DEFINE_enum("mode", "evaluate", ["data", "train", "evaluate"],
+                  "data: buffer files -> TFRecords; train: TFRecords -> model; evaluate: denoise one image.")
+flags.DEFINE_string("input", None, "Evaluate: the noisy buffer file.")
+flags.DEFINE_string("reference", None, "Evaluate: the reference buffer file (for metrics).")
+flags.DEFINE_string("output", "out/denoised.exr", "Evaluate: the denoised EXR; .png and .json go beside it.")
+flags.DEFINE_string("weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
+                    "(default: <checkpointDir>/model.weights.h5).")
+flags.DEFINE_integer("tileSize", 256, "Output pixels per tile side in whole-image evaluation.")
+
 FINAL_LAYER_SIZE_DPCN = 3  # DPCN predicts RGB directly.
 
 
@@ -85,11 +109,24 @@ class Config:
     fineTuneLearningRate: float
     trainBatchSize: int
     seed: int
+    framesPerShard: int
+    validationDir: str | None
+    checkpointDir: str
+    numIterations: int
+    fineTuneIterations: int
+    shuffleBuffer: int
+    summaryEvery: int
+    checkpointEvery: int
+    validationEvery: int
+    maxTrainSeconds: int
+    tileSize: int
 
     def __post_init__(self):
         problems = []
         for name in ("numPatchSamples", "patchSize", "reconPatchSize", "inputChannels",
-                     "outputChannels", "numLayers", "numKernels", "kernelSize", "trainBatchSize"):
+                     "outputChannels", "numLayers", "numKernels", "kernelSize", "trainBatchSize",
+                     "framesPerShard", "shuffleBuffer", "summaryEvery", "checkpointEvery",
+                     "validationEvery", "tileSize"):
             if getattr(self, name) < 1:
                 problems.append(f"--{name} must be at least 1 (got {getattr(self, name)})")
         if self.reconPatchSize % 2 == 0:
@@ -101,6 +138,8 @@ class Config:
                             f"--reconPatchSize ({self.reconPatchSize})")
         if self.numLayers < 2:
             problems.append(f"--numLayers must be at least 2 (got {self.numLayers})")
+        if self.numIterations < 0 or self.fineTuneIterations < 0 or self.maxTrainSeconds < 0:
+            problems.append("--numIterations, --fineTuneIterations and --maxTrainSeconds must not be negative")
         if self.learningRate <= 0 or self.fineTuneLearningRate <= 0:
             problems.append("learning rates must be positive")
         if problems:
@@ -116,6 +155,14 @@ class Config:
     def layers(self) -> list[int]:
         """Channel widths [in, hidden x (L-1), out] (the release's `layersDiffuse`)."""
         return [self.inputChannels] + [self.numKernels] * (self.numLayers - 1) + [self.finalLayerSize]
+
+    @property
+    def receptiveRadius(self) -> int:
+        """Pixels on each side that an output pixel depends on: numLayers * (kernelSize // 2) through
+        the convolutions, plus reconPatchSize // 2 of kernel for KPCN (9 * 2 + 10 = 28 by default).
+        The overlap of evaluation tiles."""
+        kernel = self.reconPatchSize // 2 if self.model == "KPCN" else 0
+        return self.numLayers * (self.kernelSize // 2) + kernel
 
     @property
     def cropSize(self) -> int:

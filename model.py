@@ -9,6 +9,8 @@ for KPCN because each kernel needs its whole neighbourhood, for DPCN so both are
 
 from __future__ import annotations
 
+import zlib
+
 import keras
 import tensorflow as tf
 
@@ -25,18 +27,21 @@ def FeedForward(config: Config, name: str) -> keras.Model:
     """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (SPEC section 4).
 
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
-    Glorot-uniform weights and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
+    Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
+    reproducible) and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
     compute dtype (bfloat16 under mixed_bfloat16, whose variables stay float32).
     """
     policy = keras.mixed_precision.dtype_policy()
     inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
     x = inputs
     widths = config.layers[1:]
+    network_seed = zlib.crc32(f"{config.seed}/{name}".encode()) & 0x7FFFFFF
     for index, width in enumerate(widths):
         last = index == len(widths) - 1
         x = keras.layers.Conv2D(width, config.kernelSize, padding="same",
                                 activation=None if last else "relu",
-                                kernel_initializer="glorot_uniform", bias_initializer="zeros",
+                                kernel_initializer=keras.initializers.GlorotUniform(seed=network_seed + index),
+                                bias_initializer="zeros",
                                 dtype=policy, name=f"{name}_conv{index + 1}")(x)
     # The logits stay in the compute dtype (bfloat16 under mixed precision): ApplyKernel widens
     # them to float32 inside its softmax, which saves a float32 copy of 441 channels.

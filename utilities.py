@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import tempfile
 import warnings
 
@@ -350,3 +351,378 @@ def ConvertExrToTensor(noisyPath: str, referencePath: str | None = None,
                                   f"but {noisyPath} is {noisy.shape[1]}x{noisy.shape[0]}")
         data.update(MakeTargets(reference.layers))
     return data
+
+
+# ================================================================================================
+# Frames of a dataset: which reference belongs to which noisy file
+# ================================================================================================
+
+_SPP_SUFFIX = re.compile(r"_\d+spp$")
+
+
+def ReferenceFor(noisyPath: str, gtDir: str) -> str:
+    """The reference of a noisy buffer file: gtDir/<same name>, else gtDir/<name without _<N>spp>.
+
+    The release paired files by name; make_dataset.py renders one reference per scene variant
+    for noisy renders at several sample counts, hence the fallback. Raises BufferFileError.
+    """
+    name = os.path.basename(noisyPath)
+    same = os.path.join(gtDir, name)
+    if os.path.exists(same):
+        return same
+    stem, extension = os.path.splitext(name)
+    shared = os.path.join(gtDir, _SPP_SUFFIX.sub("", stem) + extension)
+    if shared != same and os.path.exists(shared):
+        return shared
+    raise BufferFileError(f"{noisyPath}: no reference in {gtDir} (looked for {name}"
+                          + (f" and {os.path.basename(shared)})" if shared != same else ")"))
+
+
+def ListFrames(inputDir: str, gtDir: str | None) -> list[tuple[str, str | None]]:
+    """(noisy, reference) paths of every .exr in inputDir, sorted by name (reference None without gtDir)."""
+    if not os.path.isdir(inputDir):
+        raise BufferFileError(f"{inputDir}: no such folder of noisy buffer files")
+    names = sorted(n for n in os.listdir(inputDir) if n.lower().endswith(".exr") and not n.startswith("."))
+    if not names:
+        raise BufferFileError(f"{inputDir}: no .exr buffer files")
+    return [(os.path.join(inputDir, n), ReferenceFor(os.path.join(inputDir, n), gtDir) if gtDir else None)
+            for n in names]
+
+
+# ================================================================================================
+# Patches (SPEC section 6)
+# ================================================================================================
+
+# Channels of specInput that differ from diffInput; the others (normal, depth, albedo and their
+# gradients and variances) are the same in both and are stored once per patch.
+_COMPONENT_CHANNELS = ("colour", "gradColour", "colourVariance")
+SPECULAR_ONLY_CHANNELS = sum(INPUT_CHANNEL_LAYOUT[n][1] - INPUT_CHANNEL_LAYOUT[n][0] for n in _COMPONENT_CHANNELS)
+MAX_PATCH_OVERLAP = 4          # at most this many patches per pixel on average
+UNIFORM_SAMPLING_SHARE = 0.2   # share of the patch pdf that is uniform, so easy regions are seen too
+
+
+def _specular_only(spec_input: np.ndarray) -> np.ndarray:
+    return np.concatenate([spec_input[..., slice(*INPUT_CHANNEL_LAYOUT[n])] for n in _COMPONENT_CHANNELS], axis=-1)
+
+
+def _specular_input(diff_input, specular_only):
+    """Rebuild specInput from diffInput's shared channels and the specular-only channels.
+
+    Works on NumPy arrays and tensors (tf.concat) alike; the inverse of _specular_only."""
+    concat = np.concatenate if _is_numpy(diff_input) else __import__("tensorflow").concat
+    parts, offset = [], 0
+    for name, (first, last) in INPUT_CHANNEL_LAYOUT.items():
+        if name in _COMPONENT_CHANNELS:
+            parts.append(specular_only[..., offset:offset + last - first])
+            offset += last - first
+        else:
+            parts.append(diff_input[..., first:last])
+    return concat(parts, axis=-1)
+
+
+def PatchSamplingPdf(layers: dict[str, np.ndarray], patchSize: int) -> np.ndarray:
+    """Probability of each patch position (its top-left pixel), favouring hard regions.
+
+    As in the release, the difficulty of a pixel comes from its colour and normal variance:
+    h = relative colour variance / its image mean + normal variance / its image mean, with the
+    relative colour variance (diffuseVariance + specularVariance) / (mean_c(default)^2 + 0.01).
+    A patch's score is the sum of h over it; the pdf mixes the normalised scores with a uniform
+    share (UNIFORM_SAMPLING_SHARE). Returns (H-P+1) x (W-P+1) float64 summing to 1.
+    """
+    f64 = {k: _finite_float64(layers[k]) for k in ("default", "diffuseVariance", "specularVariance",
+                                                   "normalVariance")}
+    brightness = np.mean(f64["default"], axis=-1) ** 2 + 0.01
+    colour = np.maximum(f64["diffuseVariance"][..., 0] + f64["specularVariance"][..., 0], 0) / brightness
+    normal = np.maximum(f64["normalVariance"][..., 0], 0)
+    hardness = np.zeros_like(colour)
+    for term in (colour, normal):
+        if term.mean() > 0:
+            hardness += term / term.mean()
+    integral = np.pad(hardness.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    p = patchSize
+    scores = integral[p:, p:] - integral[:-p, p:] - integral[p:, :-p] + integral[:-p, :-p]
+    scores = np.maximum(scores, 0)
+    uniform = np.full(scores.shape, 1.0 / scores.size)
+    if scores.sum() <= 0:
+        return uniform
+    return (1 - UNIFORM_SAMPLING_SHARE) * scores / scores.sum() + UNIFORM_SAMPLING_SHARE * uniform
+
+
+def PatchCount(height: int, width: int, patchSize: int, numPatchSamples: int) -> int:
+    """Patches drawn from a frame: numPatchSamples, fewer where the frame cannot hold that many
+    without each pixel being in more than MAX_PATCH_OVERLAP patches on average (SPEC section 6)."""
+    if height < patchSize or width < patchSize:
+        return 0
+    positions = (height - patchSize + 1) * (width - patchSize + 1)
+    return int(min(numPatchSamples, positions, max(1, MAX_PATCH_OVERLAP * height * width // patchSize ** 2)))
+
+
+def SamplePatches(data: dict[str, np.ndarray], noisy_layers: dict[str, np.ndarray], config,
+                  rng: np.random.Generator) -> tuple[list[dict[str, np.ndarray]], dict[str, int]]:
+    """Patches of one frame: PatchCount positions drawn without replacement from PatchSamplingPdf.
+
+    data: ConvertExrToTensor output with targets. Returns (patches, counts): each patch holds
+    diffInput [P, P, 27], specOnly [P, P, 10], albedo [P, P, 3], diffGt/specGt/finalGt [c, c, 3]
+    (c = config.cropSize, the region the network's output covers) and position (y, x);
+    counts: drawn, black (dropped by discardBlackPatches), kept.
+    """
+    height, width = data["diffInput"].shape[:2]
+    p, k = config.patchSize, config.reconPatchSize
+    count = PatchCount(height, width, p, config.numPatchSamples)
+    if count == 0:
+        return [], {"drawn": 0, "black": 0, "kept": 0}
+    pdf = PatchSamplingPdf(noisy_layers, p)
+    chosen = rng.choice(pdf.size, size=count, replace=False, p=pdf.ravel())
+    margin = (k - 1) // 2
+    patches, black = [], 0
+    for index in np.sort(chosen):
+        y, x = divmod(int(index), pdf.shape[1])
+        window = (slice(y, y + p), slice(x, x + p))
+        inner = (slice(y + margin, y + p - margin), slice(x + margin, x + p - margin))
+        if config.discardBlackPatches and not np.any(data["finalInput"][window]):
+            black += 1
+            continue
+        patches.append({
+            "diffInput": data["diffInput"][window],
+            "specOnly": _specular_only(data["specInput"][window]),
+            "albedo": data["albedo"][window],
+            "diffGt": data["diffGt"][inner], "specGt": data["specGt"][inner], "finalGt": data["finalGt"][inner],
+            "position": np.array([y, x], np.int64),
+        })
+    return patches, {"drawn": count, "black": black, "kept": len(patches)}
+
+
+# ================================================================================================
+# TFRecords of patches: writer, feature description and parser side by side
+# ================================================================================================
+
+RECORDS_FORMAT = "kpcn-patches/1"
+RECORDS_SUFFIX = ".tfrecord.gz"
+# Config values a record file depends on: a reader or a resumed writer refuses other values.
+RECORD_CONFIG_KEYS = ("patchSize", "reconPatchSize", "inputChannels", "outputChannels", "specularVarianceMode")
+WRITER_CONFIG_KEYS = RECORD_CONFIG_KEYS + ("numPatchSamples", "discardBlackPatches", "shuffleFiles", "seed")
+
+
+class RecordsError(ValueError):
+    """TFRecords that cannot be used (missing, corrupted, made with other settings); names the file."""
+
+
+def _tf():
+    import tensorflow as tf  # imported here so the renderer and EXR tools do not load TensorFlow
+    return tf
+
+
+def PatchShapes(config) -> dict[str, tuple[int, ...]]:
+    """Shape of each float32 feature of a patch record."""
+    p, c = config.patchSize, config.cropSize
+    return {"diffInput": (p, p, config.inputChannels), "specOnly": (p, p, SPECULAR_ONLY_CHANNELS),
+            "albedo": (p, p, config.outputChannels), "diffGt": (c, c, config.outputChannels),
+            "specGt": (c, c, config.outputChannels), "finalGt": (c, c, config.outputChannels)}
+
+
+def SerializePatch(patch: dict[str, np.ndarray], frame: int) -> bytes:
+    """One tf.train.Example: each float32 array as raw bytes, plus the frame index and position."""
+    tf = _tf()
+    feature = {name: tf.train.Feature(bytes_list=tf.train.BytesList(value=[np.ascontiguousarray(
+        value, dtype=np.float32).tobytes()])) for name, value in patch.items() if name != "position"}
+    feature["frame"] = tf.train.Feature(int64_list=tf.train.Int64List(value=[frame]))
+    feature["position"] = tf.train.Feature(int64_list=tf.train.Int64List(value=list(patch["position"])))
+    return tf.train.Example(features=tf.train.Features(feature=feature)).SerializeToString()
+
+
+def PatchFeatureDescription(config) -> dict:
+    tf = _tf()
+    description = {name: tf.io.FixedLenFeature([], tf.string) for name in PatchShapes(config)}
+    description["frame"] = tf.io.FixedLenFeature([], tf.int64)
+    description["position"] = tf.io.FixedLenFeature([2], tf.int64)
+    return description
+
+
+def AddDataExr(serialized, config) -> dict:
+    """Parse one record into the network's data dict (the release's AddDataExr):
+    diffInput, specInput [P, P, 27], albedo [P, P, 3], diffGt, specGt, finalGt [c, c, 3]; frame, position."""
+    tf = _tf()
+    parsed = tf.io.parse_single_example(serialized, PatchFeatureDescription(config))
+    data = {name: tf.reshape(tf.io.decode_raw(parsed[name], tf.float32), shape)
+            for name, shape in PatchShapes(config).items()}
+    data["specInput"] = _specular_input(data["diffInput"], data.pop("specOnly"))
+    data["frame"], data["position"] = parsed["frame"], parsed["position"]
+    return data
+
+
+def _write_records_atomic(path: str, records: list[bytes]) -> int:
+    tf = _tf()
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
+    os.close(fd)
+    try:
+        with tf.io.TFRecordWriter(tmp, options=tf.io.TFRecordOptions(compression_type="GZIP")) as writer:
+            for record in records:
+                writer.write(record)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return os.path.getsize(path)
+
+
+def SidecarPath(recordsDir: str, dataName: str) -> str:
+    return os.path.join(recordsDir, dataName + ".json")
+
+
+def _record_config(config, keys) -> dict:
+    return {k: getattr(config, k) for k in keys}
+
+
+def LoadSidecar(recordsDir: str, dataName: str, config, keys=RECORD_CONFIG_KEYS) -> dict:
+    """Read the JSON sidecar of a TFRecord set; refuses one made with other values of `keys`
+    or another channel layout (RecordsError naming the file and the differences)."""
+    import json
+    path = SidecarPath(recordsDir, dataName)
+    try:
+        with open(path) as f:
+            sidecar = json.load(f)
+    except FileNotFoundError as e:
+        raise RecordsError(f"{path}: no TFRecord sidecar (make the records with --mode=data first)") from e
+    except (OSError, json.JSONDecodeError) as e:
+        raise RecordsError(f"{path}: unreadable TFRecord sidecar ({e})") from e
+    if sidecar.get("format") != RECORDS_FORMAT:
+        raise RecordsError(f"{path}: format {sidecar.get('format')!r}, expected {RECORDS_FORMAT!r}")
+    different = {k: (sidecar["config"].get(k), getattr(config, k)) for k in keys
+                 if sidecar["config"].get(k) != getattr(config, k)}
+    layout = {k: list(v) for k, v in INPUT_CHANNEL_LAYOUT.items()}
+    if sidecar.get("channelLayout") != layout:
+        different["channelLayout"] = (sidecar.get("channelLayout"), layout)
+    if different:
+        raise RecordsError(f"{path}: the records were made with other settings (records, now): "
+                           + ", ".join(f"{k}={a!r} vs {b!r}" for k, (a, b) in different.items()))
+    return sidecar
+
+
+def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True) -> dict:
+    """Patches of every frame in config.inputDir / config.gtDir as sharded GZIP TFRecords.
+
+    Writes config.outputDir/<dataName>_<shard>.tfrecord.gz and the sidecar <dataName>.json (the
+    config, channel layout, feature shapes, per shard its frames and counts). Each shard and the
+    sidecar appear atomically under their final names; the sidecar is rewritten after every shard,
+    so a killed run resumes with the frames not yet in a shard (same config required). Frames are
+    shuffled with config.seed when config.shuffleFiles; each frame's patches are drawn with its
+    own generator, so resuming gives the records an uninterrupted run would have written.
+    Returns the sidecar.
+    """
+    import json
+    from tqdm import tqdm
+
+    from initialize import write_text_atomic
+
+    frames = ListFrames(config.inputDir, config.gtDir)
+    if config.shuffleFiles:
+        order = np.random.default_rng(config.seed).permutation(len(frames))
+        frames = [frames[i] for i in order]
+    os.makedirs(config.outputDir, exist_ok=True)
+    sidecar_path = SidecarPath(config.outputDir, config.dataName)
+    if os.path.exists(sidecar_path):
+        sidecar = LoadSidecar(config.outputDir, config.dataName, config, WRITER_CONFIG_KEYS)
+    else:
+        sidecar = {"format": RECORDS_FORMAT, "config": _record_config(config, WRITER_CONFIG_KEYS),
+                   "cropSize": config.cropSize,
+                   "channelLayout": {k: list(v) for k, v in INPUT_CHANNEL_LAYOUT.items()},
+                   "features": {k: list(v) for k, v in PatchShapes(config).items()},
+                   "inputDir": os.path.abspath(config.inputDir), "gtDir": os.path.abspath(config.gtDir),
+                   "shards": [], "skippedFrames": []}
+    done = {f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]}
+    done |= {f["noisy"] for f in sidecar["skippedFrames"]}
+
+    def save():
+        shards = sidecar["shards"]
+        sidecar["counts"] = {"frames": sum(len(s["frames"]) for s in shards),
+                             "patches": sum(s["patches"] for s in shards),
+                             "blackPatchesDropped": sum(f["black"] for s in shards for f in s["frames"]),
+                             "skippedFrames": len(sidecar["skippedFrames"])}
+        write_text_atomic(sidecar_path, json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
+
+    pending = [(i, noisy, ref) for i, (noisy, ref) in enumerate(frames) if os.path.basename(noisy) not in done]
+    records, shard_frames = [], []
+
+    def flush():
+        index = len(sidecar["shards"])
+        name = f"{config.dataName}_{index:05d}{RECORDS_SUFFIX}"
+        size = _write_records_atomic(os.path.join(config.outputDir, name), records)
+        sidecar["shards"].append({"file": name, "bytes": size, "patches": len(records), "frames": list(shard_frames)})
+        save()
+        records.clear()
+        shard_frames.clear()
+
+    for i, noisy, reference in tqdm(pending, desc="patches", unit="frame", disable=not progress):
+        data = ConvertExrToTensor(noisy, reference, config.specularVarianceMode)
+        height, width = data["diffInput"].shape[:2]
+        if PatchCount(height, width, config.patchSize, config.numPatchSamples) == 0:
+            sidecar["skippedFrames"].append({"noisy": os.path.basename(noisy),
+                                             "reason": f"{width}x{height} is smaller than a patch"})
+            continue
+        noisy_layers = ReadBuffers(noisy).layers
+        rng = np.random.default_rng([config.seed, i])
+        patches, counts = SamplePatches(data, noisy_layers, config, rng)
+        records += [SerializePatch(patch, i) for patch in patches]
+        shard_frames.append({"noisy": os.path.basename(noisy), "reference": os.path.basename(reference),
+                             "size": [width, height], "id": i, **counts})
+        if len(shard_frames) >= framesPerShard:
+            flush()
+    if shard_frames:
+        flush()
+    save()
+    return sidecar
+
+
+def RecordFiles(recordsDir: str, dataName: str, config) -> tuple[list[str], dict]:
+    """The shard files of a record set, checked against the sidecar (config, existence, size)."""
+    sidecar = LoadSidecar(recordsDir, dataName, config)
+    files = []
+    for shard in sidecar["shards"]:
+        path = os.path.join(recordsDir, shard["file"])
+        if not os.path.exists(path):
+            raise RecordsError(f"{path}: listed in {SidecarPath(recordsDir, dataName)} but missing")
+        if os.path.getsize(path) != shard["bytes"]:
+            raise RecordsError(f"{path}: {os.path.getsize(path)} bytes, the sidecar says {shard['bytes']} "
+                               "(truncated or rewritten)")
+        files.append(path)
+    if not files:
+        raise RecordsError(f"{SidecarPath(recordsDir, dataName)}: the record set has no patches")
+    return files, sidecar
+
+
+def CheckRecordFiles(files: list[str]) -> None:
+    """Read every record of every file; raises RecordsError naming the first corrupted file.
+
+    tf.data reports a corrupted record without the file's name; the training loop calls this
+    when that happens, to say which file it is."""
+    tf = _tf()
+    for path in files:
+        try:
+            for _ in tf.data.TFRecordDataset(path, compression_type="GZIP"):
+                pass
+        except (tf.errors.DataLossError, tf.errors.InvalidArgumentError, tf.errors.OutOfRangeError) as e:
+            raise RecordsError(f"{path}: corrupted TFRecord file ({e.message.splitlines()[0]})") from e
+
+
+def InputExr(recordsDir: str, config, dataName: str | None = None, training: bool = True,
+             batchSize: int | None = None, shuffleBuffer: int = 1000):
+    """tf.data pipeline of patch batches (the release's InputExr).
+
+    Order: read (GZIP shards) -> parse (AddDataExr) -> shuffle -> batch -> prefetch. Training
+    data repeats forever, reshuffled each epoch from config.seed, so the sequence of batches is
+    a function of the seed alone (a resumed run skips the batches it has seen). Returns
+    (dataset, sidecar).
+    """
+    tf = _tf()
+    files, sidecar = RecordFiles(recordsDir, dataName or config.dataName, config)
+    dataset = tf.data.TFRecordDataset(files, compression_type="GZIP", num_parallel_reads=1)
+    dataset = dataset.map(lambda r: AddDataExr(r, config), num_parallel_calls=tf.data.AUTOTUNE,
+                          deterministic=True)
+    if training:
+        dataset = dataset.shuffle(shuffleBuffer, seed=config.seed, reshuffle_each_iteration=True).repeat()
+    dataset = dataset.batch(batchSize or config.trainBatchSize, drop_remainder=training)
+    return dataset.prefetch(tf.data.AUTOTUNE), sidecar

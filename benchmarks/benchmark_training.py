@@ -1,0 +1,89 @@
+"""Benchmark of training and whole-image evaluation at full size on this machine, one run.
+
+Training: the full KPCN (two 9-layer networks, k = 21, 65x65 patches, batch 5) in the precision
+given, fed by the real pipeline (GZIP TFRecords -> parse -> shuffle -> batch -> prefetch) made from
+synthetic buffer files; prints patches/s through both networks per phase and the share of time
+spent waiting for data. Target (issue 5, 2-core CPU, mixed_bfloat16): >= 7 patches/s.
+
+Evaluation: DenoiseImage on a synthetic image at the default tile size; prints seconds and the
+peak resident memory of the process (target: < 4 GB for any image size; tiles bound it).
+
+Usage: python benchmarks/benchmark_training.py [--steps=40] [--precision=mixed_bfloat16] [--evalSize=1024]
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+
+import numpy as np  # noqa: E402
+
+import denoiser  # noqa: E402
+import utilities  # noqa: E402
+from conftest import random_layers  # noqa: E402
+from initialize import Config  # noqa: E402
+
+
+def peak_rss_gb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024 ** 2
+    return float("nan")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=40, help="measured steps per phase (after 5 warm-up)")
+    parser.add_argument("--precision", default="mixed_bfloat16")
+    parser.add_argument("--evalSize", type=int, default=1024)
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(4):
+            layers = random_layers(256, 256, seed=i)
+            utilities.WriteBuffers(f"{tmp}/input/frame{i}.exr", layers)
+            utilities.WriteBuffers(f"{tmp}/gt/frame{i}.exr", layers)
+        warm, steps = 5, args.steps
+        config = Config.defaults(inputDir=f"{tmp}/input", gtDir=f"{tmp}/gt", outputDir=f"{tmp}/records",
+                                 checkpointDir=f"{tmp}/run", precision=args.precision,
+                                 numIterations=warm + steps + 1, fineTuneIterations=warm + steps + 1,
+                                 summaryEvery=1000, checkpointEvery=100000)
+        start = time.perf_counter()
+        sidecar = utilities.GenerateTrainingData(config, progress=False)
+        print(f"records: {sidecar['counts']['patches']} patches of 65x65 from 4 frames of 256x256 in "
+              f"{time.perf_counter() - start:.1f} s")
+        trainer = denoiser.Trainer(config)
+        dataset, _ = utilities.InputExr(config.outputDir, config, shuffleBuffer=config.shuffleBuffer)
+        print(f"training, full KPCN ({trainer.model.count_params():,} parameters), batch "
+              f"{config.trainBatchSize}, {config.precision}, {trainer.replicas} replica(s)")
+        for phase in ("phase 1 (each network on its loss)", "phase 2 (joint fine-tuning)"):
+            trainer.train(dataset, progress=False, stop_after_steps=warm)
+            summary = trainer.train(dataset, progress=False, stop_after_steps=steps + 1)
+            # The first step of a call waits for the shuffle buffer to fill; count steps after it.
+            seconds = summary["dataWaitSeconds"] + summary["computeSeconds"] * steps / (steps + 1)
+            print(f"  {phase}: {steps * config.trainBatchSize / seconds:.2f} patches/s "
+                  f"({seconds / steps * 1000:.0f} ms/step), waiting for data "
+                  f"{100 * summary['dataWaitSeconds'] / seconds:.1f}% of the time (target >= 7 patches/s; "
+                  f"filling the shuffle buffer first took {summary['dataStartSeconds']:.1f} s)")
+
+        size = args.evalSize
+        layers = random_layers(size, size, seed=9)
+        data = utilities.MakeNetworkInputs(layers)
+        before = peak_rss_gb()
+        start = time.perf_counter()
+        result = denoiser.DenoiseImage(trainer.model, config, data)
+        seconds = time.perf_counter() - start
+        print(f"evaluation {size}x{size}, tile {config.tileSize} (+{config.receptiveRadius} px overlap, "
+              f"{result['tiles']} tiles): {seconds:.1f} s ({seconds / (size * size / 1e6):.1f} s/Mpx), "
+              f"peak resident memory {peak_rss_gb():.2f} GB (before evaluation {before:.2f} GB; target < 4)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,507 @@
+"""Training and whole-image evaluation (the release's denoiser.py).
+
+    python denoiser.py --mode=data --inputDir=data/train/input --gtDir=data/train/gt --outputDir=data/records
+    python denoiser.py --mode=train --outputDir=data/records [--validationDir=data/val_records] \
+        --checkpointDir=runs/kpcn --numIterations=20000 --fineTuneIterations=2000
+    python denoiser.py --mode=evaluate --input=NOISY.exr [--reference=REF.exr] --output=out/OUT.exr \
+        [--weights=runs/kpcn/model.weights.h5] [--tileSize=256]
+
+Training follows the paper: phase 1 trains the diffuse and specular networks each on its own loss
+(two Adam optimisers, `learningRate`), phase 2 fine-tunes both on the loss of the final image
+(eq. 4) at `fineTuneLearningRate`. The run folder holds the resolved config (config.json), the
+checkpoints (tf.train.CheckpointManager: weights, optimiser states, step, training seconds),
+TensorBoard logs (logs/) and, at the end, the exported model (model.weights.h5 +
+model.config.json), which evaluation rebuilds the model from.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import numpy as np  # noqa: E402
+import tensorflow as tf  # noqa: E402
+from absl import flags  # noqa: E402
+
+import metrics  # noqa: E402
+import model as kpcn  # noqa: E402
+import utilities  # noqa: E402
+from initialize import Config, write_text_atomic  # noqa: E402
+
+FLAGS = flags.FLAGS
+# Architecture values: a run folder, a checkpoint and a weights file belong to one set of these.
+ARCHITECTURE_KEYS = ("model", "numLayers", "numKernels", "kernelSize", "reconPatchSize", "inputChannels",
+                     "outputChannels")
+WEIGHTS_NAME = "model.weights.h5"
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, a run folder of another architecture, ...)."""
+
+
+def config_path_for_weights(weights: str) -> str:
+    base = weights[:-len(".weights.h5")] if weights.endswith(".weights.h5") else os.path.splitext(weights)[0]
+    return base + ".config.json"
+
+
+# ================================================================================================
+# Distribution
+# ================================================================================================
+
+def make_strategy() -> tf.distribute.Strategy:
+    """MultiWorkerMirrored when TF_CONFIG names a cluster, else Mirrored over the GPUs, else over the
+    logical CPU devices when there are several (tests configure two), else the default strategy."""
+    if os.environ.get("TF_CONFIG"):
+        return tf.distribute.MultiWorkerMirroredStrategy()
+    gpus = tf.config.list_logical_devices("GPU")
+    if gpus:
+        return tf.distribute.MirroredStrategy([d.name for d in gpus])
+    cpus = tf.config.list_logical_devices("CPU")
+    if len(cpus) > 1:
+        return tf.distribute.MirroredStrategy([d.name for d in cpus])
+    return tf.distribute.get_strategy()
+
+
+# ================================================================================================
+# Training
+# ================================================================================================
+
+def _ldr_batch(images: tf.Tensor) -> tf.Tensor:
+    return tf.pow(tf.clip_by_value(images, 0.0, 1.0), 1 / 2.2)
+
+
+def noisy_final(batch: dict, config: Config) -> tf.Tensor:
+    """The noisy image of a batch on the output region (eq. 4 applied to the noisy components)."""
+    crop = lambda t: kpcn.crop_to_valid(tf.cast(t, tf.float32), config.reconPatchSize)  # noqa: E731
+    c = config.outputChannels
+    return kpcn.CombineComponents(crop(batch["diffInput"][..., :c]), crop(batch["specInput"][..., :c]),
+                                  crop(batch["albedo"]))
+
+
+class Trainer:
+    """The paper's two-phase schedule over a tf.data stream of patch batches, resumable.
+
+    state (in every checkpoint): both networks, three Adam optimisers (diffuse, specular,
+    fine-tune), the global step (batches consumed) and the training seconds so far.
+    """
+
+    def __init__(self, config: Config, strategy: tf.distribute.Strategy | None = None):
+        import keras
+
+        self.config = config
+        self.strategy = strategy or make_strategy()
+        self.replicas = self.strategy.num_replicas_in_sync
+        # The default (no-op) strategy reads the dataset directly: its distributed iterator costs
+        # ~15% of a full-size step on 2 cores.
+        self.distributed = self.strategy is not tf.distribute.get_strategy()
+        if config.trainBatchSize % self.replicas:
+            raise TrainingError(f"--trainBatchSize ({config.trainBatchSize}) must be a multiple of the "
+                                f"{self.replicas} replicas")
+        with self.strategy.scope():
+            self.model = kpcn.Denoiser(config)
+            self.diffuse_vars = self.model.diffuseNetwork.trainable_variables
+            self.specular_vars = self.model.specularNetwork.trainable_variables
+            self.all_vars = self.diffuse_vars + self.specular_vars
+            self.diffuse_optimizer = keras.optimizers.Adam(config.learningRate, name="diffuse_adam")
+            self.specular_optimizer = keras.optimizers.Adam(config.learningRate, name="specular_adam")
+            self.fine_tune_optimizer = keras.optimizers.Adam(config.fineTuneLearningRate, name="fine_tune_adam")
+            # Built now, so a checkpoint restores their slots instead of deferring them.
+            self.diffuse_optimizer.build(self.diffuse_vars)
+            self.specular_optimizer.build(self.specular_vars)
+            self.fine_tune_optimizer.build(self.all_vars)
+            self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+            self.seconds = tf.Variable(0.0, dtype=tf.float64, trainable=False, name="train_seconds")
+        self.checkpoint = tf.train.Checkpoint(
+            model=self.model, diffuse_optimizer=self.diffuse_optimizer, specular_optimizer=self.specular_optimizer,
+            fine_tune_optimizer=self.fine_tune_optimizer, step=self.step, seconds=self.seconds)
+        self.manager = tf.train.CheckpointManager(self.checkpoint, os.path.join(config.checkpointDir, "checkpoints"),
+                                                  max_to_keep=3)
+        self._component_step = tf.function(self._component_replica_step_distributed)
+        self._fine_tune_step = tf.function(self._fine_tune_replica_step_distributed)
+
+    # --- one step ---------------------------------------------------------------------------
+    def _losses(self, batch):
+        output = self.model(batch, training=True)
+        f = self.config.errorFunc
+        return (kpcn.Loss(output["diffuse"], batch["diffGt"], f), kpcn.Loss(output["specular"], batch["specGt"], f),
+                kpcn.Loss(output["final"], batch["finalGt"], f))
+
+    def _component_replica_step(self, batch):
+        """Phase 1: each network on its own loss. Per-replica mean losses, scaled so that the sum
+        of the replicas' gradients is the gradient of the global mean."""
+        with tf.GradientTape(persistent=True) as tape:
+            diffuse, specular, final = self._losses(batch)
+            scale = 1.0 / self.replicas
+            scaled_diffuse, scaled_specular = diffuse * scale, specular * scale
+        self.diffuse_optimizer.apply_gradients(zip(tape.gradient(scaled_diffuse, self.diffuse_vars), self.diffuse_vars))
+        self.specular_optimizer.apply_gradients(zip(tape.gradient(scaled_specular, self.specular_vars),
+                                                    self.specular_vars))
+        del tape
+        return diffuse, specular, final
+
+    def _fine_tune_replica_step(self, batch):
+        """Phase 2: both networks on the loss of the final image (eq. 4)."""
+        with tf.GradientTape() as tape:
+            diffuse, specular, final = self._losses(batch)
+            scaled = final / self.replicas
+        self.fine_tune_optimizer.apply_gradients(zip(tape.gradient(scaled, self.all_vars), self.all_vars))
+        return diffuse, specular, final
+
+    def _reduce(self, per_replica):
+        return [self.strategy.reduce(tf.distribute.ReduceOp.MEAN, x, axis=None) for x in per_replica]
+
+    def _component_replica_step_distributed(self, batch):
+        return self._reduce(self.strategy.run(self._component_replica_step, args=(batch,)))
+
+    def _fine_tune_replica_step_distributed(self, batch):
+        return self._reduce(self.strategy.run(self._fine_tune_replica_step, args=(batch,)))
+
+    # --- the loop -----------------------------------------------------------------------------
+    def restore(self) -> str | None:
+        """Restore the latest checkpoint (None when there is none)."""
+        latest = self.manager.latest_checkpoint
+        if latest:
+            self.checkpoint.restore(latest).assert_existing_objects_matched()
+        return latest
+
+    def total_steps(self) -> int:
+        return self.config.numIterations + self.config.fineTuneIterations
+
+    def save(self) -> str:
+        return self.manager.save(checkpoint_number=int(self.step.numpy()))
+
+    def train(self, dataset: tf.data.Dataset, validation: tf.data.Dataset | None = None,
+              progress: bool = True, stop_after_steps: int | None = None) -> dict:
+        """Run (or resume) the schedule. `dataset` yields global batches forever, in an order fixed
+        by the seed; the batches a resumed run has already consumed are skipped.
+
+        stop_after_steps: return after this many steps of this call (tests simulate a kill).
+        Returns a summary (steps, patches, seconds, last losses).
+        """
+        from tqdm import tqdm
+
+        config = self.config
+        start_step = int(self.step.numpy())
+        total = self.total_steps()
+        remaining = dataset.skip(start_step)
+        iterator = iter(self.strategy.experimental_distribute_dataset(remaining) if self.distributed else remaining)
+        writer = tf.summary.create_file_writer(os.path.join(config.checkpointDir, "logs"))
+        bar = tqdm(total=total, initial=start_step, desc="training", unit="step", disable=not progress,
+                   dynamic_ncols=True)
+        wait = compute = start_wait = 0.0
+        window_start, window_steps = time.perf_counter(), 0
+        losses = (float("nan"),) * 3
+        steps_this_call = 0
+        session_start = time.perf_counter()
+        seconds_before = float(self.seconds.numpy())
+        try:
+            while int(self.step.numpy()) < total:
+                step = int(self.step.numpy())
+                if stop_after_steps is not None and steps_this_call >= stop_after_steps:
+                    break
+                if config.maxTrainSeconds and time.perf_counter() - session_start > config.maxTrainSeconds:
+                    break
+                t0 = time.perf_counter()
+                batch = next(iterator)
+                t1 = time.perf_counter()
+                step_fn = self._component_step if step < config.numIterations else self._fine_tune_step
+                losses = tuple(float(x) for x in step_fn(batch))
+                t2 = time.perf_counter()
+                if steps_this_call == 0:
+                    start_wait = t1 - t0   # filling the shuffle buffer (and skipping seen batches)
+                else:
+                    wait += t1 - t0
+                compute += t2 - t1
+                if not all(math.isfinite(x) for x in losses):
+                    raise TrainingError(
+                        f"non-finite loss at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
+                        f"{losses[2]}); stopped without saving, the last good checkpoint is "
+                        f"{self.manager.latest_checkpoint or 'none (no checkpoint yet)'}")
+                self.step.assign_add(1)
+                self.seconds.assign(seconds_before + time.perf_counter() - session_start)
+                steps_this_call += 1
+                window_steps += 1
+                step += 1
+                if step % config.summaryEvery == 0 or step == total:
+                    elapsed = time.perf_counter() - window_start
+                    rate = window_steps * config.trainBatchSize / max(elapsed, 1e-9)
+                    with writer.as_default(step=step):
+                        tf.summary.scalar("loss/diffuse", losses[0])
+                        tf.summary.scalar("loss/specular", losses[1])
+                        tf.summary.scalar("loss/final", losses[2])
+                        tf.summary.scalar("speed/patches_per_second", rate)
+                        tf.summary.scalar("speed/data_wait_fraction", wait / max(wait + compute, 1e-9))
+                    bar.set_postfix_str(f"phase {1 if step <= config.numIterations else 2} loss d={losses[0]:.4f} "
+                                        f"s={losses[1]:.4f} f={losses[2]:.4f} {rate:.1f} patches/s "
+                                        f"data wait {100 * wait / max(wait + compute, 1e-9):.1f}%")
+                    window_start, window_steps = time.perf_counter(), 0
+                if validation is not None and (step % config.validationEvery == 0 or step == total):
+                    self.validate(validation, writer, step)
+                if step % config.checkpointEvery == 0 or step == total:
+                    self.save()
+                bar.update(1)
+        finally:
+            bar.close()
+            writer.flush()
+        if int(self.step.numpy()) > start_step and int(self.step.numpy()) % config.checkpointEvery:
+            self.save()   # a time-limited or interrupted call keeps what it did
+        return {"steps": int(self.step.numpy()), "patches": int(self.step.numpy()) * config.trainBatchSize,
+                "seconds": float(self.seconds.numpy()), "losses": losses,
+                "dataWaitSeconds": wait, "dataStartSeconds": start_wait, "computeSeconds": compute}
+
+    def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> float:
+        """relMSE (SPEC section 5) of the final image over a validation set; logs images of its first batch."""
+        squared, count, first = 0.0, 0, True
+        for batch in validation:
+            final = self.model(batch, training=False)["final"]
+            reference = tf.cast(batch["finalGt"], tf.float32)
+            error = tf.square(final - reference) / (tf.square(reference) + metrics.RELMSE_EPSILON)
+            squared += float(tf.reduce_sum(error))
+            count += int(tf.size(error))
+            if first and writer is not None:
+                with writer.as_default(step=step):
+                    tf.summary.image("validation/noisy", _ldr_batch(noisy_final(batch, self.config)), max_outputs=3)
+                    tf.summary.image("validation/denoised", _ldr_batch(final), max_outputs=3)
+                    tf.summary.image("validation/reference", _ldr_batch(reference), max_outputs=3)
+                first = False
+        value = squared / max(count, 1)
+        if writer is not None:
+            with writer.as_default(step=step):
+                tf.summary.scalar("validation/relMSE", value)
+        return value
+
+    def export(self, path: str | None = None) -> str:
+        """Write the weights (Keras .weights.h5) and the config beside them, atomically."""
+        path = path or os.path.join(self.config.checkpointDir, WEIGHTS_NAME)
+        directory = os.path.dirname(os.path.abspath(path))
+        os.makedirs(directory, exist_ok=True)
+        tmp = os.path.join(directory, "." + os.path.basename(path) + ".tmp.weights.h5")
+        self.model.save_weights(tmp)
+        os.replace(tmp, path)
+        self.config.save(config_path_for_weights(path))
+        return path
+
+
+def prepare_run_folder(config: Config) -> None:
+    """Save the resolved config in the run folder; refuse a folder of another architecture."""
+    path = os.path.join(config.checkpointDir, "config.json")
+    if os.path.exists(path):
+        previous = Config.load(path)
+        different = {k: (getattr(previous, k), getattr(config, k)) for k in ARCHITECTURE_KEYS + ("seed", "trainBatchSize")
+                     if getattr(previous, k) != getattr(config, k)}
+        if different:
+            raise TrainingError(f"{path}: this run folder was made with other settings (run, now): "
+                                + ", ".join(f"--{k}={a} vs {b}" for k, (a, b) in different.items())
+                                + "; use another --checkpointDir")
+    config.save(path)
+
+
+def train(config: Config, progress: bool = True, strategy=None, stop_after_steps: int | None = None) -> dict:
+    """--mode=train: records in config.outputDir (and config.validationDir) -> run folder."""
+    prepare_run_folder(config)
+    trainer = Trainer(config, strategy)
+    resumed = trainer.restore()
+    dataset, sidecar = utilities.InputExr(config.outputDir, config, training=True,
+                                          shuffleBuffer=config.shuffleBuffer)
+    validation = None
+    if config.validationDir:
+        validation, _ = utilities.InputExr(config.validationDir, config, training=False)
+    if progress:
+        print(f"training on {sidecar['counts']['patches']} patches from {sidecar['counts']['frames']} frames, "
+              f"{trainer.replicas} replica(s), "
+              + (f"resumed from {resumed}" if resumed else "from scratch"), flush=True)
+    try:
+        summary = trainer.train(dataset, validation, progress=progress, stop_after_steps=stop_after_steps)
+    except tf.errors.DataLossError as e:
+        files, _ = utilities.RecordFiles(config.outputDir, config.dataName, config)
+        utilities.CheckRecordFiles(files)   # raises RecordsError naming the corrupted file
+        raise utilities.RecordsError(f"{config.outputDir}: corrupted TFRecords ({e.message.splitlines()[0]})") from e
+    if summary["steps"] >= trainer.total_steps():
+        summary["weights"] = trainer.export()
+    write_text_atomic(os.path.join(config.checkpointDir, "training.json"),
+                      json.dumps({k: v for k, v in summary.items() if k != "losses"}
+                                 | {"losses": dict(zip(("diffuse", "specular", "final"), summary["losses"]))},
+                                 indent=2) + "\n")
+    return summary
+
+
+# ================================================================================================
+# Whole-image evaluation
+# ================================================================================================
+
+def load_model(weights: str) -> tuple[kpcn.Denoiser, Config]:
+    """Rebuild the model from the config saved beside a weights file, then load the weights."""
+    config_path = config_path_for_weights(weights)
+    if not os.path.exists(weights):
+        raise FileNotFoundError(f"{weights}: no such weights file")
+    if not os.path.exists(config_path):
+        raise ValueError(f"{weights}: no config beside the weights (expected {config_path})")
+    config = Config.load(config_path)
+    denoiser = kpcn.Denoiser(config)
+    try:
+        denoiser.load_weights(weights)
+    except Exception as e:  # h5py / Keras raise several types for a file of another architecture
+        raise ValueError(f"{weights}: cannot be loaded into the {config.model} of {config_path} "
+                         f"({str(e).splitlines()[0]})") from e
+    return denoiser, config
+
+
+def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, data: dict[str, np.ndarray],
+                 tileSize: int | None = None) -> dict:
+    """Denoise a whole image of any size, tile by tile.
+
+    data: MakeNetworkInputs output (diffInput, specInput [H, W, 27], albedo [H, W, 3]).
+    The inputs are padded by reflection with m = config.receptiveRadius pixels (28 by default) on
+    every side; each output tile is computed from its input tile grown by m, which holds every pixel
+    the output depends on, so the tiled result equals the untiled one. All tiles have one shape
+    (edge tiles padded further), so the network is traced once. A component whose noisy colour
+    is zero everywhere is not run; its output is zero.
+    Returns {"diffuse", "specular" (transformed spaces), "default" (linear) H x W x 3 float32,
+             "skipped": [components], "tiles": count, "tileShape": (h, w), "networkSeconds"}.
+    """
+    height, width = data["diffInput"].shape[:2]
+    m, half = config.receptiveRadius, config.reconPatchSize // 2
+    tile = tileSize or config.tileSize
+    tile_h, tile_w = min(tile, height), min(tile, width)
+    rows, cols = math.ceil(height / tile_h), math.ceil(width / tile_w)
+    pad = lambda a: np.pad(a, ((m, m + rows * tile_h - height), (m, m + cols * tile_w - width), (0, 0)),  # noqa: E731
+                           mode="symmetric")
+    c = config.outputChannels
+    components = {"diffuse": ("diffInput", denoiser.diffuseNetwork), "specular": ("specInput", denoiser.specularNetwork)}
+    out, skipped, seconds = {}, [], 0.0
+    for name, (key, network) in components.items():
+        if not np.any(data[key][..., :c]):
+            out[name] = np.zeros((height, width, c), np.float32)
+            skipped.append(name)
+            continue
+        padded = pad(data[key])
+        run = _tile_function(network, config)
+        result = np.zeros((rows * tile_h, cols * tile_w, c), np.float32)
+        start = time.perf_counter()
+        for y, x in [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]:
+            window = padded[y:y + tile_h + 2 * m, x:x + tile_w + 2 * m][None]
+            valid = run(tf.constant(window)).numpy()[0]          # (tile + 2m - 2 half) per side
+            result[y:y + tile_h, x:x + tile_w] = valid[m - half:m - half + tile_h, m - half:m - half + tile_w]
+        seconds += time.perf_counter() - start
+        out[name] = result[:height, :width]
+    albedo = data["albedo"].astype(np.float64)
+    diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo)
+    specular_linear = utilities.ExpTransform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
+    f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
+    return {"diffuse": out["diffuse"], "specular": out["specular"],
+            "diffuseLinear": f32(diffuse_linear), "specularLinear": f32(specular_linear),
+            "default": f32(diffuse_linear + specular_linear), "skipped": skipped,
+            "tiles": rows * cols, "tileShape": (tile_h + 2 * m, tile_w + 2 * m), "networkSeconds": seconds}
+
+
+_TILE_FUNCTIONS: dict = {}
+
+
+def _tile_function(network, config: Config):
+    """One component on one tile: [1, h, w, 27] -> [1, h-k+1, w-k+1, 3] float32 (traced once per shape)."""
+    key = (id(network), config.model, config.reconPatchSize, config.outputChannels)
+    if key not in _TILE_FUNCTIONS:
+        @tf.function(reduce_retracing=True)
+        def run(window):
+            colour = window[..., :config.outputChannels]
+            return kpcn.ReconstructComponent(network(window, training=False), colour, config)
+        _TILE_FUNCTIONS[key] = run
+    return _TILE_FUNCTIONS[key]
+
+
+def _write_png_atomic(path: str, image: np.ndarray) -> None:
+    import matplotlib.image
+
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), "." + os.path.basename(path) + ".tmp.png")
+    matplotlib.image.imsave(tmp, metrics.ldr(image).astype(np.float32))
+    os.replace(tmp, path)
+
+
+def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
+             tileSize: int | None = None, denoiser=None, config: Config | None = None) -> dict:
+    """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON."""
+    total_start = time.perf_counter()
+    if denoiser is None:
+        denoiser, config = load_model(weights)
+    start = time.perf_counter()
+    noisy = utilities.ReadBuffers(input_path)
+    data = utilities.MakeNetworkInputs(noisy.layers, config.specularVarianceMode)
+    features_seconds = time.perf_counter() - start
+    result = DenoiseImage(denoiser, config, data, tileSize)
+    base = os.path.splitext(output_path)[0]
+    os.makedirs(os.path.dirname(os.path.abspath(output_path)), exist_ok=True)
+    utilities.WriteBuffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
+                                         "specular": result["specularLinear"]},
+                           {"kpcn.denoiser": f"{config.model} {os.path.basename(weights or '')}",
+                            "kpcn.source": os.path.basename(input_path)})
+    _write_png_atomic(base + ".png", result["default"])
+    height, width = noisy.shape
+    report = {
+        "input": input_path, "output": output_path, "weights": weights, "model": config.model,
+        "size": [width, height],
+        "tiling": {"tileSize": tileSize or config.tileSize, "overlap": config.receptiveRadius,
+                   "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
+        "skippedComponents": result["skipped"],
+        "nonFiniteInputValues": noisy.nonfinite,
+        "seconds": {"features": features_seconds, "network": result["networkSeconds"]},
+    }
+    if reference_path:
+        reference = utilities.ReadBuffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS)
+        if reference.shape != noisy.shape:
+            raise utilities.BufferFileError(f"{reference_path}: {reference.shape[1]}x{reference.shape[0]}, "
+                                            f"but {input_path} is {width}x{height}")
+        ref = reference.layers["default"]
+        report["metrics"] = {"denoised": metrics.all_metrics(result["default"], ref),
+                             "noisy": metrics.all_metrics(noisy.layers["default"], ref)}
+        report["reference"] = reference_path
+    report["seconds"]["total"] = time.perf_counter() - total_start
+    write_text_atomic(base + ".json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
+# ================================================================================================
+# Command line
+# ================================================================================================
+
+def main(argv) -> int:
+    try:
+        FLAGS(argv)
+        config = Config.from_flags()
+    except (flags.Error, ValueError) as e:
+        print(f"denoiser.py: {e}", file=sys.stderr)
+        return 2
+    try:
+        if FLAGS.mode == "data":
+            sidecar = utilities.GenerateTrainingData(config, framesPerShard=config.framesPerShard)
+            counts = sidecar["counts"]
+            print(f"{config.outputDir}: {counts['patches']} patches from {counts['frames']} frames in "
+                  f"{len(sidecar['shards'])} shards ({counts['blackPatchesDropped']} black patches dropped, "
+                  f"{counts['skippedFrames']} frames too small)")
+        elif FLAGS.mode == "train":
+            summary = train(config)
+            print(f"{config.checkpointDir}: {summary['steps']} steps, {summary['patches']} patches, "
+                  f"{summary['seconds'] / 3600:.2f} h" + (f"; weights {summary['weights']}" if "weights" in summary else ""))
+        else:
+            if not FLAGS.input:
+                raise ValueError("--mode=evaluate needs --input=NOISY.exr")
+            weights = FLAGS.weights or os.path.join(config.checkpointDir, WEIGHTS_NAME)
+            report = evaluate(FLAGS.input, FLAGS.output, weights, FLAGS.reference, FLAGS.tileSize)
+            line = f"{FLAGS.output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
+            if "metrics" in report:
+                line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "
+                         f"(noisy {report['metrics']['noisy']['relMSE']:.5f})")
+            print(line)
+    except (ValueError, OSError, TrainingError) as e:   # BufferFileError, RecordsError, RenderError
+        print(f"denoiser.py: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    import denoiser  # one module object, so the exception classes are the ones the library raises
+    sys.exit(denoiser.main(sys.argv))

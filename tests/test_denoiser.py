@@ -1,0 +1,388 @@
+"""Patches and TFRecords, training (schedule, resume, distribution), whole-image evaluation."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+import denoiser
+import metrics
+import utilities as U
+from conftest import ROOT, random_layers
+from initialize import Config
+
+TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3, patchSize=13, precision="float32",
+            numPatchSamples=6, trainBatchSize=2, shuffleBuffer=16, summaryEvery=2, checkpointEvery=3,
+            validationEvery=4, learningRate=1e-3, fineTuneLearningRate=1e-4)
+
+
+def write_frames(folder, count=3, size=(30, 26), seed=0):
+    """`count` noisy/reference pairs of random layers (the reference a smoother version)."""
+    for i in range(count):
+        noisy = random_layers(*size, seed=seed + i)
+        reference = {k: v * 0.5 + 0.25 * v.mean() for k, v in noisy.items()}
+        reference["default"] = reference["diffuse"] + reference["specular"]
+        U.WriteBuffers(f"{folder}/input/frame{i}_4spp.exr", noisy)
+        U.WriteBuffers(f"{folder}/gt/frame{i}.exr", reference)
+
+
+def tiny_config(tmp_path, **overrides):
+    values = dict(TINY, inputDir=f"{tmp_path}/input", gtDir=f"{tmp_path}/gt", outputDir=f"{tmp_path}/records",
+                  checkpointDir=f"{tmp_path}/run", numIterations=6, fineTuneIterations=3)
+    values.update(overrides)
+    return Config.defaults(**values)
+
+
+@pytest.fixture
+def records(tmp_path):
+    write_frames(tmp_path)
+    config = tiny_config(tmp_path)
+    U.GenerateTrainingData(config, framesPerShard=2, progress=False)
+    return config
+
+
+# --- patches -----------------------------------------------------------------------------------
+
+def test_patch_pdf_favours_noisy_regions_and_sums_to_one():
+    layers = random_layers(40, 40, seed=3)
+    for name in ("diffuseVariance", "specularVariance", "normalVariance"):
+        layers[name][:] = 1e-4
+        layers[name][:20, :20] = 1.0          # the top-left quadrant is hard
+    pdf = U.PatchSamplingPdf(layers, 9)
+    assert pdf.shape == (32, 32) and pdf.sum() == pytest.approx(1.0)
+    assert pdf[:8, :8].mean() > 10 * pdf[-8:, -8:].mean()
+    assert pdf.min() >= U.UNIFORM_SAMPLING_SHARE / pdf.size * 0.999   # easy regions stay possible
+
+
+def test_patch_count_caps_overlap_and_skips_small_frames():
+    assert U.PatchCount(720, 1280, 65, 400) == 400
+    assert U.PatchCount(256, 256, 65, 400) == 4 * 256 * 256 // 65 ** 2
+    assert U.PatchCount(64, 300, 65, 400) == 0
+    assert U.PatchCount(65, 65, 65, 400) == 1
+
+
+def test_patches_are_distinct_slices_of_the_frame_features(tmp_path):
+    write_frames(tmp_path, count=1, size=(40, 36))
+    config = tiny_config(tmp_path, numPatchSamples=20)
+    data = U.ConvertExrToTensor(f"{tmp_path}/input/frame0_4spp.exr", f"{tmp_path}/gt/frame0.exr")
+    layers = U.ReadBuffers(f"{tmp_path}/input/frame0_4spp.exr").layers
+    patches, counts = U.SamplePatches(data, layers, config, np.random.default_rng(0))
+    assert counts == {"drawn": 20, "black": 0, "kept": 20}
+    positions = {tuple(p["position"]) for p in patches}
+    assert len(positions) == 20
+    p, m = config.patchSize, config.reconPatchSize // 2
+    for patch in patches[:5]:
+        y, x = patch["position"]
+        np.testing.assert_array_equal(patch["diffInput"], data["diffInput"][y:y + p, x:x + p])
+        np.testing.assert_array_equal(U._specular_input(patch["diffInput"], patch["specOnly"]),
+                                      data["specInput"][y:y + p, x:x + p])
+        np.testing.assert_array_equal(patch["finalGt"], data["finalGt"][y + m:y + p - m, x + m:x + p - m])
+
+
+def test_black_patches_are_discarded(tmp_path):
+    write_frames(tmp_path, count=1, size=(40, 60))
+    path = f"{tmp_path}/input/frame0_4spp.exr"
+    layers = U.ReadBuffers(path).layers
+    for name in ("default", "diffuse", "specular"):
+        layers[name][:, :30] = 0                 # the left half is black
+    U.WriteBuffers(path, layers)
+    data = U.ConvertExrToTensor(path, f"{tmp_path}/gt/frame0.exr")
+    config = tiny_config(tmp_path, numPatchSamples=40)
+    patches, counts = U.SamplePatches(data, layers, config, np.random.default_rng(1))
+    assert counts["black"] > 0 and counts["kept"] == len(patches) == counts["drawn"] - counts["black"]
+    assert all(np.any(data["finalInput"][y:y + 13, x:x + 13]) for y, x in (p["position"] for p in patches))
+    kept_all, _ = U.SamplePatches(data, layers, config.replace(discardBlackPatches=False), np.random.default_rng(1))
+    assert len(kept_all) == counts["drawn"]
+
+
+# --- TFRecords ---------------------------------------------------------------------------------
+
+def test_records_round_trip_to_the_frame_features(records, tmp_path):
+    config = records
+    sidecar = json.load(open(U.SidecarPath(config.outputDir, config.dataName)))
+    assert sidecar["counts"]["frames"] == 3 and len(sidecar["shards"]) == 2
+    assert sidecar["features"]["diffInput"] == [13, 13, 27] and sidecar["config"]["patchSize"] == 13
+    dataset, _ = U.InputExr(config.outputDir, config, training=False, batchSize=1)
+    frames = {f["id"]: f for shard in sidecar["shards"] for f in shard["frames"]}
+    seen = 0
+    for batch in dataset:
+        frame = frames[int(batch["frame"][0])]
+        data = U.ConvertExrToTensor(f"{tmp_path}/input/{frame['noisy']}", f"{tmp_path}/gt/{frame['reference']}")
+        y, x = batch["position"][0].numpy()
+        np.testing.assert_array_equal(batch["diffInput"][0], data["diffInput"][y:y + 13, x:x + 13])
+        np.testing.assert_array_equal(batch["specInput"][0], data["specInput"][y:y + 13, x:x + 13])
+        np.testing.assert_array_equal(batch["specGt"][0], data["specGt"][y + 2:y + 11, x + 2:x + 11])
+        seen += 1
+    assert seen == sidecar["counts"]["patches"] == sum(f["kept"] for f in frames.values())
+
+
+def test_reader_refuses_records_of_other_settings(records):
+    for change in (dict(patchSize=15), dict(specularVarianceMode="delta"), dict(reconPatchSize=3)):
+        with pytest.raises(U.RecordsError, match=r"TrainData\.json: the records were made with other settings"):
+            U.InputExr(records.outputDir, records.replace(**change))
+
+
+def test_interrupted_record_writing_resumes_to_the_same_records(tmp_path, monkeypatch):
+    write_frames(tmp_path, count=5)
+    whole = tiny_config(tmp_path, outputDir=f"{tmp_path}/whole")
+    U.GenerateTrainingData(whole, framesPerShard=2, progress=False)
+
+    config = tiny_config(tmp_path, outputDir=f"{tmp_path}/resumed")
+    real, calls = U.ConvertExrToTensor, []
+
+    def dies_on_the_fourth_frame(*args, **kwargs):
+        calls.append(args[0])
+        if len(calls) == 4:
+            raise KeyboardInterrupt("killed")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(U, "ConvertExrToTensor", dies_on_the_fourth_frame)
+    with pytest.raises(KeyboardInterrupt):
+        U.GenerateTrainingData(config, framesPerShard=2, progress=False)
+    names = sorted(os.listdir(config.outputDir))
+    assert names == ["TrainData.json", "TrainData_00000.tfrecord.gz"]   # one complete shard, nothing partial
+    monkeypatch.setattr(U, "ConvertExrToTensor", real)
+    U.GenerateTrainingData(config, framesPerShard=2, progress=False)
+    for name in sorted(os.listdir(whole.outputDir)):
+        if name.endswith(".gz"):
+            a = [r.numpy() for r in tf.data.TFRecordDataset(f"{whole.outputDir}/{name}", compression_type="GZIP")]
+            b = [r.numpy() for r in tf.data.TFRecordDataset(f"{config.outputDir}/{name}", compression_type="GZIP")]
+            assert a == b, name
+    assert json.load(open(f"{config.outputDir}/TrainData.json"))["counts"] == \
+        json.load(open(f"{whole.outputDir}/TrainData.json"))["counts"]
+
+
+def test_truncated_and_corrupted_records_name_the_file(records):
+    files, _ = U.RecordFiles(records.outputDir, records.dataName, records)
+    with open(files[0], "r+b") as f:
+        data = f.read()
+        f.seek(len(data) // 2)
+        f.write(bytes(b ^ 0xFF for b in data[len(data) // 2:len(data) // 2 + 64]))   # same size, bad bytes
+    with pytest.raises(U.RecordsError, match=os.path.basename(files[0]) + ": corrupted TFRecord file"):
+        U.CheckRecordFiles(files)
+    with pytest.raises(U.RecordsError, match=os.path.basename(files[0]) + ": corrupted"):
+        denoiser.train(records, progress=False)
+    with open(files[1], "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(U.RecordsError, match=os.path.basename(files[1]) + r": 100 bytes, the sidecar says"):
+        U.RecordFiles(records.outputDir, records.dataName, records)
+
+
+def test_reference_pairing(tmp_path):
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "gt" / "a_0001.exr").write_bytes(b"")
+    (tmp_path / "gt" / "b_16spp.exr").write_bytes(b"")
+    assert U.ReferenceFor("x/a_0001_16spp.exr", str(tmp_path / "gt")).endswith("gt/a_0001.exr")
+    assert U.ReferenceFor("x/b_16spp.exr", str(tmp_path / "gt")).endswith("gt/b_16spp.exr")
+    with pytest.raises(U.BufferFileError, match="c_4spp.exr: no reference"):
+        U.ReferenceFor("x/c_4spp.exr", str(tmp_path / "gt"))
+
+
+# --- training ----------------------------------------------------------------------------------
+
+def weights_of(trainer):
+    return [v.numpy() for v in trainer.model.weights]
+
+
+def test_a_few_steps_lower_the_loss_on_a_fixed_batch(records):
+    trainer = denoiser.Trainer(records.replace(learningRate=3e-3))
+    batch = next(iter(U.InputExr(records.outputDir, records, training=False, batchSize=4)[0]))
+    first = [float(x) for x in trainer._component_step(batch)]
+    for _ in range(30):
+        last = [float(x) for x in trainer._component_step(batch)]
+    assert last[0] < 0.7 * first[0] and last[1] < 0.9 * first[1]
+    before = last[2]
+    for _ in range(10):
+        final = float(trainer._fine_tune_step(batch)[2])
+    assert final < before
+
+
+def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
+    whole = denoiser.train(records.replace(checkpointDir=records.checkpointDir + "_whole"), progress=False)
+    reference = denoiser.Trainer(records)  # a fresh model, to compare against the exported weights
+    reference.model.load_weights(whole["weights"])
+
+    first = denoiser.train(records, progress=False, stop_after_steps=4)
+    assert first["steps"] == 4 and "weights" not in first
+    resumed = denoiser.train(records, progress=False)   # a new Trainer, restored from the checkpoint
+    assert resumed["steps"] == whole["steps"] == 9
+    again = denoiser.Trainer(records)
+    again.model.load_weights(resumed["weights"])
+    for a, b in zip(weights_of(reference), weights_of(again)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    assert os.path.exists(f"{records.checkpointDir}/logs") and os.path.exists(f"{records.checkpointDir}/training.json")
+    config = Config.load(f"{records.checkpointDir}/model.config.json")
+    assert config == records
+
+
+def test_killed_training_process_resumes_to_the_same_weights(records):
+    """A real SIGKILL in the middle of a run (no chance to save), then the same command again."""
+    flags_ = [f"--{k}={v}" for k, v in dict(TINY, outputDir=records.outputDir, numIterations=30,
+                                               fineTuneIterations=6, checkpointEvery=4).items()]
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    run_dir = records.checkpointDir + "_killed"
+    command = [sys.executable, "denoiser.py", "--mode=train", f"--checkpointDir={run_dir}"] + flags_
+    process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    checkpoints = run_dir + "/checkpoints"
+    saved = lambda: os.path.isdir(checkpoints) and any(n.startswith("ckpt-8") for n in os.listdir(checkpoints))  # noqa: E731
+    deadline = time.time() + 120
+    while time.time() < deadline and not saved() and process.poll() is None:
+        time.sleep(0.05)
+    assert saved(), process.stderr.read().decode()[-2000:] if process.poll() is not None else "no checkpoint in 120 s"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not os.path.exists(f"{run_dir}/model.weights.h5")
+    result = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    uninterrupted = subprocess.run([sys.executable, "denoiser.py", "--mode=train",
+                                    f"--checkpointDir={run_dir}_whole"] + flags_,
+                                   cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert uninterrupted.returncode == 0, uninterrupted.stderr[-2000:]
+    a, b = denoiser.Trainer(records), denoiser.Trainer(records)
+    a.model.load_weights(f"{run_dir}/model.weights.h5")
+    b.model.load_weights(f"{run_dir}_whole/model.weights.h5")
+    for x, y in zip(weights_of(a), weights_of(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
+    trainer = denoiser.Trainer(records)
+    dataset, _ = U.InputExr(records.outputDir, records)
+    trainer.train(dataset, progress=False, stop_after_steps=3)
+    good = trainer.manager.latest_checkpoint
+    poisoned = dataset.map(lambda b: {**b, "diffGt": b["diffGt"] * np.float32(np.nan)})
+    with pytest.raises(denoiser.TrainingError, match=r"non-finite loss at step 3 .* last good checkpoint is .*ckpt-3"):
+        trainer.train(poisoned, progress=False)
+    assert trainer.manager.latest_checkpoint == good
+
+
+def test_run_folder_of_another_architecture_is_refused(records):
+    denoiser.prepare_run_folder(records)
+    with pytest.raises(denoiser.TrainingError, match="--numKernels=8 vs 16"):
+        denoiser.prepare_run_folder(records.replace(numKernels=16))
+
+
+DISTRIBUTED_SCRIPT = r"""
+import sys, numpy as np, tensorflow as tf
+cpu = tf.config.list_physical_devices("CPU")[0]
+tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * 2)
+sys.path.insert(0, sys.argv[1])
+import denoiser, utilities as U
+from initialize import Config
+config = Config.load(sys.argv[2])
+batch = next(iter(U.InputExr(config.outputDir, config, training=False, batchSize=2)[0]))
+batch = {k: v for k, v in batch.items() if k not in ("frame", "position")}
+results = []
+for strategy in (denoiser.make_strategy(), tf.distribute.get_strategy()):
+    tf.keras.utils.set_random_seed(0)
+    trainer = denoiser.Trainer(config, strategy)
+    if trainer.distributed:
+        data = strategy.experimental_distribute_dataset(tf.data.Dataset.from_tensors(batch).repeat())
+        batches = iter(data)
+    else:
+        batches = iter(tf.data.Dataset.from_tensors(batch).repeat())
+    for step in range(3):
+        trainer._component_step(next(batches))
+    trainer._fine_tune_step(next(batches))
+    results.append((trainer.replicas, [v.numpy() for v in trainer.model.weights]))
+assert results[0][0] == 2 and results[1][0] == 1, [r[0] for r in results]
+for a, b in zip(results[0][1], results[1][1]):
+    np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+print("OK")
+"""
+
+
+def test_mirrored_training_on_two_cpu_devices_equals_one_device(records, tmp_path):
+    config_path = str(tmp_path / "config.json")
+    records.save(config_path)
+    script = tmp_path / "distributed.py"
+    script.write_text(DISTRIBUTED_SCRIPT)
+    result = subprocess.run([sys.executable, str(script), ROOT, config_path], capture_output=True, text=True,
+                            timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 0 and "OK" in result.stdout, result.stderr[-3000:]
+
+
+# --- evaluation --------------------------------------------------------------------------------
+
+@pytest.fixture
+def tiny_model(tmp_path):
+    config = tiny_config(tmp_path, checkpointDir=str(tmp_path / "model"))
+    trainer = denoiser.Trainer(config)
+    rng = np.random.default_rng(0)
+    for v in trainer.model.weights:   # random biases too, so every output pixel differs
+        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+    return trainer.model, config, trainer.export()
+
+
+@pytest.mark.parametrize("size", [(37, 23), (9, 41), (1, 30)])
+def test_tiled_equals_untiled_and_keeps_the_size(tiny_model, size):
+    model, config, _ = tiny_model
+    data = U.MakeNetworkInputs(random_layers(*size, seed=5))
+    whole = denoiser.DenoiseImage(model, config, data, tileSize=1000)
+    tiled = denoiser.DenoiseImage(model, config, data, tileSize=8)
+    assert whole["tiles"] == 1 and tiled["tiles"] > 1
+    for key in ("diffuse", "specular", "default"):
+        assert tiled[key].shape == size + (3,)
+        np.testing.assert_allclose(tiled[key], whole[key], rtol=1e-5, atol=1e-6)
+    assert np.all(np.isfinite(tiled["default"]))
+    assert config.receptiveRadius == 3 * 1 + 2
+
+
+def test_untiled_output_equals_the_network_on_the_padded_image(tiny_model):
+    """The tiling is checked against a direct computation, not only against itself."""
+    model, config, _ = tiny_model
+    data = U.MakeNetworkInputs(random_layers(20, 17, seed=6))
+    m = config.receptiveRadius
+    padded = {k: np.pad(data[k], ((m, m), (m, m), (0, 0)), mode="symmetric")[None] for k in ("diffInput", "specInput", "albedo")}
+    direct = model({k: tf.constant(v) for k, v in padded.items()})
+    h = config.reconPatchSize // 2
+    crop = lambda t: t.numpy()[0, m - h:m - h + 20, m - h:m - h + 17]  # noqa: E731
+    result = denoiser.DenoiseImage(model, config, data, tileSize=8)
+    np.testing.assert_allclose(result["diffuse"], crop(direct["diffuse"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(result["default"], crop(direct["final"]), rtol=1e-5, atol=1e-5)
+
+
+def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, tmp_path):
+    model, config, weights = tiny_model
+    layers = random_layers(24, 30, seed=7)
+    layers["specular"][:] = 0
+    layers["default"] = layers["diffuse"].copy()
+    U.WriteBuffers(f"{tmp_path}/noisy.exr", layers)
+    U.WriteBuffers(f"{tmp_path}/ref.exr", layers)
+    report = denoiser.evaluate(f"{tmp_path}/noisy.exr", f"{tmp_path}/out/den.exr", weights, f"{tmp_path}/ref.exr",
+                               tileSize=16)
+    saved = json.load(open(f"{tmp_path}/out/den.json"))
+    assert saved["skippedComponents"] == ["specular"] == report["skippedComponents"]
+    assert set(saved["seconds"]) == {"features", "network", "total"}
+    assert saved["tiling"] == {"tileSize": 16, "overlap": 5, "tiles": 4, "tileInputShape": [26, 26]}
+    out = U.ReadBuffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
+    assert out.shape == (24, 30) and not np.any(out.layers["specular"])
+    np.testing.assert_allclose(out.layers["default"], out.layers["diffuse"], rtol=1e-6)
+    assert saved["metrics"]["denoised"]["relMSE"] == pytest.approx(metrics.relmse(out.layers["default"], layers["default"]))
+    assert saved["metrics"]["noisy"]["relMSE"] == 0
+    import matplotlib.image
+    assert matplotlib.image.imread(f"{tmp_path}/out/den.png").shape[:2] == (24, 30)
+
+
+def test_weights_of_another_architecture_give_a_clear_error(tiny_model, tmp_path):
+    _, config, weights = tiny_model
+    other = str(tmp_path / "other.weights.h5")
+    os.link(weights, other)
+    config.replace(numKernels=4).save(denoiser.config_path_for_weights(other))
+    with pytest.raises(ValueError, match="other.weights.h5: cannot be loaded into the KPCN"):
+        denoiser.load_model(other)
+    with pytest.raises(ValueError, match="no config beside the weights"):
+        os.link(weights, str(tmp_path / "bare.weights.h5"))
+        denoiser.load_model(str(tmp_path / "bare.weights.h5"))
+
+
+def test_cli_evaluate_without_input_gives_one_line():
+    result = subprocess.run([sys.executable, "denoiser.py", "--mode=evaluate"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=120, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 1 and "needs --input" in result.stderr and "Traceback" not in result.stderr
