@@ -351,52 +351,68 @@ def load_model(weights: str) -> tuple[kpcn.Denoiser, Config]:
     return denoiser, config
 
 
-def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, data: dict[str, np.ndarray],
+def reflect_index(index: np.ndarray, size: int) -> np.ndarray:
+    """Symmetric (edge-repeating) reflection of any integer index into [0, size), as np.pad's
+    'symmetric' mode, also for pads wider than the image (the reflection repeats)."""
+    period = 2 * size
+    index = np.mod(index, period)
+    return np.where(index >= size, period - 1 - index, index)
+
+
+def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.ndarray],
                  tileSize: int | None = None) -> dict:
     """Denoise a whole image of any size, tile by tile.
 
-    data: MakeNetworkInputs output (diffInput, specInput [H, W, 27], albedo [H, W, 3]).
-    The inputs are padded by reflection with m = config.receptiveRadius pixels (28 by default) on
-    every side; each output tile is computed from its input tile grown by m, which holds every pixel
-    the output depends on, so the tiled result equals the untiled one. All tiles have one shape
-    (edge tiles padded further), so the network is traced once. A component whose noisy colour
-    is zero everywhere is not run; its output is zero.
-    Returns {"diffuse", "specular" (transformed spaces), "default" (linear) H x W x 3 float32,
-             "skipped": [components], "tiles": count, "tileShape": (h, w), "networkSeconds"}.
+    layers: the noisy buffer file's layers (ReadBuffers). The image is extended on every side by
+    m = config.receptiveRadius pixels (28 by default) of symmetric reflection. Each output tile
+    is computed from its input window grown by m, which holds every pixel the output depends on,
+    so the tiled result equals the untiled one. The features of each window come from
+    utilities.MakeNetworkInputs on the window's buffers cut one pixel larger at the top and left
+    (for the gradients, then dropped) with the whole image's depth scale: the same function and
+    the same values as for training patches, and no whole-image feature arrays (27 channels x 2
+    per pixel), so memory beyond the buffers is bounded by the tile size. All windows have one
+    shape, so the network is traced once. A component whose noisy buffer is zero everywhere is not
+    run; its output is zero.
+    Returns {"diffuse", "specular" (transformed spaces), "diffuseLinear", "specularLinear",
+             "default" (linear), each H x W x 3 float32; "skipped": [components], "tiles",
+             "tileShape" (window h, w), "featureSeconds", "networkSeconds"}.
     """
-    height, width = data["diffInput"].shape[:2]
-    m, half = config.receptiveRadius, config.reconPatchSize // 2
+    height, width = layers["diffuse"].shape[:2]
+    m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
     tile = tileSize or config.tileSize
     tile_h, tile_w = min(tile, height), min(tile, width)
     rows, cols = math.ceil(height / tile_h), math.ceil(width / tile_w)
-    pad = lambda a: np.pad(a, ((m, m + rows * tile_h - height), (m, m + cols * tile_w - width), (0, 0)),  # noqa: E731
-                           mode="symmetric")
-    c = config.outputChannels
-    components = {"diffuse": ("diffInput", denoiser.diffuseNetwork), "specular": ("specInput", denoiser.specularNetwork)}
-    out, skipped, seconds = {}, [], 0.0
-    for name, (key, network) in components.items():
-        if not np.any(data[key][..., :c]):
-            out[name] = np.zeros((height, width, c), np.float32)
-            skipped.append(name)
-            continue
-        padded = pad(data[key])
-        run = _tile_function(network, config)
-        result = np.zeros((rows * tile_h, cols * tile_w, c), np.float32)
+    max_depth = utilities.MaxDepth(layers["depth"])
+    networks = {"diffuse": ("diffInput", denoiser.diffuseNetwork),
+                "specular": ("specInput", denoiser.specularNetwork)}
+    skipped = [name for name in networks if not np.any(np.nan_to_num(layers[name], nan=0, posinf=0, neginf=0))]
+    out = {name: np.zeros((height, width, c), np.float32) for name in networks}
+    albedo = np.zeros((height, width, c), np.float32)
+    feature_seconds = network_seconds = 0.0
+    for y, x in [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]:
         start = time.perf_counter()
-        for y, x in [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]:
-            window = padded[y:y + tile_h + 2 * m, x:x + tile_w + 2 * m][None]
-            valid = run(tf.constant(window)).numpy()[0]          # (tile + 2m - 2 half) per side
-            result[y:y + tile_h, x:x + tile_w] = valid[m - half:m - half + tile_h, m - half:m - half + tile_w]
-        seconds += time.perf_counter() - start
-        out[name] = result[:height, :width]
-    albedo = data["albedo"].astype(np.float64)
-    diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo)
+        row_index = reflect_index(np.arange(y - m - 1, y + tile_h + m), height)
+        col_index = reflect_index(np.arange(x - m - 1, x + tile_w + m), width)
+        window = {name: layers[name][np.ix_(row_index, col_index)] for name in utilities.REQUIRED_NOISY_LAYERS}
+        features = utilities.MakeNetworkInputs(window, config.specularVarianceMode, maxDepth=max_depth)
+        h, w = min(tile_h, height - y), min(tile_w, width - x)
+        albedo[y:y + h, x:x + w] = features["albedo"][1 + m:1 + m + h, 1 + m:1 + m + w]
+        feature_seconds += time.perf_counter() - start
+        start = time.perf_counter()
+        for name, (key, network) in networks.items():
+            if name in skipped:
+                continue
+            valid = _tile_function(network, config)(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
+            out[name][y:y + h, x:x + w] = valid[m - half:m - half + h, m - half:m - half + w]
+        network_seconds += time.perf_counter() - start
+    diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
     specular_linear = utilities.ExpTransform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
     f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
     return {"diffuse": out["diffuse"], "specular": out["specular"],
             "diffuseLinear": f32(diffuse_linear), "specularLinear": f32(specular_linear),
             "default": f32(diffuse_linear + specular_linear), "skipped": skipped,
-            "tiles": rows * cols, "tileShape": (tile_h + 2 * m, tile_w + 2 * m), "networkSeconds": seconds}
+            "tiles": rows * cols, "tileShape": (tile_h + 2 * m, tile_w + 2 * m),
+            "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
 
 
 _TILE_FUNCTIONS: dict = {}
@@ -430,9 +446,8 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
         denoiser, config = load_model(weights)
     start = time.perf_counter()
     noisy = utilities.ReadBuffers(input_path)
-    data = utilities.MakeNetworkInputs(noisy.layers, config.specularVarianceMode)
-    features_seconds = time.perf_counter() - start
-    result = DenoiseImage(denoiser, config, data, tileSize)
+    read_seconds = time.perf_counter() - start
+    result = DenoiseImage(denoiser, config, noisy.layers, tileSize)
     base = os.path.splitext(output_path)[0]
     os.makedirs(os.path.dirname(os.path.abspath(output_path)), exist_ok=True)
     utilities.WriteBuffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
@@ -448,7 +463,8 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
         "skippedComponents": result["skipped"],
         "nonFiniteInputValues": noisy.nonfinite,
-        "seconds": {"features": features_seconds, "network": result["networkSeconds"]},
+        "seconds": {"read": read_seconds, "features": result["featureSeconds"],
+                    "network": result["networkSeconds"]},
     }
     if reference_path:
         reference = utilities.ReadBuffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS)

@@ -265,13 +265,22 @@ def SpecularVariance(specular_variance: np.ndarray, specular: np.ndarray, mode: 
     return specular_variance / scale ** 2
 
 
-def NormalizeDepth(depth: np.ndarray, depth_variance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def MaxDepth(depth: np.ndarray) -> float:
+    """max_image(max(depth, 0)), ignoring non-finite values (the depth normalisation's scale)."""
+    depth = _finite_float64(depth)
+    return float(np.maximum(depth, 0).max()) if depth.size else 0.0
+
+
+def NormalizeDepth(depth: np.ndarray, depth_variance: np.ndarray,
+                   max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Depth divided by the image's maximum depth, and its variance by the maximum squared.
 
     d = max(depth, 0) / max_image(depth), 0 where the maximum is 0. Both H x W x 1.
+    max_depth: the whole image's maximum (MaxDepth) when `depth` is a tile of it.
     """
     depth = np.maximum(depth, 0)
-    max_depth = float(depth.max()) if depth.size else 0.0
+    if max_depth is None:
+        max_depth = float(depth.max()) if depth.size else 0.0
     if max_depth <= 0:
         return np.zeros_like(depth), np.zeros_like(depth_variance)
     return depth / max_depth, depth_variance / max_depth ** 2
@@ -287,8 +296,14 @@ def _to_float32(array: np.ndarray) -> np.ndarray:
     return np.clip(array, -_FLOAT32_MAX, _FLOAT32_MAX).astype(np.float32)
 
 
-def MakeNetworkInputs(layers: dict[str, np.ndarray], specularVarianceMode: str = "paper") -> dict[str, np.ndarray]:
+def MakeNetworkInputs(layers: dict[str, np.ndarray], specularVarianceMode: str = "paper",
+                      maxDepth: float | None = None) -> dict[str, np.ndarray]:
     """The network inputs of eq. 6 from the layers of a noisy buffer file.
+
+    Every channel is per pixel except the gradients (CalcGrad: the pixel above and to the left)
+    and the depth scale (the image's maximum depth). A tile of an image therefore gets the
+    image's features when it is cut one pixel larger at the top and left (that row and column
+    are then dropped) and `maxDepth` is the image's MaxDepth; whole-image evaluation does that.
 
     Returns float32 arrays:
       diffInput, specInput: H x W x 27 in the SPEC section 2 order (INPUT_CHANNEL_LAYOUT);
@@ -299,7 +314,7 @@ def MakeNetworkInputs(layers: dict[str, np.ndarray], specularVarianceMode: str =
     # ReadBuffers has already zeroed non-finite values of files; arrays from elsewhere get the same.
     f64 = {name: _finite_float64(layers[name]) for name in REQUIRED_NOISY_LAYERS}
     albedo = np.maximum(f64["albedo"], 0)  # a negative albedo is not physical; it could cancel eps
-    depth, depth_variance = NormalizeDepth(f64["depth"], f64["depthVariance"])
+    depth, depth_variance = NormalizeDepth(f64["depth"], f64["depthVariance"], maxDepth)
     shared = [
         CalcGrad(f64["normal"]), f64["normalVariance"],
         CalcGrad(depth), depth_variance,

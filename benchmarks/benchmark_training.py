@@ -9,10 +9,12 @@ Evaluation: DenoiseImage on a synthetic image at the default tile size; prints s
 peak resident memory of the process (target: < 4 GB for any image size; tiles bound it).
 
 Usage: python benchmarks/benchmark_training.py [--steps=40] [--precision=mixed_bfloat16] [--evalSize=1024]
+       [--evalTiles=256,512]
 """
 
 import argparse
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -43,7 +45,12 @@ def main():
     parser.add_argument("--steps", type=int, default=40, help="measured steps per phase (after 5 warm-up)")
     parser.add_argument("--precision", default="mixed_bfloat16")
     parser.add_argument("--evalSize", type=int, default=1024)
+    parser.add_argument("--evalTiles", default="256,512")
+    parser.add_argument("--evalTile", type=int, default=256)
+    parser.add_argument("--evalOnly", action="store_true")
     args = parser.parse_args()
+    if args.evalOnly:
+        return evaluate_only(args)
 
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(4):
@@ -73,17 +80,29 @@ def main():
                   f"{100 * summary['dataWaitSeconds'] / seconds:.1f}% of the time (target >= 7 patches/s; "
                   f"filling the shuffle buffer first took {summary['dataStartSeconds']:.1f} s)")
 
-        size = args.evalSize
-        layers = random_layers(size, size, seed=9)
-        data = utilities.MakeNetworkInputs(layers)
-        before = peak_rss_gb()
-        start = time.perf_counter()
-        result = denoiser.DenoiseImage(trainer.model, config, data)
-        seconds = time.perf_counter() - start
-        print(f"evaluation {size}x{size}, tile {config.tileSize} (+{config.receptiveRadius} px overlap, "
-              f"{result['tiles']} tiles): {seconds:.1f} s ({seconds / (size * size / 1e6):.1f} s/Mpx), "
-              f"peak resident memory {peak_rss_gb():.2f} GB (before evaluation {before:.2f} GB; target < 4)")
+    # Evaluation in fresh processes, so the peak memory is that of evaluation alone.
+    for tile in args.evalTiles.split(","):
+        result = subprocess.run([sys.executable, __file__, "--evalOnly", f"--evalSize={args.evalSize}",
+                                 f"--evalTile={tile}", f"--precision={args.precision}"],
+                                capture_output=True, text=True)
+        print(result.stdout.strip() or result.stderr[-2000:])
 
+
+def evaluate_only(args):
+    import model as kpcn
+    size = args.evalSize
+    config = Config.defaults(precision=args.precision, tileSize=args.evalTile)
+    model = kpcn.Denoiser(config)
+    layers = random_layers(size, size, seed=9)
+    before = peak_rss_gb()
+    denoiser.DenoiseImage(model, config, layers)        # traces the tile function
+    start = time.perf_counter()
+    result = denoiser.DenoiseImage(model, config, layers)
+    seconds = time.perf_counter() - start
+    print(f"evaluation {size}x{size}, tile {config.tileSize} (+{config.receptiveRadius} px overlap, "
+          f"{result['tiles']} tiles): {seconds:.1f} s ({seconds / (size * size / 1e6):.1f} s/Mpx), "
+          f"peak resident memory {peak_rss_gb():.2f} GB ({before:.2f} GB with the model and the buffers; "
+          f"target < 4)")
 
 if __name__ == "__main__":
     main()

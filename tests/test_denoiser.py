@@ -320,12 +320,19 @@ def tiny_model(tmp_path):
     return trainer.model, config, trainer.export()
 
 
+def test_reflect_index_is_numpy_symmetric_padding():
+    for size in (1, 2, 5):
+        values = np.arange(size)
+        padded = np.pad(values, (13, 17), mode="symmetric")
+        np.testing.assert_array_equal(values[denoiser.reflect_index(np.arange(-13, size + 17), size)], padded)
+
+
 @pytest.mark.parametrize("size", [(37, 23), (9, 41), (1, 30)])
 def test_tiled_equals_untiled_and_keeps_the_size(tiny_model, size):
     model, config, _ = tiny_model
-    data = U.MakeNetworkInputs(random_layers(*size, seed=5))
-    whole = denoiser.DenoiseImage(model, config, data, tileSize=1000)
-    tiled = denoiser.DenoiseImage(model, config, data, tileSize=8)
+    layers = random_layers(*size, seed=5)
+    whole = denoiser.DenoiseImage(model, config, layers, tileSize=1000)
+    tiled = denoiser.DenoiseImage(model, config, layers, tileSize=8)
     assert whole["tiles"] == 1 and tiled["tiles"] > 1
     for key in ("diffuse", "specular", "default"):
         assert tiled[key].shape == size + (3,)
@@ -337,13 +344,17 @@ def test_tiled_equals_untiled_and_keeps_the_size(tiny_model, size):
 def test_untiled_output_equals_the_network_on_the_padded_image(tiny_model):
     """The tiling is checked against a direct computation, not only against itself."""
     model, config, _ = tiny_model
-    data = U.MakeNetworkInputs(random_layers(20, 17, seed=6))
+    layers = random_layers(20, 17, seed=6)
+    layers["depth"][3, 4] = 100.0                     # the depth scale must be the image's
     m = config.receptiveRadius
-    padded = {k: np.pad(data[k], ((m, m), (m, m), (0, 0)), mode="symmetric")[None] for k in ("diffInput", "specInput", "albedo")}
-    direct = model({k: tf.constant(v) for k, v in padded.items()})
+    # The definition: reflect the buffers by m (one more pixel at the top and left for the
+    # gradients), features of the whole padded image, drop that row and column, the network.
+    padded_layers = {k: np.pad(v, ((m + 1, m), (m + 1, m), (0, 0)), mode="symmetric") for k, v in layers.items()}
+    data = U.MakeNetworkInputs(padded_layers)
+    direct = model({k: tf.constant(data[k][None, 1:, 1:]) for k in ("diffInput", "specInput", "albedo")})
     h = config.reconPatchSize // 2
     crop = lambda t: t.numpy()[0, m - h:m - h + 20, m - h:m - h + 17]  # noqa: E731
-    result = denoiser.DenoiseImage(model, config, data, tileSize=8)
+    result = denoiser.DenoiseImage(model, config, layers, tileSize=8)
     np.testing.assert_allclose(result["diffuse"], crop(direct["diffuse"]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(result["default"], crop(direct["final"]), rtol=1e-5, atol=1e-5)
 
@@ -359,7 +370,7 @@ def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, t
                                tileSize=16)
     saved = json.load(open(f"{tmp_path}/out/den.json"))
     assert saved["skippedComponents"] == ["specular"] == report["skippedComponents"]
-    assert set(saved["seconds"]) == {"features", "network", "total"}
+    assert set(saved["seconds"]) == {"read", "features", "network", "total"}
     assert saved["tiling"] == {"tileSize": 16, "overlap": 5, "tiles": 4, "tileInputShape": [26, 26]}
     out = U.ReadBuffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
     assert out.shape == (24, 30) and not np.any(out.layers["specular"])
