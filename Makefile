@@ -5,12 +5,17 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test llvm native benchmark benchmark-renderer contact-sheet clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train results clean-venv
 
 $(STAMP): requirements.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
 	touch $(STAMP)
+
+# The main job: render a built-in scene (a family the model was not trained on), denoise it with
+# the shipped weights, compare with the reference and Open Image Denoise (out/demo/).
+demo: $(STAMP) llvm native
+	$(PY) demo.py
 
 llvm:
 	@scripts/ensure_libllvm19.sh > /dev/null
@@ -38,3 +43,32 @@ contact-sheet: $(STAMP) llvm
 
 clean-venv:
 	rm -rf $(VENV)
+
+# --- The shipped model's data, training and results (issue 7) ---------------------------------
+TRAIN_FAMILIES := cornell,studio,caustics,textured,clutter
+train-data: $(STAMP) llvm
+	$(PY) make_dataset.py --outputDir=data/train --families=$(TRAIN_FAMILIES) --variants=8 --firstVariant=0 \
+		--spp=4,8,16,32,64 --referenceSpp=1024 --width=256 --height=256
+
+# Held-out variants of the training families, and the gallery family, never used in training.
+test-data: $(STAMP) llvm
+	$(PY) make_dataset.py --outputDir=data/test --families=$(TRAIN_FAMILIES) --variants=2 --firstVariant=100 \
+		--spp=4,16,64 --referenceSpp=1024 --width=256 --height=256
+	$(PY) make_dataset.py --outputDir=data/test --families=gallery --variants=3 --firstVariant=0 \
+		--spp=4,16,64 --referenceSpp=1024 --width=256 --height=256
+
+records: $(STAMP) train-data test-data
+	$(PY) denoiser.py --mode=data --inputDir=data/train/input --gtDir=data/train/gt --outputDir=data/records
+	$(PY) denoiser.py --mode=data --inputDir=data/test/input --gtDir=data/test/gt --outputDir=data/val_records \
+		--numPatchSamples=4
+
+# Resumable: the same command continues from runs/kpcn/checkpoints.
+TRAIN_FLAGS := --learningRate=1e-4 --fineTuneLearningRate=1e-5 --numIterations=7000 --fineTuneIterations=1200 \
+	--validationEvery=500 --checkpointEvery=250 --summaryEvery=25
+train: $(STAMP) native
+	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
+		--checkpointDir=runs/kpcn $(TRAIN_FLAGS)
+
+results: $(STAMP) llvm native
+	$(PY) compare.py --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 --output=docs/results
+	$(PY) compare.py --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing

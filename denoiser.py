@@ -321,8 +321,11 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
         files, _ = utilities.RecordFiles(config.outputDir, config.dataName, config)
         utilities.CheckRecordFiles(files)   # raises RecordsError naming the corrupted file
         raise utilities.RecordsError(f"{config.outputDir}: corrupted TFRecords ({e.message.splitlines()[0]})") from e
-    if summary["steps"] >= trainer.total_steps():
-        summary["weights"] = trainer.export()
+    # Export whenever training made progress, so a time-limited run also leaves usable weights;
+    # training.json says whether the schedule is complete.
+    summary["complete"] = summary["steps"] >= trainer.total_steps()
+    summary["phase"] = 1 if summary["steps"] <= config.numIterations else 2
+    summary["weights"] = trainer.export()
     write_text_atomic(os.path.join(config.checkpointDir, "training.json"),
                       json.dumps({k: v for k, v in summary.items() if k != "losses"}
                                  | {"losses": dict(zip(("diffuse", "specular", "final"), summary["losses"]))},

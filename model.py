@@ -21,6 +21,11 @@ from weighted_average import crop_to_valid, softmax_weighted_average
 # Largest log-space specular value whose exp is finite in float32 (exp(88) = 1.7e38); only an
 # unconstrained DPCN output can reach it, a KPCN output is a convex combination of its inputs.
 MAX_LOG_SPECULAR = 88.0
+# Network inputs are clamped to +-this inside FeedForward (stability guard, not in the paper): with
+# |input| <= 1e10 nine layers of fan-in 2500 cannot overflow float32/bfloat16 for weights of the
+# size training produces, so a float32-max firefly or variance cannot turn into Inf - Inf = NaN.
+# The colour the kernels are applied to is not clamped. Typical inputs are far below it.
+MAX_NETWORK_INPUT = 1e10
 
 
 def FeedForward(config: Config, name: str) -> keras.Model:
@@ -33,7 +38,7 @@ def FeedForward(config: Config, name: str) -> keras.Model:
     """
     policy = keras.mixed_precision.dtype_policy()
     inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
-    x = inputs
+    x = keras.ops.clip(inputs, -MAX_NETWORK_INPUT, MAX_NETWORK_INPUT)
     widths = config.layers[1:]
     network_seed = zlib.crc32(f"{config.seed}/{name}".encode()) & 0x7FFFFFF
     for index, width in enumerate(widths):

@@ -60,9 +60,16 @@ def libllvm_path() -> str:
 
 
 def mitsuba():
-    """Import Mitsuba with the LLVM variant (once), pointing drjit at LLVM 19 first."""
+    """Import Mitsuba with the LLVM variant (once), pointing drjit at LLVM 19 first.
+
+    In a process that also uses TensorFlow, call this before TensorFlow is imported."""
     global _mitsuba
     if _mitsuba is None:
+        if "tensorflow" in sys.modules:
+            # TensorFlow's own LLVM symbols break drjit's LLVM backend when TF is loaded first
+            # (the process dies in the first render); loading Mitsuba first works.
+            raise RenderError("Mitsuba must be initialised before TensorFlow is imported: call "
+                              "render.mitsuba() before importing tensorflow (or denoiser/model)")
         os.environ["DRJIT_LIBLLVM_PATH"] = libllvm_path()
         import mitsuba as mi
         mi.set_variant(VARIANT)

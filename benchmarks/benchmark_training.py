@@ -22,13 +22,11 @@ import time
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "tests"))
 
-import numpy as np  # noqa: E402
 
 import denoiser  # noqa: E402
 import utilities  # noqa: E402
-from conftest import random_layers  # noqa: E402
+from stability import random_layers  # noqa: E402
 from initialize import Config  # noqa: E402
 
 

@@ -3,7 +3,6 @@
 import os
 import sys
 
-import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -12,26 +11,12 @@ if ROOT not in sys.path:
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
+from stability import random_layers  # noqa: E402,F401  (every SPEC layer, random but plausible)
 
-def random_layers(height, width, seed=0):
-    """Every SPEC section 1 layer, random but plausible: default = diffuse + specular."""
-    rng = np.random.default_rng(seed)
-    f = lambda *shape: rng.random((height, width) + shape, dtype=np.float32)  # noqa: E731
-    diffuse = 2 * f(3)
-    specular = 5 * f(3) ** 4
-    normal = rng.normal(size=(height, width, 3)).astype(np.float32)
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    layers = {
-        "default": diffuse + specular,
-        "diffuse": diffuse,
-        "specular": specular,
-        "albedo": f(3),
-        "normal": normal,
-        "depth": 10 * f(1),
-    }
-    for name in list(layers):
-        layers[name + "Variance"] = 0.1 * f(1)
-    return layers
+# Mitsuba's LLVM backend must be initialised before TensorFlow is imported (render.mitsuba).
+import render  # noqa: E402
+
+render.mitsuba()
 
 
 @pytest.fixture

@@ -209,9 +209,9 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     reference.model.load_weights(whole["weights"])
 
     first = denoiser.train(records, progress=False, stop_after_steps=4)
-    assert first["steps"] == 4 and "weights" not in first
+    assert first["steps"] == 4 and not first["complete"] and first["phase"] == 1
     resumed = denoiser.train(records, progress=False)   # a new Trainer, restored from the checkpoint
-    assert resumed["steps"] == whole["steps"] == 9
+    assert resumed["steps"] == whole["steps"] == 9 and resumed["complete"] and resumed["phase"] == 2
     again = denoiser.Trainer(records)
     again.model.load_weights(resumed["weights"])
     for a, b in zip(weights_of(reference), weights_of(again)):

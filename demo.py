@@ -1,0 +1,90 @@
+"""The main job (`make demo`): render a built-in scene, denoise it with the shipped KPCN, compare.
+
+    python demo.py [--scene=gallery --variant=1 --spp=16 --referenceSpp=1024 --size=256 \
+        --weights=weights/kpcn.weights.h5 --output=out/demo]
+
+Writes to --output: noisy.exr and reference.exr (the renders), kpcn.exr / kpcn.png / kpcn.json
+(denoiser.evaluate), oidn.exr, comparison.png (noisy | KPCN | OIDN | reference) and metrics.json
+(SPEC section 5 metrics of each against the reference, and the seconds each step took).
+The default scene is a variant of the `gallery` family, which the shipped model was not trained on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weights: str, output: str) -> dict:
+    import render
+
+    render.mitsuba()   # Mitsuba's LLVM backend must be set up before TensorFlow is imported
+    import compare
+    import denoiser
+    import metrics
+    import utilities
+    from initialize import write_text_atomic
+
+    os.makedirs(output, exist_ok=True)
+    seconds = {}
+    paths = {name: os.path.join(output, f"{name}.exr") for name in ("noisy", "reference", "kpcn", "oidn")}
+    noisy = render.render_to_file(paths["noisy"], scene, spp, passes=min(4, spp) if spp >= 2 else 2, seed=1,
+                                  width=size, height=size, variant=variant,
+                                  variance_method="passes" if spp >= 2 else "moments")
+    seconds["render noisy"] = noisy["seconds"]
+    print(f"rendered {scene}/{variant} at {spp} spp in {noisy['seconds']:.1f} s", flush=True)
+    reference = render.render_to_file(paths["reference"], scene, reference_spp, passes=4, seed=2,
+                                      width=size, height=size, variant=variant)
+    seconds["render reference"] = reference["seconds"]
+    print(f"rendered the reference at {reference_spp} spp in {reference['seconds']:.1f} s", flush=True)
+
+    report = denoiser.evaluate(paths["noisy"], paths["kpcn"], weights, paths["reference"])
+    seconds["KPCN"] = report["seconds"]["features"] + report["seconds"]["network"]
+    buffers = utilities.ReadBuffers(paths["noisy"]).layers
+    oidn_image, seconds["OIDN"] = compare.oidn_denoise(buffers)
+    utilities.WriteBuffers(paths["oidn"], {"default": oidn_image})
+    reference_image = utilities.ReadBuffers(paths["reference"], utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+    kpcn_image = utilities.ReadBuffers(paths["kpcn"], required=("default",)).layers["default"]
+    images = {"noisy": buffers["default"], "KPCN": kpcn_image, "OIDN": oidn_image}
+    errors = {label: metrics.all_metrics(image, reference_image) for label, image in images.items()}
+    compare.comparison_png(os.path.join(output, "comparison.png"), {**images, "reference": reference_image}, errors)
+    summary = {"scene": f"{scene}/{variant}", "spp": spp, "referenceSpp": reference_spp, "size": [size, size],
+               "weights": weights, "metrics": errors, "seconds": seconds}
+    write_text_atomic(os.path.join(output, "metrics.json"), json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def main(argv) -> int:
+    from absl import flags
+
+    f = flags.FlagValues()
+    flags.DEFINE_string("scene", "gallery", "Built-in scene family or Mitsuba XML file.", flag_values=f)
+    flags.DEFINE_integer("variant", 1, "Variant of the family.", flag_values=f)
+    flags.DEFINE_integer("spp", 16, "Samples per pixel of the noisy render.", flag_values=f)
+    flags.DEFINE_integer("referenceSpp", 1024, "Samples per pixel of the reference.", flag_values=f)
+    flags.DEFINE_integer("size", 256, "Image side in pixels.", flag_values=f)
+    flags.DEFINE_string("weights", "weights/kpcn.weights.h5", "Shipped weights (config beside them).", flag_values=f)
+    flags.DEFINE_string("output", "out/demo", "Output folder.", flag_values=f)
+    try:
+        f(argv)
+    except flags.Error as e:
+        print(f"demo.py: {e}", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    try:
+        summary = run(f.scene, f.variant, f.spp, f.referenceSpp, f.size, f.weights, f.output)
+    except (ValueError, OSError) as e:
+        print(f"demo.py: {e}", file=sys.stderr)
+        return 1
+    for label, e in summary["metrics"].items():
+        print(f"  {label:<6} relMSE {e['relMSE']:.5f}  SSIM {e['SSIM']:.4f}  PSNR {e['PSNR']:.2f} dB")
+    print(f"{f.output}/comparison.png and metrics.json written in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

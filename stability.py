@@ -1,0 +1,248 @@
+"""Numerical stability on extreme input: the cases of the stability suite and its report.
+
+    python stability.py [--precisions=float32,mixed_bfloat16] [--weights=weights/kpcn.weights.h5]
+
+Every case builds the layers of a noisy buffer file that real renders produce now and then
+(fireflies, black or constant images, NaN/Inf from broken shaders, degenerate sizes, the release's
+file layouts, half floats) and runs it through the features (MakeNetworkInputs), KPCN and DPCN
+(whole-image evaluation, tiny random networks unless --weights is given), in float32 and bfloat16.
+The report prints, per case: input range, output range, NaN/Inf count of the output, warnings and
+seconds. What each case must give is in EXPECTED: finite output, or the named error.
+
+What the code does about each (documented where it happens):
+- non-finite values in a buffer become 0, counted and warned about (ReadBuffers / MakeNetworkInputs);
+- float64 feature arithmetic, clamped to the float32 range when cast (no overflow to Inf);
+- negative albedo clamped to 0 before the division by albedo + eps;
+- network inputs clamped to +-MAX_NETWORK_INPUT inside FeedForward, so activations cannot overflow
+  (the colour the kernels are applied to is not clamped);
+- softmax and kernel application in float32 with max-subtraction (weights sum to 1, so KPCN keeps a
+  constant image constant); DPCN's log-specular output clamped at 88 before exp;
+- images smaller than the kernel or than a tile are extended by symmetric reflection.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+
+import utilities
+
+
+def random_layers(height, width, seed=0):
+    """Every SPEC section 1 layer, random but plausible: default = diffuse + specular."""
+    rng = np.random.default_rng(seed)
+    f = lambda *shape: rng.random((height, width) + shape, dtype=np.float32)  # noqa: E731
+    diffuse = 2 * f(3)
+    specular = 5 * f(3) ** 4
+    normal = rng.normal(size=(height, width, 3)).astype(np.float32)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    layers = {
+        "default": diffuse + specular,
+        "diffuse": diffuse,
+        "specular": specular,
+        "albedo": f(3),
+        "normal": normal,
+        "depth": 10 * f(1),
+    }
+    for name in list(layers):
+        layers[name + "Variance"] = 0.1 * f(1)
+    return layers
+
+
+# Cases: name -> function(rng) -> layers. Sizes are small so the suite runs in seconds.
+
+
+def _with(layers, **changes):
+    out = {k: v.copy() for k, v in layers.items()}
+    for name, value in changes.items():
+        out[name] = np.broadcast_to(np.asarray(value, np.float32), out[name].shape).copy()
+    if "diffuse" in changes or "specular" in changes:
+        out["default"] = out["diffuse"] + out["specular"]
+    return out
+
+
+def _fireflies(rng):
+    layers = random_layers(24, 24, seed=1)
+    for name in ("default", "diffuse", "specular"):
+        layers[name][rng.integers(0, 24, 12), rng.integers(0, 24, 12)] = 1e6
+    layers["diffuse"][:8] *= 1e-8
+    layers["specular"][:8] *= 1e-8
+    layers["default"] = layers["diffuse"] + layers["specular"]
+    return layers
+
+
+def _poisoned(value):
+    def make(rng):
+        layers = random_layers(20, 22, seed=2)
+        for name in layers:
+            flat = layers[name].reshape(-1)
+            flat[rng.choice(flat.size, max(1, flat.size // 20), replace=False)] = value
+        return layers
+    return make
+
+
+def _constant(rng):
+    layers = random_layers(23, 19, seed=3)
+    return _with(layers, diffuse=0.3, specular=0.2, albedo=0.5, normal=[0, 0, 1], depth=2.0,
+                 **{f"{n}Variance": 0.0 for n in utilities.FEATURE_LAYERS})
+
+
+CASES = {
+    "fireflies 1e6, radiance 1e-8": _fireflies,
+    "zero albedo": lambda rng: _with(random_layers(20, 20, seed=4), albedo=0.0),
+    "albedo of 1": lambda rng: _with(random_layers(20, 20, seed=5), albedo=1.0),
+    "black image": lambda rng: _with(random_layers(20, 20, seed=6), diffuse=0.0, specular=0.0),
+    "constant image": _constant,
+    "NaN in every layer": _poisoned(np.nan),
+    "+Inf in every layer": _poisoned(np.inf),
+    "-Inf in every layer": _poisoned(-np.inf),
+    "negative values in every layer": _poisoned(-5.0),
+    "specular zero everywhere": lambda rng: _with(random_layers(20, 20, seed=7), specular=0.0),
+    "huge variances (1e30)": lambda rng: _with(random_layers(20, 20, seed=8),
+                                               **{f"{n}Variance": 1e30 for n in utilities.FEATURE_LAYERS}),
+    "float32-max radiance": lambda rng: _with(random_layers(16, 16, seed=9), diffuse=3e38, specular=3e38),
+    "smaller than a patch (40x30)": lambda rng: random_layers(30, 40, seed=10),
+    "smaller than the kernel (7x5)": lambda rng: random_layers(5, 7, seed=11),
+    "odd, non-square (13x29)": lambda rng: random_layers(29, 13, seed=12),
+    "1 pixel wide (1x17)": lambda rng: random_layers(17, 1, seed=13),
+    "1 pixel (1x1)": lambda rng: random_layers(1, 1, seed=14),
+}
+# Cases that go through a file (half floats, the release's layouts): name -> how it is written.
+FILE_CASES = ("half-float EXR", "release layout (R/G/B, X/Y/Z normal, Z depth, RGB variances)")
+
+
+def write_release_layout(path: str, layers: dict[str, np.ndarray]) -> None:
+    """The KPCN release's channel names: beauty as plain R/G/B, normal X/Y/Z, depth Z, 3-channel variances."""
+    import OpenEXR
+
+    channels = {}
+    for name, array in layers.items():
+        if name == "default":
+            names = [f"{c}" for c in "RGB"]
+        elif name == "normal":
+            names = [f"normal.{c}" for c in "XYZ"]
+        elif name == "depth":
+            names = ["depth.Z"]
+        elif name.endswith("Variance"):
+            array = np.repeat(array, 3, axis=-1)
+            names = [f"{name}.{c}" for c in "RGB"]
+        else:
+            names = [f"{name}.{c}" for c in "RGB"]
+        for i, channel in enumerate(names):
+            channels[channel] = np.ascontiguousarray(array[..., i], np.float32)
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels).write(path)
+
+
+def case_layers(name: str, folder: str | None = None) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The layers of a case (file cases are written to and read back from `folder`) and the warnings."""
+    rng = np.random.default_rng(0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if name in CASES:
+            layers = CASES[name](rng)
+        else:
+            import tempfile
+            folder = folder or tempfile.mkdtemp()
+            path = os.path.join(folder, name.split(" ")[0].replace("-", "_") + ".exr")
+            source = _fireflies(rng) if name == "half-float EXR" else random_layers(18, 21, seed=15)
+            if name == "half-float EXR":
+                utilities.WriteBuffers(path, source, half=True)     # 1e6 overflows half: Inf on read
+            else:
+                write_release_layout(path, source)
+            layers = utilities.ReadBuffers(path).layers
+    return layers, [str(w.message) for w in caught]
+
+
+def run_case(name: str, models: dict, folder: str | None = None) -> dict:
+    """One case through the features and each model; ranges, non-finite counts, warnings, seconds."""
+    import denoiser
+
+    layers, messages = case_layers(name, folder)
+    finite_in = [v[np.isfinite(v)] for v in layers.values()]
+    values = np.concatenate([v.ravel() for v in finite_in]) if finite_in else np.zeros(1)
+    row = {"case": name, "size": list(layers["diffuse"].shape[:2]),
+           "input range": (float(values.min()), float(values.max())),
+           "input non-finite": int(sum(np.size(v) - np.isfinite(v).sum() for v in layers.values()))}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        start = time.perf_counter()
+        features = utilities.MakeNetworkInputs(layers)
+        row["features non-finite"] = int(sum(np.size(v) - np.isfinite(v).sum() for v in features.values()))
+        row["features seconds"] = time.perf_counter() - start
+        for label, (model, config) in models.items():
+            start = time.perf_counter()
+            result = denoiser.DenoiseImage(model, config, layers, tileSize=16)
+            out = result["default"]
+            row[f"{label} output range"] = (float(np.nanmin(out)), float(np.nanmax(out))) if out.size else (0, 0)
+            row[f"{label} non-finite"] = int(out.size - np.isfinite(out).sum())
+            row[f"{label} seconds"] = time.perf_counter() - start
+            row[f"{label} output"] = out
+            row[f"{label} skipped"] = result["skipped"]
+    row["warnings"] = messages + [str(w.message) for w in caught]
+    return row
+
+
+def tiny_models(precisions=("float32", "mixed_bfloat16"), seed: int = 0) -> dict:
+    """Random tiny KPCN and DPCN networks, weights spread so that outputs vary (not trained)."""
+    import model as kpcn
+    from initialize import Config
+
+    models = {}
+    rng = np.random.default_rng(seed)
+    for precision in precisions:
+        for architecture in ("KPCN", "DPCN"):
+            config = Config.defaults(model=architecture, reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3,
+                                     patchSize=13, precision=precision)
+            net = kpcn.Denoiser(config)
+            for v in net.weights:
+                v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+            models[f"{architecture} {'bf16' if precision != 'float32' else 'f32'}"] = (net, config)
+    return models
+
+
+def report(models: dict | None = None) -> list[dict]:
+    """Print one line per case and model; returns the rows."""
+    models = models or tiny_models()
+    rows = []
+    print(f"{'case':<62} {'size':>7} {'input range':>21} {'in NaN/Inf':>10}  " + "  ".join(
+        f"{label + ' output range':>30} {'NaN/Inf':>7}" for label in models) + f" {'warnings':>8} {'seconds':>7}")
+    for name in list(CASES) + list(FILE_CASES):
+        row = run_case(name, models)
+        rows.append(row)
+        seconds = row["features seconds"] + sum(row[f"{m} seconds"] for m in models)
+        low, high = row["input range"]
+        print(f"{name:<62} {'x'.join(map(str, row['size'][::-1])):>7} {f'[{low:.3g}, {high:.3g}]':>21} "
+              f"{row['input non-finite']:>10}  " + "  ".join(
+                  f"{'[%.3g, %.3g]' % row[f'{m} output range']:>30} {row[f'{m} non-finite']:>7}" for m in models)
+              + f" {len(row['warnings']):>8} {seconds:>7.2f}")
+    return rows
+
+
+def main(argv) -> int:
+    from absl import flags
+
+    f = flags.FlagValues()
+    flags.DEFINE_list("precisions", ["float32", "mixed_bfloat16"], "Precisions of the tiny models.", flag_values=f)
+    flags.DEFINE_string("weights", None, "Also run a trained model (weights with its config beside).", flag_values=f)
+    try:
+        f(argv)
+    except flags.Error as e:
+        print(f"stability.py: {e}", file=sys.stderr)
+        return 2
+    models = tiny_models(tuple(f.precisions))
+    if f.weights:
+        import denoiser
+        models["trained"] = denoiser.load_model(f.weights)
+    rows = report(models)
+    bad = [r["case"] for r in rows for m in models if r[f"{m} non-finite"]]
+    print(f"{len(rows)} cases x {len(models)} models: " + (f"NON-FINITE OUTPUT in {sorted(set(bad))}" if bad
+                                                          else "every output finite"))
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
