@@ -63,7 +63,7 @@ records: $(STAMP) train-data test-data
 		--numPatchSamples=4
 
 # Resumable: the same command continues from runs/kpcn/checkpoints.
-TRAIN_FLAGS := --learningRate=1e-4 --fineTuneLearningRate=1e-5 --numIterations=7000 --fineTuneIterations=1200 \
+TRAIN_FLAGS := --learningRate=1e-4 --fineTuneLearningRate=1e-5 --numIterations=6600 --fineTuneIterations=1000 \
 	--validationEvery=500 --checkpointEvery=250 --summaryEvery=25
 train: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \

@@ -25,7 +25,7 @@ import numpy as np
 
 import metrics
 import utilities
-from initialize import write_text_atomic
+from initialize import atomic_output, write_text_atomic
 
 METHODS = ("noisy", "KPCN", "OIDN")
 
@@ -61,10 +61,9 @@ def comparison_png(path: str, images: dict[str, np.ndarray], errors: dict[str, d
             title += f"\nrelMSE {e['relMSE']:.4f}" + (f", SSIM {e['SSIM']:.3f}" if e.get("SSIM") is not None else "")
         ax.set_title(title, fontsize=9)
     figure.tight_layout()
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), "." + os.path.basename(path) + ".tmp.png")
-    figure.savefig(tmp, dpi=110)
+    with atomic_output(path, ".tmp.png") as tmp:
+        figure.savefig(tmp, dpi=110)
     plt.close(figure)
-    os.replace(tmp, path)
 
 
 def _write_csv(path: str, rows: list[dict]) -> None:
@@ -191,10 +190,9 @@ def _timing_plot(path: str, rows: list[dict], label: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     figure.tight_layout()
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), "." + os.path.basename(path) + ".tmp.png")
-    figure.savefig(tmp, dpi=120)
+    with atomic_output(path, ".tmp.png") as tmp:
+        figure.savefig(tmp, dpi=120)
     plt.close(figure)
-    os.replace(tmp, path)
 
 
 def main(argv) -> int:

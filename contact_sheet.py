@@ -14,6 +14,7 @@ import sys
 import numpy as np
 
 import utilities
+from initialize import atomic_output
 
 SHOWN_LAYERS = utilities.ALL_LAYERS
 
@@ -59,11 +60,9 @@ def contact_sheet(paths: list[str], output: str) -> None:
                 label = buffer.attributes.get("kpcn.scene", os.path.basename(buffer.path))
                 ax.set_ylabel(f"{label}\n{buffer.attributes.get('kpcn.spp', '?')} spp", fontsize=6)
     figure.tight_layout(pad=0.2)
-    os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
-    tmp = output + ".tmp.png"
-    figure.savefig(tmp, dpi=100)
+    with atomic_output(output, ".tmp.png") as tmp:
+        figure.savefig(tmp, dpi=100)
     plt.close(figure)
-    os.replace(tmp, output)
 
 
 def main(argv: list[str]) -> int:

@@ -31,7 +31,7 @@ from absl import flags  # noqa: E402
 import metrics  # noqa: E402
 import model as kpcn  # noqa: E402
 import utilities  # noqa: E402
-from initialize import Config, write_text_atomic  # noqa: E402
+from initialize import Config, atomic_output, write_text_atomic  # noqa: E402
 
 FLAGS = flags.FLAGS
 # Architecture values: a run folder, a checkpoint and a weights file belong to one set of these.
@@ -278,11 +278,9 @@ class Trainer:
     def export(self, path: str | None = None) -> str:
         """Write the weights (Keras .weights.h5) and the config beside them, atomically."""
         path = path or os.path.join(self.config.checkpointDir, WEIGHTS_NAME)
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        tmp = os.path.join(directory, "." + os.path.basename(path) + ".tmp.weights.h5")
-        self.model.save_weights(tmp)
-        os.replace(tmp, path)
+        with atomic_output(path, ".tmp.weights.h5") as tmp:
+            os.remove(tmp)   # Keras refuses to overwrite nothing but writes a fresh file
+            self.model.save_weights(tmp)
         self.config.save(config_path_for_weights(path))
         return path
 
@@ -436,9 +434,8 @@ def _tile_function(network, config: Config):
 def _write_png_atomic(path: str, image: np.ndarray) -> None:
     import matplotlib.image
 
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), "." + os.path.basename(path) + ".tmp.png")
-    matplotlib.image.imsave(tmp, metrics.ldr(image).astype(np.float32))
-    os.replace(tmp, path)
+    with atomic_output(path, ".tmp.png") as tmp:
+        matplotlib.image.imsave(tmp, metrics.ldr(image).astype(np.float32))
 
 
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,

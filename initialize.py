@@ -10,6 +10,7 @@ tested without parsing a command line.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -217,18 +218,40 @@ class Config:
         return config
 
 
-def write_text_atomic(path: str, text: str) -> None:
-    """Write `text` to `path` so that `path` is either the old file or the complete new one."""
+class OutputError(OSError):
+    """An output file could not be written; the message names it. Nothing partial is left."""
+
+
+@contextlib.contextmanager
+def atomic_output(path: str, suffix: str = ".tmp"):
+    """Yield a temporary path in `path`'s folder; on success rename it to `path`, else remove it.
+
+    So `path` is always either the old file or the complete new one, whatever stops the writer
+    (an exception, a full disk, a kill: a killed writer leaves only a dot-prefixed temporary).
+    Failures to write become OutputError naming `path`.
+    """
     directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=directory)
+        os.close(fd)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write here ({e.strerror or e})") from e
+    try:
+        yield tmp
+        with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.remove(tmp)
+        if isinstance(e, (OSError, RuntimeError)) and not isinstance(e, OutputError):
+            raise OutputError(f"{path}: cannot write ({e})") from e
         raise
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write `text` to `path` so that `path` is either the old file or the complete new one."""
+    with atomic_output(path) as tmp:
+        with open(tmp, "w") as f:
+            f.write(text)

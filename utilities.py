@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-import tempfile
 import warnings
 
 import numpy as np
@@ -183,17 +182,10 @@ def WriteBuffers(path: str, layers: dict[str, np.ndarray], attributes: dict[str,
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update(attributes or {})
 
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp.exr", dir=directory)
-    os.close(fd)
-    try:
+    from initialize import atomic_output
+
+    with atomic_output(path, ".tmp.exr") as tmp:
         OpenEXR.File(header, channels).write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 # ================================================================================================
@@ -566,21 +558,13 @@ def AddDataExr(serialized, config) -> dict:
 
 
 def _write_records_atomic(path: str, records: list[bytes]) -> int:
+    from initialize import atomic_output
+
     tf = _tf()
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
-    os.close(fd)
-    try:
+    with atomic_output(path) as tmp:
         with tf.io.TFRecordWriter(tmp, options=tf.io.TFRecordOptions(compression_type="GZIP")) as writer:
             for record in records:
                 writer.write(record)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     return os.path.getsize(path)
 
 
