@@ -114,6 +114,37 @@ CASES = {
 # Cases that go through a file (half floats, the release's layouts): name -> how it is written.
 FILE_CASES = ("half-float EXR", "release layout (R/G/B, X/Y/Z normal, Z depth, RGB variances)")
 
+# What the code does with each case (all end with finite output of the input's size).
+BEHAVIOUR = {
+    "fireflies 1e6, radiance 1e-8": "kept as they are; log(1 + x) compresses the specular fireflies, "
+                                    "the diffuse ones are divided by albedo + eps in float64",
+    "zero albedo": "diffuse divided by eps = 0.00316 (colour up to ~300x larger), remodulated by eps",
+    "albedo of 1": "no special case",
+    "black image": "both components are zero everywhere: neither network runs, output 0",
+    "constant image": "KPCN weights sum to 1, so the constant comes back (up to float rounding)",
+    "NaN in every layer": "set to 0 with a NonFiniteInputWarning (file reads) or silently in "
+                          "MakeNetworkInputs (arrays), counted per layer",
+    "+Inf in every layer": "as NaN",
+    "-Inf in every layer": "as NaN",
+    "negative values in every layer": "negative albedo clamped to 0; negative specular clamped to 0 "
+                                      "before the log; other layers used as they are",
+    "specular zero everywhere": "the specular network does not run (output 0); in 'paper' mode the "
+                                "variance division by (0 + 1e-5)^2 gives up to ~1e10, which stays finite",
+    "huge variances (3e38)": "features clamped to the float32 range, network inputs to +-1e10 "
+                             "(model.MAX_NETWORK_INPUT); without that clamp the convolutions overflow to NaN",
+    "float32-max radiance": "features clamped to the float32 range; the kernel sum stays finite "
+                            "(weights sum to 1); DPCN's log output clamped at 88 before exp",
+    "smaller than a patch (40x30)": "evaluation needs no minimum size (training skips such frames)",
+    "smaller than the kernel (7x5)": "the borders are extended by symmetric reflection, repeated as needed",
+    "odd, non-square (13x29)": "no special case",
+    "1 pixel wide (1x17)": "reflection repeats the single column",
+    "1 pixel (1x1)": "reflection repeats the single pixel",
+    "half-float EXR": "half floats read as float32; values above 65504 were stored as Inf and become 0 "
+                      "with a warning",
+    "release layout (R/G/B, X/Y/Z normal, Z depth, RGB variances)": "read as the same layers "
+                                                                    "(3-channel variances averaged)",
+}
+
 
 def write_release_layout(path: str, layers: dict[str, np.ndarray]) -> None:
     """The KPCN release's channel names: beauty as plain R/G/B, normal X/Y/Z, depth Z, 3-channel variances."""
@@ -212,6 +243,7 @@ def report(models: dict | None = None) -> list[dict]:
         f"{label + ' output range':>30} {'NaN/Inf':>7}" for label in models) + f" {'warnings':>8} {'seconds':>7}")
     for name in list(CASES) + list(FILE_CASES):
         row = run_case(name, models)
+        row["behaviour"] = BEHAVIOUR[name]
         rows.append(row)
         seconds = row["features seconds"] + sum(row[f"{m} seconds"] for m in models)
         low, high = row["input range"]
@@ -219,6 +251,9 @@ def report(models: dict | None = None) -> list[dict]:
               f"{row['input non-finite']:>10}  " + "  ".join(
                   f"{'[%.3g, %.3g]' % row[f'{m} output range']:>30} {row[f'{m} non-finite']:>7}" for m in models)
               + f" {len(row['warnings']):>8} {seconds:>7.2f}")
+    print("\nWhat each case does:")
+    for row in rows:
+        print(f"  {row['case']}: {row['behaviour']}")
     return rows
 
 

@@ -2,6 +2,7 @@
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -235,6 +236,8 @@ def test_killed_training_process_resumes_to_the_same_weights(records):
     while time.time() < deadline and not saved() and process.poll() is None:
         time.sleep(0.05)
     assert saved(), process.stderr.read().decode()[-2000:] if process.poll() is not None else "no checkpoint in 120 s"
+    time.sleep(random.Random(os.getpid()).uniform(0, 0.2))   # somewhere between checkpoints
+    assert process.poll() is None, "the run ended before it could be killed"
     process.send_signal(signal.SIGKILL)
     process.wait()
     assert not os.path.exists(f"{run_dir}/model.weights.h5")

@@ -28,6 +28,10 @@ def test_case_gives_finite_features_and_outputs_of_the_input_size(case, models, 
         assert row[f"{label} output"].shape == tuple(row["size"]) + (3,)
 
 
+def test_every_case_has_its_behaviour_documented():
+    assert set(stability.BEHAVIOUR) == set(ALL_CASES)
+
+
 def test_kpcn_returns_a_constant_image_unchanged(models):
     layers, _ = stability.case_layers("constant image")
     for label, (model, config) in models.items():

@@ -1,0 +1,89 @@
+"""Loss curves of a training run (from its TensorBoard logs) as a PNG.
+
+    python plot_training.py --checkpointDir=runs/kpcn --output=docs/training_curves.png
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+def read_scalars(log_dir: str) -> dict[str, list[tuple[int, float]]]:
+    """tag -> [(step, value)] of every scalar in the event files of log_dir (sorted by step)."""
+    import tensorflow as tf
+
+    scalars: dict[str, dict[int, float]] = {}
+    files = sorted(os.path.join(log_dir, n) for n in os.listdir(log_dir) if "tfevents" in n)
+    for path in files:
+        for event in tf.compat.v1.train.summary_iterator(path):
+            for value in event.summary.value:
+                if value.HasField("tensor") and not value.tensor.string_val:
+                    scalars.setdefault(value.tag, {})[event.step] = float(tf.make_ndarray(value.tensor))
+                elif value.HasField("simple_value"):
+                    scalars.setdefault(value.tag, {})[event.step] = value.simple_value
+    return {tag: sorted(points.items()) for tag, points in scalars.items()}
+
+
+def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from initialize import atomic_output
+
+    scalars = read_scalars(log_dir)
+    figure, (losses, validation) = plt.subplots(1, 2, figsize=(11, 4))
+    for tag in ("loss/diffuse", "loss/specular", "loss/final"):
+        if tag in scalars:
+            steps, values = map(np.array, zip(*scalars[tag]))
+            window = max(1, len(values) // 50)
+            smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+            losses.semilogy(steps, values, alpha=0.2)
+            losses.semilogy(steps[window - 1:], smooth, label=f"{tag.split('/')[1]} (L1, training patches)",
+                            color=losses.lines[-1].get_color())
+    if "validation/relMSE" in scalars:
+        steps, values = zip(*scalars["validation/relMSE"])
+        validation.semilogy(steps, values, "o-", label="final image, validation patches")
+    for ax, title in ((losses, "training loss"), (validation, "validation relMSE")):
+        if fine_tune_start is not None:
+            ax.axvline(fine_tune_start, color="grey", linestyle="--", linewidth=0.8)
+        ax.set_xlabel("step (batch of 5 patches)")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    figure.tight_layout()
+    with atomic_output(output, ".tmp.png") as tmp:
+        figure.savefig(tmp, dpi=110)
+    plt.close(figure)
+
+
+def main(argv) -> int:
+    from absl import flags
+
+    f = flags.FlagValues()
+    flags.DEFINE_string("checkpointDir", "runs/kpcn", "Training run folder (its logs/ are read).", flag_values=f)
+    flags.DEFINE_string("output", "docs/training_curves.png", "PNG to write.", flag_values=f)
+    try:
+        f(argv)
+    except flags.Error as e:
+        print(f"plot_training.py: {e}", file=sys.stderr)
+        return 2
+    from initialize import Config
+
+    log_dir = os.path.join(f.checkpointDir, "logs")
+    if not os.path.isdir(log_dir):
+        print(f"plot_training.py: {log_dir}: no TensorBoard logs", file=sys.stderr)
+        return 1
+    config_path = os.path.join(f.checkpointDir, "config.json")
+    start = Config.load(config_path).numIterations if os.path.exists(config_path) else None
+    plot(log_dir, f.output, start)
+    print(f"wrote {f.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
