@@ -140,10 +140,11 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
     rows = []
 
     def noisy_render(spp):
-        passes = 2 if spp >= 2 else 1
+        # two passes for the variance where they divide spp, per-sample moments otherwise
+        method = "passes" if spp >= 2 and spp % 2 == 0 else "moments"
         start = time.perf_counter()
-        layers = render.render_layers(scene, camera, width, height, spp, passes, render.stream_seed(label, "noisy", spp, seed),
-                                      "passes" if passes == 2 else "moments")
+        layers = render.render_layers(scene, camera, width, height, spp, 2, render.stream_seed(label, "noisy", spp, seed),
+                                      method)
         return layers, time.perf_counter() - start
 
     spp_list = [2 ** i for i in range(int(np.log2(max_spp)) + 1)]

@@ -59,4 +59,5 @@ def test_error_against_time_report(tmp_path, tiny_weights):
     for row in rows:
         assert row["totalSeconds"] == pytest.approx(row["renderSeconds"] + row["denoiseSeconds"])
     assert all(r["method"].startswith("noisy at KPCN's time") for r in rows[9:])
+    assert all(r["spp"] >= 1 for r in rows[9:])
     assert os.path.exists(tmp_path / "timing.csv") and os.path.exists(tmp_path / "timing.png")
