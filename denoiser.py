@@ -304,15 +304,22 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     prepare_run_folder(config)
     trainer = Trainer(config, strategy)
     resumed = trainer.restore()
+    if not resumed and config.initWeights:
+        _, weights_config = load_model(config.initWeights)   # checks file, config and architecture
+        different = [k for k in ARCHITECTURE_KEYS if getattr(weights_config, k) != getattr(config, k)]
+        if different:
+            raise TrainingError(f"{config.initWeights}: weights of another architecture ({', '.join(different)})")
+        trainer.model.load_weights(config.initWeights)
     dataset, sidecar = utilities.InputExr(config.outputDir, config, training=True,
                                           shuffleBuffer=config.shuffleBuffer)
     validation = None
     if config.validationDir:
         validation, _ = utilities.InputExr(config.validationDir, config, training=False)
     if progress:
+        start = (f"resumed from {resumed}" if resumed else f"from {config.initWeights}" if config.initWeights
+                 else "from scratch")
         print(f"training on {sidecar['counts']['patches']} patches from {sidecar['counts']['frames']} frames, "
-              f"{trainer.replicas} replica(s), "
-              + (f"resumed from {resumed}" if resumed else "from scratch"), flush=True)
+              f"{trainer.replicas} replica(s), {start}", flush=True)
     try:
         summary = trainer.train(dataset, validation, progress=progress, stop_after_steps=stop_after_steps)
     except tf.errors.DataLossError as e:

@@ -67,6 +67,9 @@ flags.DEFINE_integer("shuffleBuffer", 1000, "Patches in the tf.data shuffle buff
 flags.DEFINE_integer("summaryEvery", 50, "Steps between TensorBoard scalars.")
 flags.DEFINE_integer("checkpointEvery", 500, "Steps between checkpoints.")
 flags.DEFINE_integer("validationEvery", 1000, "Steps between validation passes (with --validationDir).")
+flags.DEFINE_string("initWeights", None, "Start a new run from these weights (e.g. the shipped "
+                    "weights/kpcn.weights.h5) instead of a random initialisation; ignored when the run "
+                    "folder has a checkpoint to resume.")
 flags.DEFINE_integer("maxTrainSeconds", 0, "Stop (with a checkpoint) after this many seconds; 0: no limit.")
 
 # --- Evaluation ------------------------------------------------------------------------------
@@ -119,6 +122,7 @@ class Config:
     summaryEvery: int
     checkpointEvery: int
     validationEvery: int
+    initWeights: str | None
     maxTrainSeconds: int
     tileSize: int
 
@@ -205,11 +209,14 @@ class Config:
 
     @classmethod
     def load(cls, path: str) -> "Config":
-        """Rebuild the config a run saved; refuses a file whose derived values disagree."""
+        """Rebuild the config a run saved; refuses a file whose derived values disagree.
+
+        Values the file lacks (flags added after it was written) take their defaults; values the
+        code does not know are refused."""
         try:
             with open(path) as f:
                 data = json.load(f)
-            config = cls(**data["flags"])
+            config = cls.defaults(**data["flags"])
         except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: not a valid run config ({e})") from e
         if "derived" in data and data["derived"] != config.derived():

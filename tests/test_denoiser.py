@@ -254,6 +254,26 @@ def test_killed_training_process_resumes_to_the_same_weights(records):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
 
 
+def test_a_new_run_can_start_from_shipped_weights(records):
+    first = denoiser.train(records.replace(checkpointDir=records.checkpointDir + "_first"), progress=False)
+    second = records.replace(checkpointDir=records.checkpointDir + "_second", initWeights=first["weights"],
+                             numIterations=0, fineTuneIterations=1)
+    start = denoiser.Trainer(second)
+    start.model.load_weights(first["weights"])
+    summary = denoiser.train(second, progress=False)
+    assert summary["steps"] == 1
+    after = denoiser.Trainer(second)
+    after.model.load_weights(summary["weights"])
+    # one fine-tuning step from the shipped weights: close to them, not to a fresh initialisation
+    fresh = denoiser.Trainer(second.replace(seed=1))
+    for a, b, c in zip(weights_of(after), weights_of(start), weights_of(fresh)):
+        if a.ndim == 4:
+            assert np.abs(a - b).max() < 0.01 < np.abs(a - c).max()
+    with pytest.raises(denoiser.TrainingError, match="weights of another architecture"):
+        denoiser.train(second.replace(checkpointDir=records.checkpointDir + "_third", numKernels=4),
+                       progress=False)
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     trainer = denoiser.Trainer(records)
     dataset, _ = U.InputExr(records.outputDir, records)

@@ -81,3 +81,17 @@ def test_from_flags_reads_parsed_command_line():
         for name, value in saved.items():
             flag_values[name].value = value
         flag_values.unparse_flags()
+
+
+def test_config_of_an_older_run_loads_new_values_as_defaults(tmp_path):
+    path = tmp_path / "old.json"
+    Config.defaults(numKernels=16).save(str(path))
+    data = json.loads(path.read_text())
+    del data["flags"]["initWeights"]                 # written before that flag existed
+    path.write_text(json.dumps(data))
+    config = Config.load(str(path))
+    assert config.numKernels == 16 and config.initWeights is None
+    data["flags"]["noSuchFlag"] = 1
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="old.json: not a valid run config .*noSuchFlag"):
+        Config.load(str(path))
