@@ -1,6 +1,6 @@
 """The main job (`make demo`): render a built-in scene, denoise it with the shipped KPCN, compare.
 
-    python demo.py [--scene=gallery --variant=1 --spp=16 --referenceSpp=1024 --size=256 \
+    python demo.py [--scene=gallery --variant=2 --spp=16 --referenceSpp=1024 --size=256 \
         --weights=weights/kpcn.weights.h5 --output=out/demo]
 
 Writes to --output: noisy.exr and reference.exr (the renders), kpcn.exr / kpcn.png / kpcn.json
@@ -63,7 +63,7 @@ def main(argv) -> int:
 
     f = flags.FlagValues()
     flags.DEFINE_string("scene", "gallery", "Built-in scene family or Mitsuba XML file.", flag_values=f)
-    flags.DEFINE_integer("variant", 1, "Variant of the family.", flag_values=f)
+    flags.DEFINE_integer("variant", 2, "Variant of the family.", flag_values=f)
     flags.DEFINE_integer("spp", 16, "Samples per pixel of the noisy render.", flag_values=f)
     flags.DEFINE_integer("referenceSpp", 1024, "Samples per pixel of the reference.", flag_values=f)
     flags.DEFINE_integer("size", 256, "Image side in pixels.", flag_values=f)
