@@ -195,6 +195,7 @@ class Trainer:
                    dynamic_ncols=True)
         wait = compute = start_wait = 0.0
         window_start, window_steps = time.perf_counter(), 0
+        window_losses = np.zeros(3)   # summed over the steps since the last summary
         losses = (float("nan"),) * 3
         steps_this_call = 0
         session_start = time.perf_counter()
@@ -226,20 +227,22 @@ class Trainer:
                 self.seconds.assign(seconds_before + time.perf_counter() - session_start)
                 steps_this_call += 1
                 window_steps += 1
+                window_losses += losses
                 step += 1
                 if step % config.summaryEvery == 0 or step == total:
                     elapsed = time.perf_counter() - window_start
                     rate = window_steps * config.trainBatchSize / max(elapsed, 1e-9)
+                    mean = window_losses / window_steps   # the mean over the window, not one batch
                     with writer.as_default(step=step):
-                        tf.summary.scalar("loss/diffuse", losses[0])
-                        tf.summary.scalar("loss/specular", losses[1])
-                        tf.summary.scalar("loss/final", losses[2])
+                        tf.summary.scalar("loss/diffuse", mean[0])
+                        tf.summary.scalar("loss/specular", mean[1])
+                        tf.summary.scalar("loss/final", mean[2])
                         tf.summary.scalar("speed/patches_per_second", rate)
                         tf.summary.scalar("speed/data_wait_fraction", wait / max(wait + compute, 1e-9))
-                    bar.set_postfix_str(f"phase {1 if step <= config.numIterations else 2} loss d={losses[0]:.4f} "
-                                        f"s={losses[1]:.4f} f={losses[2]:.4f} {rate:.1f} patches/s "
+                    bar.set_postfix_str(f"phase {1 if step <= config.numIterations else 2} loss d={mean[0]:.4f} "
+                                        f"s={mean[1]:.4f} f={mean[2]:.4f} {rate:.1f} patches/s "
                                         f"data wait {100 * wait / max(wait + compute, 1e-9):.1f}%")
-                    window_start, window_steps = time.perf_counter(), 0
+                    window_start, window_steps, window_losses = time.perf_counter(), 0, np.zeros(3)
                 if validation is not None and (step % config.validationEvery == 0 or step == total):
                     self.validate(validation, writer, step)
                 if step % config.checkpointEvery == 0 or step == total:

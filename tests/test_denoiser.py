@@ -217,7 +217,13 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     again.model.load_weights(resumed["weights"])
     for a, b in zip(weights_of(reference), weights_of(again)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-    assert os.path.exists(f"{records.checkpointDir}/logs") and os.path.exists(f"{records.checkpointDir}/training.json")
+    assert os.path.exists(f"{records.checkpointDir}/training.json")
+    import plot_training
+    scalars = plot_training.read_scalars(f"{records.checkpointDir}/logs")
+    assert [step for step, _ in scalars["loss/final"]] == [2, 4, 6, 8, 9]     # summaryEvery=2, and the end
+    assert all(value > 0 for _, value in scalars["speed/patches_per_second"])
+    plot_training.plot(f"{records.checkpointDir}/logs", f"{records.checkpointDir}/curves.png", 6)
+    assert os.path.getsize(f"{records.checkpointDir}/curves.png") > 1000
     config = Config.load(f"{records.checkpointDir}/model.config.json")
     assert config == records
 
