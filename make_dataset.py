@@ -150,7 +150,7 @@ def main(argv):
         summary = make_dataset(FLAGS.outputDir, FLAGS.families, FLAGS.variants, FLAGS.firstVariant,
                                spp_list, FLAGS.passes, FLAGS.referenceSpp, FLAGS.width, FLAGS.height,
                                FLAGS.shard, FLAGS.numShards, FLAGS.assetsDir)
-    except ValueError as e:  # RenderError, BufferFileError, a bad --spp entry
+    except (ValueError, OSError) as e:  # RenderError, BufferFileError, a bad --spp entry, OutputError
         print(f"make_dataset.py: {e}", file=sys.stderr)
         return 1
     print(f"{FLAGS.outputDir}: rendered {summary['rendered']} files in {summary['seconds']:.0f} s, "
