@@ -102,10 +102,7 @@ def render_job(family, variant, spp, scene_cache, settings, assets_dir):
     start = time.perf_counter()
     layers = render.render_layers(scene, camera, settings["width"], settings["height"], spp, passes, seed, method)
     seconds = time.perf_counter() - start
-    attributes = {"kpcn.spp": int(spp), "kpcn.passes": int(passes if method == "passes" else 1),
-                  "kpcn.seed": int(seed), "kpcn.scene": label, "kpcn.renderer": settings["renderer"],
-                  "kpcn.renderSeconds": float(seconds)}
-    return layers, attributes, seconds
+    return layers, render.header_attributes(spp, passes, seed, label, method, seconds), seconds
 
 
 def make_dataset(output_dir, families, variants, first_variant, spp_list, passes, reference_spp,
@@ -115,14 +112,14 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
         raise render.RenderError(f"--shard must be in [0, --numShards) (got {shard} of {num_shards})")
     if variants < 1 or any(s < 1 for s in spp_list) or reference_spp < 1:
         raise render.RenderError("--variants, --spp and --referenceSpp must be at least 1")
-    mi = render.mitsuba()
+    render.mitsuba()
     for family in families:
         if family not in scenes.FAMILIES and not os.path.isfile(family):
             raise render.RenderError(f"unknown scene '{family}': give a Mitsuba 3 XML file or one of "
                                      f"{', '.join(scenes.FAMILIES)}")
     settings = {"width": width, "height": height, "referenceSpp": reference_spp, "passes": passes,
                 "families": list(families), "spp": sorted(spp_list),
-                "renderer": render.RENDERER_NAME.format(version=mi.__version__, variant=render.VARIANT)}
+                "renderer": render.renderer_name()}
     os.makedirs(output_dir, exist_ok=True)
     check_settings(output_dir, settings)
 

@@ -183,6 +183,18 @@ def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes
     return {name: value.astype(np.float32) for name, value in layers.items()}
 
 
+def renderer_name() -> str:
+    return RENDERER_NAME.format(version=mitsuba().__version__, variant=VARIANT)
+
+
+def header_attributes(spp: int, passes: int, seed: int, label: str, variance_method: str,
+                      seconds: float) -> dict:
+    """The SPEC section 1 header attributes of a render (plus its render time)."""
+    return {"kpcn.spp": int(spp), "kpcn.passes": int(passes if variance_method == "passes" else 1),
+            "kpcn.seed": int(seed), "kpcn.scene": label, "kpcn.renderer": renderer_name(),
+            "kpcn.renderSeconds": float(seconds)}
+
+
 def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: int, width: int | None,
                    height: int | None, variance_method: str = "passes", max_depth: int = -1,
                    assets_dir: str | None = None, variant: int = 0) -> dict:
@@ -193,7 +205,7 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
     """
     import scenes
 
-    mi = mitsuba()
+    mitsuba()
     scene, camera, label = scenes.load(scene_name, variant=variant, assets_dir=assets_dir)
     default_width, default_height = camera.get("size", DEFAULT_SIZE)
     width, height = width or default_width, height or default_height
@@ -201,9 +213,7 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
     layers = render_layers(scene, camera, width, height, spp, passes, seed, variance_method,
                            max_depth)
     seconds = time.perf_counter() - start
-    attributes = {"kpcn.spp": int(spp), "kpcn.passes": int(passes if variance_method == "passes" else 1),
-                  "kpcn.seed": int(seed), "kpcn.scene": label,
-                  "kpcn.renderer": RENDERER_NAME.format(version=mi.__version__, variant=VARIANT)}
+    attributes = header_attributes(spp, passes, seed, label, variance_method, seconds)
     utilities.WriteBuffers(output, layers, attributes)
     return {"seconds": seconds, "samples_per_second": width * height * spp / seconds,
             "width": width, "height": height, "attributes": attributes}

@@ -416,7 +416,7 @@ def _specular_input(diff_input, specular_only):
     """Rebuild specInput from diffInput's shared channels and the specular-only channels.
 
     Works on NumPy arrays and tensors (tf.concat) alike; the inverse of _specular_only."""
-    concat = np.concatenate if _is_numpy(diff_input) else __import__("tensorflow").concat
+    concat = np.concatenate if _is_numpy(diff_input) else _tf().concat
     parts, offset = [], 0
     for name, (first, last) in INPUT_CHANNEL_LAYOUT.items():
         if name in _COMPONENT_CHANNELS:
