@@ -69,6 +69,6 @@ train: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
 		--checkpointDir=runs/kpcn $(TRAIN_FLAGS)
 
-results: $(STAMP) llvm native
+results: $(STAMP) llvm native test-data
 	$(PY) compare.py --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 --output=docs/results
 	$(PY) compare.py --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing
