@@ -304,6 +304,12 @@ def prepare_run_folder(config: Config) -> None:
 
 def train(config: Config, progress: bool = True, strategy=None, stop_after_steps: int | None = None) -> dict:
     """--mode=train: records in config.outputDir (and config.validationDir) -> run folder."""
+    # Open the records first: a run that cannot start must not touch the run folder.
+    dataset, sidecar = utilities.InputExr(config.outputDir, config, training=True,
+                                          shuffleBuffer=config.shuffleBuffer)
+    validation = None
+    if config.validationDir:
+        validation, _ = utilities.InputExr(config.validationDir, config, training=False)
     prepare_run_folder(config)
     trainer = Trainer(config, strategy)
     resumed = trainer.restore()
@@ -313,11 +319,6 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
         if different:
             raise TrainingError(f"{config.initWeights}: weights of another architecture ({', '.join(different)})")
         trainer.model.load_weights(config.initWeights)
-    dataset, sidecar = utilities.InputExr(config.outputDir, config, training=True,
-                                          shuffleBuffer=config.shuffleBuffer)
-    validation = None
-    if config.validationDir:
-        validation, _ = utilities.InputExr(config.validationDir, config, training=False)
     if progress:
         start = (f"resumed from {resumed}" if resumed else f"from {config.initWeights}" if config.initWeights
                  else "from scratch")

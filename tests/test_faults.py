@@ -150,11 +150,16 @@ def test_truncated_exr_names_the_file(tmp_path):
     (["render.py", "--scene=atlantis"], "unknown scene 'atlantis'"),
 ])
 def test_bad_flags_give_one_clear_line(args, message, tmp_path):
-    result = run(*args, f"--outputDir={tmp_path}/o" if args[0] == "make_dataset.py" else "--seed=0")
+    # The run folder is under tmp_path: a failed start must not create it (it once wrote config.json
+    # into the repository's runs/kpcn, the default --checkpointDir).
+    extra = (f"--outputDir={tmp_path}/o" if args[0] == "make_dataset.py"
+             else f"--checkpointDir={tmp_path}/run" if args[0] == "denoiser.py" else "--seed=0")
+    result = run(*args, extra)
     assert result.returncode in (1, 2), result.stderr[-2000:]
     lines = [line for line in result.stderr.splitlines() if line.strip() and "absl::InitializeLog" not in line]
     assert any(message in line for line in lines), result.stderr[-2000:]
     assert "Traceback" not in result.stderr
+    assert not os.path.exists(tmp_path / "run")
 
 
 def test_weights_of_another_architecture_from_the_command_line(tmp_path):
