@@ -244,7 +244,11 @@ class Trainer:
                                         f"data wait {100 * wait / max(wait + compute, 1e-9):.1f}%")
                     window_start, window_steps, window_losses = time.perf_counter(), 0, np.zeros(3)
                 if validation is not None and (step % config.validationEvery == 0 or step == total):
-                    self.validate(validation, writer, step)
+                    v = self.validate(validation, writer, step)
+                    if progress:
+                        bar.write(f"step {step} validation: relMSE {v['relMSE']:.4f}; L1 diffuse "
+                                  f"{v['diffuse']:.4f} (noisy {v['diffuseNoisy']:.4f}), specular "
+                                  f"{v['specular']:.4f} (noisy {v['specularNoisy']:.4f})")
                 if step % config.checkpointEvery == 0 or step == total:
                     self.save()
                 bar.update(1)
@@ -257,26 +261,41 @@ class Trainer:
                 "seconds": float(self.seconds.numpy()), "losses": losses,
                 "dataWaitSeconds": wait, "dataStartSeconds": start_wait, "computeSeconds": compute}
 
-    def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> float:
-        """relMSE (SPEC section 5) of the final image over a validation set; logs images of its first batch."""
-        squared, count, first = 0.0, 0, True
+    def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> dict:
+        """Metrics over a validation set; logs them and images of its first batch.
+
+        Returns {"relMSE": of the final image (SPEC section 5), "diffuse", "specular": each network's
+        L1 in its own space, "diffuseNoisy", "specularNoisy": the same L1 of the noisy input, which
+        is what an identity kernel gets. A network that does no better than its noisy input has
+        stopped denoising (the first shipped specular network did, with a one-hot kernel)."""
+        config, c = self.config, self.config.outputChannels
+        crop = lambda t: kpcn.crop_to_valid(tf.cast(t, tf.float32), config.reconPatchSize)  # noqa: E731
+        sums = dict.fromkeys(("relMSE", "diffuse", "specular", "diffuseNoisy", "specularNoisy"), 0.0)
+        count, first = 0, True
         for batch in validation:
-            final = self.model(batch, training=False)["final"]
+            out = self.model(batch, training=False)
             reference = tf.cast(batch["finalGt"], tf.float32)
-            error = tf.square(final - reference) / (tf.square(reference) + metrics.RELMSE_EPSILON)
-            squared += float(tf.reduce_sum(error))
+            error = tf.square(out["final"] - reference) / (tf.square(reference) + metrics.RELMSE_EPSILON)
+            sums["relMSE"] += float(tf.reduce_sum(error))
+            for name, key in (("diffuse", "diff"), ("specular", "spec")):
+                target = tf.cast(batch[f"{key}Gt"], tf.float32)
+                sums[name] += float(tf.reduce_sum(tf.abs(tf.cast(out[name], tf.float32) - target)))
+                sums[f"{name}Noisy"] += float(tf.reduce_sum(tf.abs(crop(batch[f"{key}Input"][..., :c]) - target)))
             count += int(tf.size(error))
             if first and writer is not None:
                 with writer.as_default(step=step):
-                    tf.summary.image("validation/noisy", _ldr_batch(noisy_final(batch, self.config)), max_outputs=3)
-                    tf.summary.image("validation/denoised", _ldr_batch(final), max_outputs=3)
+                    tf.summary.image("validation/noisy", _ldr_batch(noisy_final(batch, config)), max_outputs=3)
+                    tf.summary.image("validation/denoised", _ldr_batch(out["final"]), max_outputs=3)
                     tf.summary.image("validation/reference", _ldr_batch(reference), max_outputs=3)
                 first = False
-        value = squared / max(count, 1)
+        values = {name: total / max(count, 1) for name, total in sums.items()}
         if writer is not None:
             with writer.as_default(step=step):
-                tf.summary.scalar("validation/relMSE", value)
-        return value
+                tf.summary.scalar("validation/relMSE", values["relMSE"])
+                for name in ("diffuse", "specular"):
+                    tf.summary.scalar(f"validation/{name}_L1", values[name])
+                    tf.summary.scalar(f"validation/{name}_L1_noisy_input", values[f"{name}Noisy"])
+        return values
 
     def export(self, path: str | None = None) -> str:
         """Write the weights (Keras .weights.h5) and the config beside them, atomically."""
@@ -314,13 +333,17 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     trainer = Trainer(config, strategy)
     resumed = trainer.restore()
     if not resumed and config.initWeights:
-        _, weights_config = load_model(config.initWeights)   # checks file, config and architecture
+        source, weights_config = load_model(config.initWeights)   # checks file, config and architecture
         different = [k for k in ARCHITECTURE_KEYS if getattr(weights_config, k) != getattr(config, k)]
         if different:
             raise TrainingError(f"{config.initWeights}: weights of another architecture ({', '.join(different)})")
-        trainer.model.load_weights(config.initWeights)
+        # --initNetworks=diffuse|specular: the other network keeps its fresh seeded initialisation.
+        for name in ("diffuse", "specular") if config.initNetworks == "both" else (config.initNetworks,):
+            network = f"{name}Network"
+            getattr(trainer.model, network).set_weights(getattr(source, network).get_weights())
     if progress:
-        start = (f"resumed from {resumed}" if resumed else f"from {config.initWeights}" if config.initWeights
+        start = (f"resumed from {resumed}" if resumed
+                 else f"from {config.initWeights} ({config.initNetworks})" if config.initWeights
                  else "from scratch")
         print(f"training on {sidecar['counts']['patches']} patches from {sidecar['counts']['frames']} frames, "
               f"{trainer.replicas} replica(s), {start}", flush=True)

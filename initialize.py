@@ -70,6 +70,9 @@ flags.DEFINE_integer("validationEvery", 1000, "Steps between validation passes (
 flags.DEFINE_string("initWeights", None, "Start a new run from these weights (e.g. the shipped "
                     "weights/kpcn.weights.h5) instead of a random initialisation; ignored when the run "
                     "folder has a checkpoint to resume.")
+flags.DEFINE_enum("initNetworks", "both", ["both", "diffuse", "specular"],
+                  "Which networks --initWeights loads; the other starts from a fresh (seeded) "
+                  "initialisation, e.g. to retrain one network that has stopped learning.")
 flags.DEFINE_integer("maxTrainSeconds", 0, "Stop (with a checkpoint) after this many seconds; 0: no limit.")
 
 # --- Evaluation ------------------------------------------------------------------------------
@@ -123,6 +126,7 @@ class Config:
     checkpointEvery: int
     validationEvery: int
     initWeights: str | None
+    initNetworks: str
     maxTrainSeconds: int
     tileSize: int
 

@@ -280,6 +280,47 @@ def test_a_new_run_can_start_from_shipped_weights(records):
                        progress=False)
 
 
+def test_init_networks_loads_only_the_named_network(records):
+    # another seed, so the shipped networks differ from this run's fresh initialisation
+    first = denoiser.train(records.replace(checkpointDir=records.checkpointDir + "_first", seed=1), progress=False)
+    shipped = denoiser.Trainer(records)
+    shipped.model.load_weights(first["weights"])
+    # zero steps: the run folder's weights are exactly what the initialisation made
+    second = records.replace(checkpointDir=records.checkpointDir + "_second", initWeights=first["weights"],
+                             initNetworks="diffuse", numIterations=0, fineTuneIterations=0)
+    started = denoiser.Trainer(second)
+    started.model.load_weights(denoiser.train(second, progress=False)["weights"])
+    fresh = denoiser.Trainer(second)   # the seeded initialisation of a new run
+    for network, expected in (("diffuseNetwork", shipped), ("specularNetwork", fresh)):
+        for a, b in zip(getattr(started.model, network).get_weights(), getattr(expected.model, network).get_weights()):
+            np.testing.assert_array_equal(a, b)
+    assert any(np.abs(a - b).max() > 0.01 for a, b in zip(started.model.specularNetwork.get_weights(),
+                                                         shipped.model.specularNetwork.get_weights()))
+
+
+def test_validation_measures_each_network_against_its_noisy_input(records):
+    trainer = denoiser.Trainer(records)
+    validation, _ = U.InputExr(records.outputDir, records, training=False)
+    # An identity kernel (all logits but the centre's very negative) returns the noisy input.
+    last = trainer.model.specularNetwork.layers[-1]
+    kernel, bias = last.get_weights()
+    centre = records.reconPatchSize ** 2 // 2
+    last.set_weights([np.zeros_like(kernel), np.where(np.arange(bias.size) == centre, 0.0, -1e4).astype(bias.dtype)])
+    values = trainer.validate(validation)
+    half = (records.patchSize - records.cropSize) // 2
+    sums, count = {"diffuseNoisy": 0.0, "specularNoisy": 0.0}, 0
+    for batch in validation:
+        for name, key in (("diffuseNoisy", "diff"), ("specularNoisy", "spec")):
+            noisy = batch[f"{key}Input"].numpy()[:, half:-half, half:-half, :3].astype(np.float64)
+            sums[name] += np.abs(noisy - batch[f"{key}Gt"].numpy()).sum()
+        count += batch["finalGt"].numpy().size
+    for name in sums:
+        assert values[name] == pytest.approx(sums[name] / count, rel=1e-5)
+    assert values["specular"] == pytest.approx(values["specularNoisy"], rel=1e-3)
+    assert values["diffuse"] != pytest.approx(values["diffuseNoisy"], rel=1e-3)
+    assert values["relMSE"] > 0
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     trainer = denoiser.Trainer(records)
     dataset, _ = U.InputExr(records.outputDir, records)
