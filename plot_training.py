@@ -36,7 +36,7 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
     from initialize import atomic_output
 
     scalars = read_scalars(log_dir)
-    figure, (losses, validation) = plt.subplots(1, 2, figsize=(11, 4))
+    figure, (losses, validation, networks) = plt.subplots(1, 3, figsize=(16, 4))
     for tag in ("loss/diffuse", "loss/specular", "loss/final"):
         if tag in scalars:
             steps, values = map(np.array, zip(*scalars[tag]))
@@ -48,13 +48,24 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
     if "validation/relMSE" in scalars:
         steps, values = zip(*scalars["validation/relMSE"])
         validation.semilogy(steps, values, "o-", label="final image, validation patches")
-    for ax, title in ((losses, "training loss"), (validation, "validation relMSE")):
+    # Each network against its noisy input (what an identity kernel scores): a network whose curve
+    # sits on the dashed one has stopped denoising.
+    for name in ("diffuse", "specular"):
+        if f"validation/{name}_L1" in scalars:
+            steps, values = zip(*scalars[f"validation/{name}_L1"])
+            networks.semilogy(steps, values, "o-", label=f"{name} network")
+            steps, values = zip(*scalars[f"validation/{name}_L1_noisy_input"])
+            networks.semilogy(steps, values, "--", color=networks.lines[-1].get_color(),
+                              label=f"{name} noisy input")
+    for ax, title in ((losses, "training loss"), (validation, "validation relMSE"),
+                      (networks, "validation L1 per network")):
         if fine_tune_start is not None:
             ax.axvline(fine_tune_start, color="grey", linestyle="--", linewidth=0.8)
         ax.set_xlabel("step (batch of 5 patches)")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.lines:
+            ax.legend(fontsize=8)
     figure.tight_layout()
     with atomic_output(output, ".tmp.png") as tmp:
         figure.savefig(tmp, dpi=110)

@@ -349,6 +349,11 @@ def ConvertExrToTensor(noisyPath: str, referencePath: str | None = None,
     Returns float32 arrays keyed diffInput, specInput [H, W, 27]; finalInput, albedo [H, W, 3];
     and with a reference also diffGt, specGt, finalGt [H, W, 3].
     """
+    return _read_frame(noisyPath, referencePath, specularVarianceMode)[0]
+
+
+def _read_frame(noisyPath: str, referencePath: str | None, specularVarianceMode: str) -> tuple[dict, dict]:
+    """ConvertExrToTensor's arrays and the noisy file's layers (patch sampling needs both; one read)."""
     noisy = ReadBuffers(noisyPath, REQUIRED_NOISY_LAYERS)
     data = MakeNetworkInputs(noisy.layers, specularVarianceMode)
     if referencePath is not None:
@@ -357,7 +362,7 @@ def ConvertExrToTensor(noisyPath: str, referencePath: str | None = None,
             raise BufferFileError(f"{referencePath}: reference is {reference.shape[1]}x{reference.shape[0]} "
                                   f"but {noisyPath} is {noisy.shape[1]}x{noisy.shape[0]}")
         data.update(MakeTargets(reference.layers))
-    return data
+    return data, noisy.layers
 
 
 # ================================================================================================
@@ -656,13 +661,12 @@ def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True)
         shard_frames.clear()
 
     for i, noisy, reference in tqdm(pending, desc="patches", unit="frame", disable=not progress):
-        data = ConvertExrToTensor(noisy, reference, config.specularVarianceMode)
+        data, noisy_layers = _read_frame(noisy, reference, config.specularVarianceMode)
         height, width = data["diffInput"].shape[:2]
         if PatchCount(height, width, config.patchSize, config.numPatchSamples) == 0:
             sidecar["skippedFrames"].append({"noisy": os.path.basename(noisy),
                                              "reason": f"{width}x{height} is smaller than a patch"})
             continue
-        noisy_layers = ReadBuffers(noisy).layers
         rng = np.random.default_rng([config.seed, i])
         patches, counts = SamplePatches(data, noisy_layers, config, rng)
         records += [SerializePatch(patch, i) for patch in patches]

@@ -135,7 +135,7 @@ def test_interrupted_record_writing_resumes_to_the_same_records(tmp_path, monkey
     U.GenerateTrainingData(whole, framesPerShard=2, progress=False)
 
     config = tiny_config(tmp_path, outputDir=f"{tmp_path}/resumed")
-    real, calls = U.ConvertExrToTensor, []
+    real, calls = U._read_frame, []
 
     def dies_on_the_fourth_frame(*args, **kwargs):
         calls.append(args[0])
@@ -143,12 +143,12 @@ def test_interrupted_record_writing_resumes_to_the_same_records(tmp_path, monkey
             raise KeyboardInterrupt("killed")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(U, "ConvertExrToTensor", dies_on_the_fourth_frame)
+    monkeypatch.setattr(U, "_read_frame", dies_on_the_fourth_frame)
     with pytest.raises(KeyboardInterrupt):
         U.GenerateTrainingData(config, framesPerShard=2, progress=False)
     names = sorted(os.listdir(config.outputDir))
     assert names == ["TrainData.json", "TrainData_00000.tfrecord.gz"]   # one complete shard, nothing partial
-    monkeypatch.setattr(U, "ConvertExrToTensor", real)
+    monkeypatch.setattr(U, "_read_frame", real)
     U.GenerateTrainingData(config, framesPerShard=2, progress=False)
     for name in sorted(os.listdir(whole.outputDir)):
         if name.endswith(".gz"):
