@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+import weakref
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
@@ -450,19 +451,24 @@ def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.n
             "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
 
 
-_TILE_FUNCTIONS: dict = {}
+# network -> {settings: traced tile function}. Weak keys, and the functions hold the network only
+# weakly, so a model that is no longer used is freed together with its traced functions.
+_TILE_FUNCTIONS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _tile_function(network, config: Config):
     """One component on one tile: [1, h, w, 27] -> [1, h-k+1, w-k+1, 3] float32 (traced once per shape)."""
-    key = (id(network), config.model, config.reconPatchSize, config.outputChannels)
-    if key not in _TILE_FUNCTIONS:
+    settings = (config.model, config.reconPatchSize, config.outputChannels)
+    functions = _TILE_FUNCTIONS.setdefault(network, {})
+    if settings not in functions:
+        network_ref = weakref.ref(network)
+
         @tf.function(reduce_retracing=True)
         def run(window):
             colour = window[..., :config.outputChannels]
-            return kpcn.ReconstructComponent(network(window, training=False), colour, config)
-        _TILE_FUNCTIONS[key] = run
-    return _TILE_FUNCTIONS[key]
+            return kpcn.ReconstructComponent(network_ref()(window, training=False), colour, config)
+        functions[settings] = run
+    return functions[settings]
 
 
 def _write_png_atomic(path: str, image: np.ndarray) -> None:

@@ -397,6 +397,22 @@ def test_reflect_index_is_numpy_symmetric_padding():
         np.testing.assert_array_equal(values[denoiser.reflect_index(np.arange(-13, size + 17), size)], padded)
 
 
+def test_a_model_no_longer_used_is_freed_with_its_traced_functions(tmp_path):
+    import gc
+    import weakref
+
+    config = tiny_config(tmp_path, checkpointDir=str(tmp_path / "model"))
+    model = denoiser.Trainer(config).model
+    layers = random_layers(12, 10, seed=4)
+    first = denoiser.DenoiseImage(model, config, layers)["default"]
+    np.testing.assert_array_equal(denoiser.DenoiseImage(model, config, layers)["default"], first)
+    assert model.diffuseNetwork in denoiser._TILE_FUNCTIONS
+    network, before = weakref.ref(model.diffuseNetwork), len(denoiser._TILE_FUNCTIONS)
+    del model
+    gc.collect()
+    assert network() is None and len(denoiser._TILE_FUNCTIONS) == before - 2   # both networks' entries
+
+
 @pytest.mark.parametrize("size", [(37, 23), (9, 41), (1, 30)])
 def test_tiled_equals_untiled_and_keeps_the_size(tiny_model, size):
     model, config, _ = tiny_model
