@@ -405,7 +405,8 @@ def test_a_model_no_longer_used_is_freed_with_its_traced_functions(tmp_path):
     model = denoiser.Trainer(config).model
     layers = random_layers(12, 10, seed=4)
     first = denoiser.DenoiseImage(model, config, layers)["default"]
-    np.testing.assert_array_equal(denoiser.DenoiseImage(model, config, layers)["default"], first)
+    # the second call reuses the traced functions (equal up to oneDNN's threaded summation order)
+    np.testing.assert_allclose(denoiser.DenoiseImage(model, config, layers)["default"], first, rtol=1e-5, atol=1e-6)
     assert model.diffuseNetwork in denoiser._TILE_FUNCTIONS
     network, before = weakref.ref(model.diffuseNetwork), len(denoiser._TILE_FUNCTIONS)
     del model
