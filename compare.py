@@ -25,7 +25,7 @@ import numpy as np
 
 import metrics
 import utilities
-from initialize import atomic_output, write_text_atomic
+from initialize import atomic_output, parse_flags, write_text_atomic
 
 METHODS = ("noisy", "KPCN", "OIDN")
 
@@ -211,10 +211,7 @@ def main(argv) -> int:
     flags.DEFINE_integer("referenceSpp", 1024, "timing: reference spp.", flag_values=f)
     flags.DEFINE_string("weights", "weights/kpcn.weights.h5", "Weights (with <name>.config.json beside).", flag_values=f)
     flags.DEFINE_string("output", "out/results", "Output folder.", flag_values=f)
-    try:
-        f(argv)
-    except flags.Error as e:
-        print(f"compare.py: {e}", file=sys.stderr)
+    if parse_flags(f, argv) is None:
         return 2
     try:
         if f.mode == "table":

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 
 import utilities
-from initialize import atomic_output
+from initialize import atomic_output, parse_flags
 
 SHOWN_LAYERS = utilities.ALL_LAYERS
 
@@ -70,11 +70,10 @@ def main(argv: list[str]) -> int:
 
     flag_values = flags.FlagValues()
     flags.DEFINE_string("output", "out/contact_sheet.png", "PNG to write.", flag_values=flag_values)
-    try:
-        paths = flag_values(argv)[1:]
-    except flags.Error as e:
-        print(f"contact_sheet.py: {e}", file=sys.stderr)
+    arguments = parse_flags(flag_values, argv)
+    if arguments is None:
         return 2
+    paths = arguments[1:]
     if not paths:
         print("contact_sheet.py: give one or more buffer files", file=sys.stderr)
         return 2

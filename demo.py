@@ -61,6 +61,8 @@ def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weigh
 def main(argv) -> int:
     from absl import flags
 
+    from initialize import parse_flags
+
     f = flags.FlagValues()
     flags.DEFINE_string("scene", "gallery", "Built-in scene family or Mitsuba XML file.", flag_values=f)
     flags.DEFINE_integer("variant", 2, "Variant of the family.", flag_values=f)
@@ -69,10 +71,7 @@ def main(argv) -> int:
     flags.DEFINE_integer("size", 256, "Image side in pixels.", flag_values=f)
     flags.DEFINE_string("weights", "weights/kpcn.weights.h5", "Shipped weights (config beside them).", flag_values=f)
     flags.DEFINE_string("output", "out/demo", "Output folder.", flag_values=f)
-    try:
-        f(argv)
-    except flags.Error as e:
-        print(f"demo.py: {e}", file=sys.stderr)
+    if parse_flags(f, argv) is None:
         return 2
     start = time.perf_counter()
     try:

@@ -261,6 +261,18 @@ def atomic_output(path: str, suffix: str = ".tmp"):
         raise
 
 
+def parse_flags(flag_values: flags.FlagValues, argv: list[str]) -> list[str] | None:
+    """Parse a command line into flag_values. Returns the arguments that are not flags, or None
+    after printing one line `program: what is wrong` to stderr (the caller exits with status 2)."""
+    import sys
+
+    try:
+        return flag_values(argv)
+    except flags.Error as e:
+        print(f"{os.path.basename(argv[0]) if argv else 'kpcn'}: {e}", file=sys.stderr)
+        return None
+
+
 def write_text_atomic(path: str, text: str) -> None:
     """Write `text` to `path` so that `path` is either the old file or the complete new one."""
     with atomic_output(path) as tmp:

@@ -30,7 +30,7 @@ from tqdm import tqdm
 import render
 import scenes
 import utilities
-from initialize import write_text_atomic
+from initialize import parse_flags, write_text_atomic
 
 # Its own flag set: these names (outputDir, width, ...) mean other things in initialize.py.
 FLAGS = flags.FlagValues()
@@ -137,10 +137,7 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
 
 
 def main(argv):
-    try:
-        FLAGS(argv)
-    except flags.Error as e:
-        print(f"make_dataset.py: {e}", file=sys.stderr)
+    if parse_flags(FLAGS, argv) is None:
         return 2
     try:
         spp_list = [int(s) for s in FLAGS.spp]

@@ -75,13 +75,12 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
 def main(argv) -> int:
     from absl import flags
 
+    from initialize import parse_flags
+
     f = flags.FlagValues()
     flags.DEFINE_string("checkpointDir", "runs/kpcn", "Training run folder (its logs/ are read).", flag_values=f)
     flags.DEFINE_string("output", "docs/training_curves.png", "PNG to write.", flag_values=f)
-    try:
-        f(argv)
-    except flags.Error as e:
-        print(f"plot_training.py: {e}", file=sys.stderr)
+    if parse_flags(f, argv) is None:
         return 2
     from initialize import Config
 

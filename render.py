@@ -250,12 +250,11 @@ def _define_flags(flag_values):
 def main(argv: list[str]) -> int:
     from absl import flags
 
+    from initialize import parse_flags
+
     flag_values = flags.FlagValues()
     _define_flags(flag_values)
-    try:
-        flag_values(argv)
-    except flags.Error as e:
-        print(f"render.py: {e}", file=sys.stderr)
+    if parse_flags(flag_values, argv) is None:
         return 2
     f = flag_values
     try:

@@ -260,13 +260,12 @@ def report(models: dict | None = None) -> list[dict]:
 def main(argv) -> int:
     from absl import flags
 
+    from initialize import parse_flags
+
     f = flags.FlagValues()
     flags.DEFINE_list("precisions", ["float32", "mixed_bfloat16"], "Precisions of the tiny models.", flag_values=f)
     flags.DEFINE_string("weights", None, "Also run a trained model (weights with its config beside).", flag_values=f)
-    try:
-        f(argv)
-    except flags.Error as e:
-        print(f"stability.py: {e}", file=sys.stderr)
+    if parse_flags(f, argv) is None:
         return 2
     models = tiny_models(tuple(f.precisions))
     if f.weights:
