@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train results clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train train-continue results clean-venv
 
 $(STAMP): requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -62,12 +62,18 @@ records: $(STAMP) train-data test-data
 	$(PY) denoiser.py --mode=data --inputDir=data/test/input --gtDir=data/test/gt --outputDir=data/val_records \
 		--numPatchSamples=4
 
-# Resumable: the same command continues from runs/kpcn/checkpoints.
-TRAIN_FLAGS := --learningRate=1e-4 --fineTuneLearningRate=1e-5 --numIterations=6600 --fineTuneIterations=1000 \
+# Resumable: the same command continues from its run folder's checkpoints. The schedule is the one
+# of the shipped weights' last run (README, "Training budget": how they were trained, run by run).
+TRAIN_FLAGS := --learningRate=1e-4 --fineTuneLearningRate=1e-5 --numIterations=8600 --fineTuneIterations=900 \
 	--validationEvery=500 --checkpointEvery=250 --summaryEvery=25
 train: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
 		--checkpointDir=runs/kpcn $(TRAIN_FLAGS)
+
+# A new run that starts from the shipped weights.
+train-continue: $(STAMP) native
+	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
+		--checkpointDir=runs/kpcn-continued --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS)
 
 results: $(STAMP) llvm native test-data
 	$(PY) compare.py --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 --output=docs/results
