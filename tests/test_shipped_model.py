@@ -1,0 +1,55 @@
+"""The shipped weights (weights/kpcn.weights.h5) denoise: on fresh renders of held-out variants, each
+of the two networks lowers the error of its own component.
+
+This is what caught the first shipped model: its specular network had collapsed to a one-hot
+(identity) kernel, so the specular error after denoising was exactly the noisy input's.
+"""
+
+import os
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+
+import denoiser
+import render
+import utilities as U
+
+WEIGHTS = os.path.join(ROOT, "weights", "kpcn.weights.h5")
+
+
+def component_error(estimate, reference, final_reference):
+    """Squared error of one component relative to the final image (relMSE's normalisation, SPEC 5),
+    so the errors of the two components are on one scale."""
+    return float(np.mean((estimate - reference) ** 2 / (final_reference ** 2 + 1e-2)))
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return denoiser.load_model(WEIGHTS)
+
+
+# studio (a glossy floor under an environment map) and gallery (a family never trained on);
+# with ../shared/assets and with the procedural fallback a clone without it gets.
+@pytest.mark.parametrize("family, variant", [("studio", 100), ("gallery", 0)])
+@pytest.mark.parametrize("assets", ["default", "none"])
+def test_each_network_lowers_the_error_of_its_component(shipped, tmp_path, family, variant, assets):
+    assets_dir = None if assets == "default" else str(tmp_path / "no-assets")
+    paths = {}
+    for role, spp, seed in (("noisy", 16, 1), ("reference", 512, 2)):
+        paths[role] = str(tmp_path / f"{role}.exr")
+        render.render_to_file(paths[role], family, spp, passes=4, seed=seed, width=96, height=96,
+                              variant=variant, assets_dir=assets_dir)
+    noisy = U.ReadBuffers(paths["noisy"]).layers
+    reference = U.ReadBuffers(paths["reference"]).layers
+    model, config = shipped
+    out = denoiser.DenoiseImage(model, config, noisy)
+    final = reference["default"]
+    errors = {}
+    for name in ("diffuse", "specular"):
+        errors[name] = (component_error(out[f"{name}Linear"], reference[name], final),
+                        component_error(noisy[name], reference[name], final))
+    assert errors["diffuse"][0] < 0.5 * errors["diffuse"][1], errors
+    assert errors["specular"][0] < 0.8 * errors["specular"][1], errors
+    assert component_error(out["default"], final, final) < 0.6 * component_error(noisy["default"], final, final)
