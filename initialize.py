@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import sys
 import tempfile
 from typing import Any
 
@@ -264,8 +265,6 @@ def atomic_output(path: str, suffix: str = ".tmp"):
 def parse_flags(flag_values: flags.FlagValues, argv: list[str]) -> list[str] | None:
     """Parse a command line into flag_values. Returns the arguments that are not flags, or None
     after printing one line `program: what is wrong` to stderr (the caller exits with status 2)."""
-    import sys
-
     try:
         return flag_values(argv)
     except flags.Error as e:
