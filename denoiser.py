@@ -76,12 +76,17 @@ def _ldr_batch(images: tf.Tensor) -> tf.Tensor:
     return tf.pow(tf.clip_by_value(images, 0.0, 1.0), 1 / 2.2)
 
 
+def crop_to_output(t: tf.Tensor, config: Config) -> tf.Tensor:
+    """A patch batch [B, P, P, C] cut to the output region [B, P-k+1, P-k+1, C], as float32."""
+    return kpcn.crop_to_valid(tf.cast(t, tf.float32), config.reconPatchSize)
+
+
 def noisy_final(batch: dict, config: Config) -> tf.Tensor:
     """The noisy image of a batch on the output region (eq. 4 applied to the noisy components)."""
-    crop = lambda t: kpcn.crop_to_valid(tf.cast(t, tf.float32), config.reconPatchSize)  # noqa: E731
     c = config.outputChannels
-    return kpcn.CombineComponents(crop(batch["diffInput"][..., :c]), crop(batch["specInput"][..., :c]),
-                                  crop(batch["albedo"]))
+    return kpcn.CombineComponents(crop_to_output(batch["diffInput"][..., :c], config),
+                                  crop_to_output(batch["specInput"][..., :c], config),
+                                  crop_to_output(batch["albedo"], config))
 
 
 class Trainer:
@@ -270,7 +275,6 @@ class Trainer:
         is what an identity kernel gets. A network that does no better than its noisy input has
         stopped denoising (the first shipped specular network did, with a one-hot kernel)."""
         config, c = self.config, self.config.outputChannels
-        crop = lambda t: kpcn.crop_to_valid(tf.cast(t, tf.float32), config.reconPatchSize)  # noqa: E731
         sums = dict.fromkeys(("relMSE", "diffuse", "specular", "diffuseNoisy", "specularNoisy"), 0.0)
         count, first = 0, True
         for batch in validation:
@@ -281,7 +285,8 @@ class Trainer:
             for name, key in (("diffuse", "diff"), ("specular", "spec")):
                 target = tf.cast(batch[f"{key}Gt"], tf.float32)
                 sums[name] += float(tf.reduce_sum(tf.abs(tf.cast(out[name], tf.float32) - target)))
-                sums[f"{name}Noisy"] += float(tf.reduce_sum(tf.abs(crop(batch[f"{key}Input"][..., :c]) - target)))
+                noisy = crop_to_output(batch[f"{key}Input"][..., :c], config)
+                sums[f"{name}Noisy"] += float(tf.reduce_sum(tf.abs(noisy - target)))
             count += int(tf.size(error))
             if first and writer is not None:
                 with writer.as_default(step=step):

@@ -75,14 +75,13 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
 def main(argv) -> int:
     from absl import flags
 
-    from initialize import parse_flags
+    from initialize import Config, parse_flags
 
     f = flags.FlagValues()
     flags.DEFINE_string("checkpointDir", "runs/kpcn", "Training run folder (its logs/ are read).", flag_values=f)
     flags.DEFINE_string("output", "docs/training_curves.png", "PNG to write.", flag_values=f)
     if parse_flags(f, argv) is None:
         return 2
-    from initialize import Config
 
     log_dir = os.path.join(f.checkpointDir, "logs")
     if not os.path.isdir(log_dir):

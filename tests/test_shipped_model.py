@@ -13,6 +13,7 @@ import pytest
 from conftest import ROOT
 
 import denoiser
+import metrics
 import render
 import utilities as U
 
@@ -22,7 +23,7 @@ WEIGHTS = os.path.join(ROOT, "weights", "kpcn.weights.h5")
 def component_error(estimate, reference, final_reference):
     """Squared error of one component relative to the final image (relMSE's normalisation, SPEC 5),
     so the errors of the two components are on one scale."""
-    return float(np.mean((estimate - reference) ** 2 / (final_reference ** 2 + 1e-2)))
+    return float(np.mean((estimate - reference) ** 2 / (final_reference ** 2 + metrics.RELMSE_EPSILON)))
 
 
 @pytest.fixture(scope="module")
