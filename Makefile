@@ -36,10 +36,10 @@ benchmark-renderer: $(STAMP) llvm
 
 # One variant of every scene family, noisy (16 spp) and reference, as PNG contact sheets in docs/.
 contact-sheet: $(STAMP) llvm
-	$(PY) make_dataset.py --outputDir=out/contact_sheet --families=cornell,studio,caustics,textured,clutter,gallery \
+	$(PY) -m renderer dataset --outputDir=out/contact_sheet --families=cornell,studio,caustics,textured,clutter,gallery \
 		--variants=1 --firstVariant=7 --spp=16 --referenceSpp=1024 --width=160 --height=120
-	$(PY) contact_sheet.py --output=docs/contact_sheet_noisy.png out/contact_sheet/input/*.exr
-	$(PY) contact_sheet.py --output=docs/contact_sheet_reference.png out/contact_sheet/gt/*.exr
+	$(PY) -m renderer contact-sheet --output=docs/contact_sheet_noisy.png out/contact_sheet/input/*.exr
+	$(PY) -m renderer contact-sheet --output=docs/contact_sheet_reference.png out/contact_sheet/gt/*.exr
 
 clean-venv:
 	rm -rf $(VENV)
@@ -47,14 +47,14 @@ clean-venv:
 # --- The shipped model's data, training and results (issue 7) ---------------------------------
 TRAIN_FAMILIES := cornell,studio,caustics,textured,clutter
 train-data: $(STAMP) llvm
-	$(PY) make_dataset.py --outputDir=data/train --families=$(TRAIN_FAMILIES) --variants=8 --firstVariant=0 \
+	$(PY) -m renderer dataset --outputDir=data/train --families=$(TRAIN_FAMILIES) --variants=8 --firstVariant=0 \
 		--spp=4,8,16,32,64 --referenceSpp=1024 --width=256 --height=256
 
 # Held-out variants of the training families, and the gallery family, never used in training.
 test-data: $(STAMP) llvm
-	$(PY) make_dataset.py --outputDir=data/test --families=$(TRAIN_FAMILIES) --variants=2 --firstVariant=100 \
+	$(PY) -m renderer dataset --outputDir=data/test --families=$(TRAIN_FAMILIES) --variants=2 --firstVariant=100 \
 		--spp=4,16,64 --referenceSpp=1024 --width=256 --height=256
-	$(PY) make_dataset.py --outputDir=data/test --families=gallery --variants=3 --firstVariant=0 \
+	$(PY) -m renderer dataset --outputDir=data/test --families=gallery --variants=3 --firstVariant=0 \
 		--spp=4,16,64 --referenceSpp=1024 --width=256 --height=256
 
 records: $(STAMP) train-data test-data
@@ -76,5 +76,5 @@ train-continue: $(STAMP) native
 		--checkpointDir=runs/kpcn-continued --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS)
 
 results: $(STAMP) llvm native test-data
-	$(PY) compare.py --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 --output=docs/results
-	$(PY) compare.py --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing
+	$(PY) -m reports.compare --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 --output=docs/results
+	$(PY) -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing

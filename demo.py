@@ -1,11 +1,11 @@
-"""The main job (`make demo`): render a built-in scene, denoise it with the shipped KPCN, compare.
+r"""The main job (`make demo`): render a built-in scene, denoise it with the shipped KPCN, compare.
 
     python demo.py [--scene=gallery --variant=2 --spp=16 --referenceSpp=1024 --size=256 \
         --weights=weights/kpcn.weights.h5 --output=out/demo]
 
 Writes to --output: noisy.exr and reference.exr (the renders), kpcn.exr / kpcn.png / kpcn.json
 (denoiser.evaluate), oidn.exr, comparison.png (noisy | KPCN | OIDN | reference) and metrics.json
-(SPEC section 5 metrics of each against the reference, and the seconds each step took).
+(format §5 metrics of each against the reference, and the seconds each step took).
 The default scene is a variant of the `gallery` family, which the shipped model was not trained on.
 """
 
@@ -18,18 +18,29 @@ import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
+from initialize import Command  # noqa: E402
+from renderer import render  # noqa: E402
+
+# Mitsuba's LLVM backend must be set up before TensorFlow is imported (by denoiser, in run()).
+COMMAND = Command("python demo.py", __doc__)
+COMMAND.flag("string", "scene", "gallery", "Built-in scene family or Mitsuba XML file.")
+COMMAND.flag("integer", "variant", 2, "Variant of the family.")
+COMMAND.flag("integer", "spp", 16, "Samples per pixel of the noisy render.")
+COMMAND.flag("integer", "referenceSpp", 1024, "Samples per pixel of the reference.")
+COMMAND.flag("integer", "size", 256, "Image side in pixels.")
+COMMAND.flag("string", "weights", "weights/kpcn.weights.h5", "Shipped weights (config beside them).")
+COMMAND.flag("string", "output", "out/demo", "Output folder.")
+
 
 def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weights: str, output: str) -> dict:
-    import render
-
-    render.mitsuba()   # Mitsuba's LLVM backend must be set up before TensorFlow is imported
-    import compare
+    render.mitsuba()   # before TensorFlow is imported
     import denoiser
     import metrics
     import utilities
-    from initialize import write_text_atomic
+    from reports import compare
+    from utilities import write_text_atomic
 
-    os.makedirs(output, exist_ok=True)
+    utilities.make_folder(output)
     seconds = {}
     paths = {name: os.path.join(output, f"{name}.exr") for name in ("noisy", "reference", "kpcn", "oidn")}
     noisy = render.render_to_file(paths["noisy"], scene, spp, passes=min(4, spp) if spp >= 2 else 2, seed=1,
@@ -44,11 +55,11 @@ def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weigh
 
     report = denoiser.evaluate(paths["noisy"], paths["kpcn"], weights, paths["reference"])
     seconds["KPCN"] = report["seconds"]["features"] + report["seconds"]["network"]
-    buffers = utilities.ReadBuffers(paths["noisy"]).layers
+    buffers = utilities.read_buffers(paths["noisy"]).layers
     oidn_image, seconds["OIDN"] = compare.oidn_denoise(buffers)
-    utilities.WriteBuffers(paths["oidn"], {"default": oidn_image})
-    reference_image = utilities.ReadBuffers(paths["reference"], utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
-    kpcn_image = utilities.ReadBuffers(paths["kpcn"], required=("default",)).layers["default"]
+    utilities.write_buffers(paths["oidn"], {"default": oidn_image})
+    reference_image = utilities.read_buffers(paths["reference"], utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+    kpcn_image = utilities.read_buffers(paths["kpcn"], required=("default",)).layers["default"]
     images = {"noisy": buffers["default"], "KPCN": kpcn_image, "OIDN": oidn_image}
     errors = {label: metrics.all_metrics(image, reference_image) for label, image in images.items()}
     compare.comparison_png(os.path.join(output, "comparison.png"), {**images, "reference": reference_image}, errors)
@@ -58,27 +69,10 @@ def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weigh
     return summary
 
 
-def main(argv) -> int:
-    from absl import flags
-
-    from initialize import parse_flags
-
-    f = flags.FlagValues()
-    flags.DEFINE_string("scene", "gallery", "Built-in scene family or Mitsuba XML file.", flag_values=f)
-    flags.DEFINE_integer("variant", 2, "Variant of the family.", flag_values=f)
-    flags.DEFINE_integer("spp", 16, "Samples per pixel of the noisy render.", flag_values=f)
-    flags.DEFINE_integer("referenceSpp", 1024, "Samples per pixel of the reference.", flag_values=f)
-    flags.DEFINE_integer("size", 256, "Image side in pixels.", flag_values=f)
-    flags.DEFINE_string("weights", "weights/kpcn.weights.h5", "Shipped weights (config beside them).", flag_values=f)
-    flags.DEFINE_string("output", "out/demo", "Output folder.", flag_values=f)
-    if parse_flags(f, argv) is None:
-        return 2
+def main(command: Command, arguments: list[str]) -> int:
+    f = command
     start = time.perf_counter()
-    try:
-        summary = run(f.scene, f.variant, f.spp, f.referenceSpp, f.size, f.weights, f.output)
-    except (ValueError, OSError) as e:
-        print(f"demo.py: {e}", file=sys.stderr)
-        return 1
+    summary = run(f.scene, f.variant, f.spp, f.referenceSpp, f.size, f.weights, f.output)
     for label, e in summary["metrics"].items():
         print(f"  {label:<6} relMSE {e['relMSE']:.5f}  SSIM {e['SSIM']:.4f}  PSNR {e['PSNR']:.2f} dB")
     print(f"{f.output}/comparison.png and metrics.json written in {time.perf_counter() - start:.0f} s")
@@ -86,4 +80,4 @@ def main(argv) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv))
+    sys.exit(COMMAND.run(main, sys.argv))

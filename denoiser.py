@@ -1,4 +1,4 @@
-"""Training and whole-image evaluation (the release's denoiser.py).
+r"""Training and whole-image evaluation (the release's denoiser.py).
 
     python denoiser.py --mode=data --inputDir=data/train/input --gtDir=data/train/gt --outputDir=data/records
     python denoiser.py --mode=train --outputDir=data/records [--validationDir=data/val_records] \
@@ -27,22 +27,26 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import numpy as np  # noqa: E402
 import tensorflow as tf  # noqa: E402
-from absl import flags  # noqa: E402
 
+import initialize  # noqa: E402
 import metrics  # noqa: E402
 import model as kpcn  # noqa: E402
 import utilities  # noqa: E402
-from initialize import Config, atomic_output, write_text_atomic  # noqa: E402
+from initialize import DENOISER, Config  # noqa: E402
+from utilities import KpcnError, atomic_output, write_text_atomic  # noqa: E402
 
-FLAGS = flags.FLAGS
 # Architecture values: a run folder, a checkpoint and a weights file belong to one set of these.
 ARCHITECTURE_KEYS = ("model", "numLayers", "numKernels", "kernelSize", "reconPatchSize", "inputChannels",
                      "outputChannels")
 WEIGHTS_NAME = "model.weights.h5"
 
 
-class TrainingError(RuntimeError):
+class TrainingError(KpcnError, RuntimeError):
     """Training cannot go on (non-finite loss, a run folder of another architecture, ...)."""
+
+
+class WeightsError(KpcnError, ValueError):
+    """A weights file that cannot be loaded (missing, no config beside it, another architecture)."""
 
 
 def config_path_for_weights(weights: str) -> str:
@@ -84,7 +88,7 @@ def crop_to_output(t: tf.Tensor, config: Config) -> tf.Tensor:
 def noisy_final(batch: dict, config: Config) -> tf.Tensor:
     """The noisy image of a batch on the output region (eq. 4 applied to the noisy components)."""
     c = config.outputChannels
-    return kpcn.CombineComponents(crop_to_output(batch["diffInput"][..., :c], config),
+    return kpcn.combine_components(crop_to_output(batch["diffInput"][..., :c], config),
                                   crop_to_output(batch["specInput"][..., :c], config),
                                   crop_to_output(batch["albedo"], config))
 
@@ -270,7 +274,7 @@ class Trainer:
     def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> dict:
         """Metrics over a validation set; logs them and images of its first batch.
 
-        Returns {"relMSE": of the final image (SPEC section 5), "diffuse", "specular": each network's
+        Returns {"relMSE": of the final image (format §5), "diffuse", "specular": each network's
         L1 in its own space, "diffuseNoisy", "specularNoisy": the same L1 of the noisy input, which
         is what an identity kernel gets. A network that does no better than its noisy input has
         stopped denoising (the first shipped specular network did, with a one-hot kernel)."""
@@ -356,8 +360,8 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     try:
         summary = trainer.train(dataset, validation, progress=progress, stop_after_steps=stop_after_steps)
     except tf.errors.DataLossError as e:
-        files, _ = utilities.RecordFiles(config.outputDir, config.dataName, config)
-        utilities.CheckRecordFiles(files)   # raises RecordsError naming the corrupted file
+        files, _ = utilities.record_files(config.outputDir, config.dataName, config)
+        utilities.check_record_files(files)   # raises RecordsError naming the corrupted file
         raise utilities.RecordsError(f"{config.outputDir}: corrupted TFRecords ({e.message.splitlines()[0]})") from e
     # Export whenever training made progress, so a time-limited run also leaves usable weights;
     # training.json says whether the schedule is complete.
@@ -379,15 +383,15 @@ def load_model(weights: str) -> tuple[kpcn.Denoiser, Config]:
     """Rebuild the model from the config saved beside a weights file, then load the weights."""
     config_path = config_path_for_weights(weights)
     if not os.path.exists(weights):
-        raise FileNotFoundError(f"{weights}: no such weights file")
+        raise WeightsError(f"{weights}: no such weights file")
     if not os.path.exists(config_path):
-        raise ValueError(f"{weights}: no config beside the weights (expected {config_path})")
+        raise WeightsError(f"{weights}: no config beside the weights (expected {config_path})")
     config = Config.load(config_path)
     denoiser = kpcn.Denoiser(config)
     try:
         denoiser.load_weights(weights)
     except Exception as e:  # h5py / Keras raise several types for a file of another architecture
-        raise ValueError(f"{weights}: cannot be loaded into the {config.model} of {config_path} "
+        raise WeightsError(f"{weights}: cannot be loaded into the {config.model} of {config_path} "
                          f"({str(e).splitlines()[0]})") from e
     return denoiser, config
 
@@ -400,15 +404,15 @@ def reflect_index(index: np.ndarray, size: int) -> np.ndarray:
     return np.where(index >= size, period - 1 - index, index)
 
 
-def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.ndarray],
-                 tileSize: int | None = None) -> dict:
+def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.ndarray],
+                 tile_size: int | None = None) -> dict:
     """Denoise a whole image of any size, tile by tile.
 
-    layers: the noisy buffer file's layers (ReadBuffers). The image is extended on every side by
+    layers: the noisy buffer file's layers (read_buffers). The image is extended on every side by
     m = config.receptiveRadius pixels (28 by default) of symmetric reflection. Each output tile
     is computed from its input window grown by m, which holds every pixel the output depends on,
     so the tiled result equals the untiled one. The features of each window come from
-    utilities.MakeNetworkInputs on the window's buffers cut one pixel larger at the top and left
+    utilities.make_network_inputs on the window's buffers cut one pixel larger at the top and left
     (for the gradients, then dropped) with the whole image's depth scale: the same function and
     the same values as for training patches, and no whole-image feature arrays (27 channels x 2
     per pixel), so memory beyond the buffers is bounded by the tile size. All windows have one
@@ -420,10 +424,10 @@ def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.n
     """
     height, width = layers["diffuse"].shape[:2]
     m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
-    tile = tileSize or config.tileSize
+    tile = tile_size or config.tileSize
     tile_h, tile_w = min(tile, height), min(tile, width)
     rows, cols = math.ceil(height / tile_h), math.ceil(width / tile_w)
-    max_depth = utilities.MaxDepth(layers["depth"])
+    scale = utilities.depth_scale(layers["depth"])
     networks = {"diffuse": ("diffInput", denoiser.diffuseNetwork),
                 "specular": ("specInput", denoiser.specularNetwork)}
     skipped = [name for name in networks if not np.any(np.nan_to_num(layers[name], nan=0, posinf=0, neginf=0))]
@@ -435,7 +439,7 @@ def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.n
         row_index = reflect_index(np.arange(y - m - 1, y + tile_h + m), height)
         col_index = reflect_index(np.arange(x - m - 1, x + tile_w + m), width)
         window = {name: layers[name][np.ix_(row_index, col_index)] for name in utilities.REQUIRED_NOISY_LAYERS}
-        features = utilities.MakeNetworkInputs(window, config.specularVarianceMode, maxDepth=max_depth)
+        features = utilities.make_network_inputs(window, config.specularVarianceMode, depth_scale=scale)
         h, w = min(tile_h, height - y), min(tile_w, width - x)
         albedo[y:y + h, x:x + w] = features["albedo"][1 + m:1 + m + h, 1 + m:1 + m + w]
         feature_seconds += time.perf_counter() - start
@@ -447,7 +451,7 @@ def DenoiseImage(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.n
             out[name][y:y + h, x:x + w] = valid[m - half:m - half + h, m - half:m - half + w]
         network_seconds += time.perf_counter() - start
     diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
-    specular_linear = utilities.ExpTransform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
+    specular_linear = utilities.exp_transform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
     f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
     return {"diffuse": out["diffuse"], "specular": out["specular"],
             "diffuseLinear": f32(diffuse_linear), "specularLinear": f32(specular_linear),
@@ -471,7 +475,7 @@ def _tile_function(network, config: Config):
         @tf.function(reduce_retracing=True)
         def run(window):
             colour = window[..., :config.outputChannels]
-            return kpcn.ReconstructComponent(network_ref()(window, training=False), colour, config)
+            return kpcn.reconstruct_component(network_ref()(window, training=False), colour, config)
         functions[settings] = run
     return functions[settings]
 
@@ -484,18 +488,17 @@ def _write_png_atomic(path: str, image: np.ndarray) -> None:
 
 
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
-             tileSize: int | None = None, denoiser=None, config: Config | None = None) -> dict:
+             tile_size: int | None = None, denoiser=None, config: Config | None = None) -> dict:
     """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON."""
     total_start = time.perf_counter()
     if denoiser is None:
         denoiser, config = load_model(weights)
     start = time.perf_counter()
-    noisy = utilities.ReadBuffers(input_path)
+    noisy = utilities.read_buffers(input_path)
     read_seconds = time.perf_counter() - start
-    result = DenoiseImage(denoiser, config, noisy.layers, tileSize)
+    result = denoise_image(denoiser, config, noisy.layers, tile_size)
     base = os.path.splitext(output_path)[0]
-    os.makedirs(os.path.dirname(os.path.abspath(output_path)), exist_ok=True)
-    utilities.WriteBuffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
+    utilities.write_buffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
                                          "specular": result["specularLinear"]},
                            {"kpcn.denoiser": f"{config.model} {os.path.basename(weights or '')}",
                             "kpcn.source": os.path.basename(input_path)})
@@ -504,7 +507,7 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     report = {
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
         "size": [width, height],
-        "tiling": {"tileSize": tileSize or config.tileSize, "overlap": config.receptiveRadius,
+        "tiling": {"tileSize": tile_size or config.tileSize, "overlap": config.receptiveRadius,
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
         "skippedComponents": result["skipped"],
         "nonFiniteInputValues": noisy.nonfinite,
@@ -512,7 +515,7 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
                     "network": result["networkSeconds"]},
     }
     if reference_path:
-        reference = utilities.ReadBuffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS)
+        reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS)
         if reference.shape != noisy.shape:
             raise utilities.BufferFileError(f"{reference_path}: {reference.shape[1]}x{reference.shape[0]}, "
                                             f"but {input_path} is {width}x{height}")
@@ -529,40 +532,34 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
 # Command line
 # ================================================================================================
 
-def main(argv) -> int:
-    try:
-        FLAGS(argv)
-        config = Config.from_flags()
-    except (flags.Error, ValueError) as e:
-        print(f"denoiser.py: {e}", file=sys.stderr)
-        return 2
-    try:
-        if FLAGS.mode == "data":
-            sidecar = utilities.GenerateTrainingData(config, framesPerShard=config.framesPerShard)
-            counts = sidecar["counts"]
-            print(f"{config.outputDir}: {counts['patches']} patches from {counts['frames']} frames in "
-                  f"{len(sidecar['shards'])} shards ({counts['blackPatchesDropped']} black patches dropped, "
-                  f"{counts['skippedFrames']} frames too small)")
-        elif FLAGS.mode == "train":
-            summary = train(config)
-            print(f"{config.checkpointDir}: {summary['steps']} steps, {summary['patches']} patches, "
-                  f"{summary['seconds'] / 3600:.2f} h" + (f"; weights {summary['weights']}" if "weights" in summary else ""))
-        else:
-            if not FLAGS.input:
-                raise ValueError("--mode=evaluate needs --input=NOISY.exr")
-            weights = FLAGS.weights or os.path.join(config.checkpointDir, WEIGHTS_NAME)
-            report = evaluate(FLAGS.input, FLAGS.output, weights, FLAGS.reference, FLAGS.tileSize)
-            line = f"{FLAGS.output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
-            if "metrics" in report:
-                line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "
-                         f"(noisy {report['metrics']['noisy']['relMSE']:.5f})")
-            print(line)
-    except (ValueError, OSError, TrainingError) as e:   # BufferFileError, RecordsError, RenderError
-        print(f"denoiser.py: {e}", file=sys.stderr)
-        return 1
+def main(command, arguments) -> int:
+    """The three modes of the release's denoiser.py (DENOISER's flags, initialize.py)."""
+    if arguments:
+        raise initialize.UsageError(f"unexpected arguments {arguments} (every option is a --flag)")
+    config = Config.from_flags(command.flags)
+    if command.mode == "data":
+        sidecar = utilities.GenerateTrainingData(config, framesPerShard=config.framesPerShard)
+        counts = sidecar["counts"]
+        print(f"{config.outputDir}: {counts['patches']} patches from {counts['frames']} frames in "
+              f"{len(sidecar['shards'])} shards ({counts['blackPatchesDropped']} black patches dropped, "
+              f"{counts['skippedFrames']} frames too small)")
+    elif command.mode == "train":
+        summary = train(config)
+        print(f"{config.checkpointDir}: {summary['steps']} steps, {summary['patches']} patches, "
+              f"{summary['seconds'] / 3600:.2f} h" + (f"; weights {summary['weights']}" if "weights" in summary else ""))
+    else:
+        if not command.input:
+            raise KpcnError("--mode=evaluate needs --input=NOISY.exr")
+        weights = command.weights or os.path.join(config.checkpointDir, WEIGHTS_NAME)
+        report = evaluate(command.input, command.output, weights, command.reference, command.tileSize)
+        line = f"{command.output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
+        if "metrics" in report:
+            line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "
+                     f"(noisy {report['metrics']['noisy']['relMSE']:.5f})")
+        print(line)
     return 0
 
 
 if __name__ == "__main__":
     import denoiser  # one module object, so the exception classes are the ones the library raises
-    sys.exit(denoiser.main(sys.argv))
+    sys.exit(DENOISER.run(denoiser.main, sys.argv))

@@ -1,90 +1,186 @@
-"""Flags and defaults (the release's `initialize.py`), and the resolved run configuration.
+"""Flags and defaults (the release's `initialize.py`), the resolved run configuration, and the
+one way every command of the project declares and parses its flags.
 
-Every command-line option is an absl flag, named as in the original KPCN release where the release
-had one. `Config` is the resolved, validated set of values a run uses: it is built from the flags
-(`Config.from_flags`) or from the JSON a run wrote beside its outputs (`Config.load`), and it is
-the one place where values that follow from others are derived (`finalLayerSize`, `layers`, ...).
-Library code takes a `Config` (or plain arguments), never the global FLAGS, so it can be used and
-tested without parsing a command line.
+`Command` is that way: a command's own absl flag set, with `--help` (a usage line and every flag's
+meaning, default and allowed values), the one-line `program: what is wrong` of a bad flag (exit
+status 2), and `Command.run`, which turns the project's errors (utilities.KpcnError) into one
+line and exit status 1 while a programming error keeps its traceback.
+
+The denoiser's flags are defined here, named as in the original KPCN release where the release
+had one (`DENOISER`, its values `FLAGS`). `Config` is the resolved, validated set of values a run
+uses: it is built from the flags (`Config.from_flags`) or from the JSON a run wrote beside its
+outputs (`Config.load`), and it is the one place where values that follow from others are derived
+(`finalLayerSize`, `layers`, ...). Library code takes a `Config` (or plain arguments), never the
+flags, so it can be used and tested without parsing a command line.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import os
 import sys
-import tempfile
-from typing import Any
+import textwrap
+from typing import Any, Callable
 
 from absl import flags
 
-FLAGS = flags.FLAGS
+from utilities import KpcnError, write_text_atomic
+
+
+class UsageError(KpcnError, ValueError):
+    """A command line that cannot be run as given: flag values that do not go together (exit 2)."""
+
+
+class ConfigError(KpcnError, ValueError):
+    """Config values that are invalid together, or a run config file that cannot be used."""
+
+
+class Command:
+    """One command line program: its own absl flag set, --help, and the one-line errors.
+
+    Each command builds one at import time and defines its flags on it:
+
+        COMMAND = Command("python -m renderer render", __doc__)
+        COMMAND.flag("integer", "spp", 16, "Samples per pixel.", lower_bound=1)
+        sys.exit(COMMAND.run(main, sys.argv))   # main(command, arguments) -> exit status
+
+    A flag set of its own per command (not absl's global FLAGS) keeps the flags of one command out of
+    another's --help and lets two commands use one name for different things (--outputDir).
+    """
+
+    def __init__(self, program: str, usage: str):
+        self.program = program
+        self.usage = textwrap.dedent(usage).strip()
+        self.flags = flags.FlagValues()
+        self.flag("boolean", "help", False, "Show this help (usage and every flag) and exit.", short_name="?")
+
+    def flag(self, kind: str, name: str, default, *arguments, **options) -> None:
+        """Define a flag with absl's DEFINE_<kind> (string, integer, float, boolean, enum, list, ...):
+        the arguments after the default are absl's (the help text; for an enum, its values first),
+        and so are the options (lower_bound, upper_bound, short_name, ...)."""
+        getattr(flags, f"DEFINE_{kind}")(name, default, *arguments, flag_values=self.flags, **options)
+
+    def __getattr__(self, name: str):
+        # The parsed value of a flag: COMMAND.spp (only names that are not attributes get here).
+        if name.startswith("_") or name in ("program", "usage", "flags"):
+            raise AttributeError(name)
+        try:
+            return self.flags[name].value
+        except KeyError:
+            raise AttributeError(f"{self.program} has no flag --{name}") from None
+
+    def help_text(self) -> str:
+        """The usage text and every flag with its meaning, default and allowed values (absl's text)."""
+        text = self.flags.get_help(include_special_flags=False)
+        # absl groups flags under the name of the module that defined them; one command, one group.
+        lines = [line for line in text.splitlines() if line.startswith(" ")]
+        return f"{self.usage}\n\nflags:\n" + "\n".join(lines) + "\n"
+
+    def parse(self, argv: list[str]) -> list[str]:
+        """Parse argv (argv[0] is the program); returns the arguments that are not flags.
+        Raises UsageError with absl's one-line description of a bad flag."""
+        try:
+            return self.flags(argv)[1:]
+        except flags.Error as e:
+            raise UsageError(str(e)) from e
+
+    def run(self, main: Callable[["Command", list[str]], int | None], argv: list[str]) -> int:
+        """Parse argv and run main(self, arguments); returns the exit status.
+
+        0: done (or --help printed); 2: a bad flag or UsageError, one line on stderr; 1: any other
+        KpcnError (bad input, a failed write), one line on stderr. Anything else is a bug and
+        propagates with its traceback."""
+        try:
+            arguments = self.parse(argv)
+            if self.flags["help"].value:
+                print(self.help_text(), end="")
+                return 0
+            return main(self, arguments) or 0
+        except UsageError as e:
+            print(f"{self.program}: {e}", file=sys.stderr)
+            return 2
+        except KpcnError as e:
+            print(f"{self.program}: {e}", file=sys.stderr)
+            return 1
+
+
+DENOISER = Command("python denoiser.py", """
+    The KPCN denoiser (the release's denoiser.py): buffer files -> TFRecord patches, training,
+    whole-image evaluation.
+
+        python denoiser.py --mode=data --inputDir=NOISY_DIR --gtDir=REFERENCE_DIR --outputDir=RECORDS_DIR
+        python denoiser.py --mode=train --outputDir=RECORDS_DIR [--validationDir=DIR] --checkpointDir=RUN_DIR
+        python denoiser.py --mode=evaluate --input=NOISY.exr [--reference=REF.exr] --output=OUT.exr
+    """)
+FLAGS = DENOISER.flags
+
+
+_define = DENOISER.flag
+
 
 # --- Data (release names) ----------------------------------------------------------------------
-flags.DEFINE_string("inputDir", "data/train/input", "Folder of noisy buffer files (EXR).")
-flags.DEFINE_string("gtDir", "data/train/gt", "Folder of reference buffer files, same names as inputDir.")
-flags.DEFINE_string("outputDir", "data/tfrecords", "Folder the TFRecord patches are written to.")
-flags.DEFINE_string("dataName", "TrainData", "Base name of the TFRecord files.")
-flags.DEFINE_integer("numPatchSamples", 400, "Patches sampled per frame.")
-flags.DEFINE_boolean("shuffleFiles", True, "Shuffle the frames before sampling patches.")
-flags.DEFINE_boolean("discardBlackPatches", True, "Drop patches whose noisy colour is all zero.")
-flags.DEFINE_boolean("saveImages", False, "Save debug images of the sampled patches.")
-flags.DEFINE_string("debugDir", "data/debug", "Folder for debug images.")
-flags.DEFINE_integer("patchSize", 65, "Side of a training patch in pixels.")
-flags.DEFINE_integer("reconPatchSize", 21, "Side k of the predicted reconstruction kernel (KPCN).")
-flags.DEFINE_integer("inputChannels", 27, "Network input channels per component (eq. 6).")
-flags.DEFINE_integer("outputChannels", 3, "Colour channels of each component.")
-flags.DEFINE_enum("specularVarianceMode", "paper", ["paper", "delta"],
+_define("string", "inputDir", "data/train/input", "Folder of noisy buffer files (EXR).")
+_define("string", "gtDir", "data/train/gt", "Folder of reference buffer files, same names as inputDir.")
+_define("string", "outputDir", "data/tfrecords", "Folder the TFRecord patches are written to.")
+_define("string", "dataName", "TrainData", "Base name of the TFRecord files.")
+_define("integer", "numPatchSamples", 400, "Patches sampled per frame.")
+_define("boolean", "shuffleFiles", True, "Shuffle the frames before sampling patches.")
+_define("boolean", "discardBlackPatches", True, "Drop patches whose noisy colour is all zero.")
+_define("boolean", "saveImages", False, "Save debug images of the sampled patches.")
+_define("string", "debugDir", "data/debug", "Folder for debug images.")
+_define("integer", "patchSize", 65, "Side of a training patch in pixels.")
+_define("integer", "reconPatchSize", 21, "Side k of the predicted reconstruction kernel (KPCN).")
+_define("integer", "inputChannels", 27, "Network input channels per component (eq. 6).")
+_define("integer", "outputChannels", 3, "Colour channels of each component.")
+_define("enum", "specularVarianceMode", "paper", ["paper", "delta"],
                   "Specular variance after the log transform: 'paper' (eq. 5, divide by the mean "
                   "log colour squared) or 'delta' (first-order exact, divide by (1 + colour)^2).")
 
-# --- Network (SPEC section 4) ------------------------------------------------------------------
-flags.DEFINE_enum("model", "KPCN", ["KPCN", "DPCN"],
+# --- Network (format §4) ------------------------------------------------------------------
+_define("enum", "model", "KPCN", ["KPCN", "DPCN"],
                   "KPCN predicts a kernel per pixel (eq. 2-3); DPCN predicts the colour (eq. 1).")
-flags.DEFINE_integer("numLayers", 9, "Convolution layers per network (L).")
-flags.DEFINE_integer("numKernels", 100, "Width (channels) of the hidden layers.")
-flags.DEFINE_integer("kernelSize", 5, "Side of every convolution kernel.")
-flags.DEFINE_enum("precision", "mixed_bfloat16", ["float32", "mixed_bfloat16"],
+_define("integer", "numLayers", 9, "Convolution layers per network (L).")
+_define("integer", "numKernels", 100, "Width (channels) of the hidden layers.")
+_define("integer", "kernelSize", 5, "Side of every convolution kernel.")
+_define("enum", "precision", "mixed_bfloat16", ["float32", "mixed_bfloat16"],
                   "Keras dtype policy of the convolutions; softmax and kernel application stay float32.")
 
 # --- Training ----------------------------------------------------------------------------------
-flags.DEFINE_enum("errorFunc", "L1", ["L1", "L2", "relL2"], "Loss function.")
-flags.DEFINE_float("learningRate", 1e-5, "Adam learning rate of the component networks.")
-flags.DEFINE_float("fineTuneLearningRate", 1e-6, "Adam learning rate of the joint fine-tuning.")
-flags.DEFINE_integer("trainBatchSize", 5, "Patches per training step.")
-flags.DEFINE_integer("seed", 0, "Seed of patch sampling, shuffling and weight initialisation.")
+_define("enum", "errorFunc", "L1", ["L1", "L2", "relL2"], "Loss function.")
+_define("float", "learningRate", 1e-5, "Adam learning rate of the component networks.")
+_define("float", "fineTuneLearningRate", 1e-6, "Adam learning rate of the joint fine-tuning.")
+_define("integer", "trainBatchSize", 5, "Patches per training step.")
+_define("integer", "seed", 0, "Seed of patch sampling, shuffling and weight initialisation.")
 
-flags.DEFINE_integer("framesPerShard", 8, "Frames per TFRecord shard (a killed --mode=data run "
+_define("integer", "framesPerShard", 8, "Frames per TFRecord shard (a killed --mode=data run "
                      "resumes after the last complete shard).")
-flags.DEFINE_string("validationDir", None, "Folder of validation TFRecords (made like outputDir's); "
+_define("string", "validationDir", None, "Folder of validation TFRecords (made like outputDir's); "
                     "none: no validation.")
-flags.DEFINE_string("checkpointDir", "runs/kpcn", "Training run folder: checkpoints, TensorBoard logs, "
+_define("string", "checkpointDir", "runs/kpcn", "Training run folder: checkpoints, TensorBoard logs, "
                     "the resolved config, the exported weights.")
-flags.DEFINE_integer("numIterations", 20000, "Steps of the first phase (each network on its own loss).")
-flags.DEFINE_integer("fineTuneIterations", 2000, "Steps of the second phase (both networks on the final loss).")
-flags.DEFINE_integer("shuffleBuffer", 1000, "Patches in the tf.data shuffle buffer.")
-flags.DEFINE_integer("summaryEvery", 50, "Steps between TensorBoard scalars.")
-flags.DEFINE_integer("checkpointEvery", 500, "Steps between checkpoints.")
-flags.DEFINE_integer("validationEvery", 1000, "Steps between validation passes (with --validationDir).")
-flags.DEFINE_string("initWeights", None, "Start a new run from these weights (e.g. the shipped "
+_define("integer", "numIterations", 20000, "Steps of the first phase (each network on its own loss).")
+_define("integer", "fineTuneIterations", 2000, "Steps of the second phase (both networks on the final loss).")
+_define("integer", "shuffleBuffer", 1000, "Patches in the tf.data shuffle buffer.")
+_define("integer", "summaryEvery", 50, "Steps between TensorBoard scalars.")
+_define("integer", "checkpointEvery", 500, "Steps between checkpoints.")
+_define("integer", "validationEvery", 1000, "Steps between validation passes (with --validationDir).")
+_define("string", "initWeights", None, "Start a new run from these weights (e.g. the shipped "
                     "weights/kpcn.weights.h5) instead of a random initialisation; ignored when the run "
                     "folder has a checkpoint to resume.")
-flags.DEFINE_enum("initNetworks", "both", ["both", "diffuse", "specular"],
+_define("enum", "initNetworks", "both", ["both", "diffuse", "specular"],
                   "Which networks --initWeights loads; the other starts from a fresh (seeded) "
                   "initialisation, e.g. to retrain one network that has stopped learning.")
-flags.DEFINE_integer("maxTrainSeconds", 0, "Stop (with a checkpoint) after this many seconds; 0: no limit.")
+_define("integer", "maxTrainSeconds", 0, "Stop (with a checkpoint) after this many seconds; 0: no limit.")
 
 # --- Evaluation ------------------------------------------------------------------------------
-flags.DEFINE_enum("mode", "evaluate", ["data", "train", "evaluate"],
+_define("enum", "mode", "evaluate", ["data", "train", "evaluate"],
                   "data: buffer files -> TFRecords; train: TFRecords -> model; evaluate: denoise one image.")
-flags.DEFINE_string("input", None, "Evaluate: the noisy buffer file.")
-flags.DEFINE_string("reference", None, "Evaluate: the reference buffer file (for metrics).")
-flags.DEFINE_string("output", "out/denoised.exr", "Evaluate: the denoised EXR; .png and .json go beside it.")
-flags.DEFINE_string("weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
+_define("string", "input", None, "Evaluate: the noisy buffer file.")
+_define("string", "reference", None, "Evaluate: the reference buffer file (for metrics).")
+_define("string", "output", "out/denoised.exr", "Evaluate: the denoised EXR; .png and .json go beside it.")
+_define("string", "weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
                     "(default: <checkpointDir>/model.weights.h5).")
-flags.DEFINE_integer("tileSize", 256, "Output pixels per tile side in whole-image evaluation.")
+_define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation.")
 
 FINAL_LAYER_SIZE_DPCN = 3  # DPCN predicts RGB directly.
 
@@ -153,7 +249,7 @@ class Config:
         if self.learningRate <= 0 or self.fineTuneLearningRate <= 0:
             problems.append("learning rates must be positive")
         if problems:
-            raise ValueError("; ".join(problems))
+            raise ConfigError("; ".join(problems))
 
     # --- derived values: the only place they are computed ---------------------------------------
     @property
@@ -185,12 +281,16 @@ class Config:
     # --- construction -------------------------------------------------------------------------
     @classmethod
     def from_flags(cls, flag_values: flags.FlagValues = FLAGS) -> "Config":
-        """The values of parsed flags (unparsed flags give their defaults)."""
+        """The values of parsed flags (unparsed flags give their defaults). Values that do not go
+        together are a UsageError (exit status 2), as a bad flag is."""
         values = {}
         for field in dataclasses.fields(cls):
             flag = flag_values[field.name]
             values[field.name] = flag.value if flag_values.is_parsed() else flag.default
-        return cls(**values)
+        try:
+            return cls(**values)
+        except ConfigError as e:
+            raise UsageError(str(e)) from e
 
     @classmethod
     def defaults(cls, **overrides) -> "Config":
@@ -198,7 +298,7 @@ class Config:
         values = {f.name: FLAGS[f.name].default for f in dataclasses.fields(cls)}
         unknown = set(overrides) - set(values)
         if unknown:
-            raise ValueError(f"unknown config values: {sorted(unknown)}")
+            raise ConfigError(f"unknown config values: {sorted(unknown)}")
         values.update(overrides)
         return cls(**values)
 
@@ -223,57 +323,8 @@ class Config:
                 data = json.load(f)
             config = cls.defaults(**data["flags"])
         except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{path}: not a valid run config ({e})") from e
+            raise ConfigError(f"{path}: not a valid run config ({e})") from e
         if "derived" in data and data["derived"] != config.derived():
-            raise ValueError(f"{path}: derived values {data['derived']} disagree with the flags "
+            raise ConfigError(f"{path}: derived values {data['derived']} disagree with the flags "
                              f"(expected {config.derived()})")
         return config
-
-
-class OutputError(OSError):
-    """An output file could not be written; the message names it. Nothing partial is left."""
-
-
-@contextlib.contextmanager
-def atomic_output(path: str, suffix: str = ".tmp"):
-    """Yield a temporary path in `path`'s folder; on success rename it to `path`, else remove it.
-
-    So `path` is always either the old file or the complete new one, whatever stops the writer
-    (an exception, a full disk, a kill: a killed writer leaves only a dot-prefixed temporary).
-    Failures to write become OutputError naming `path`.
-    """
-    directory = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=directory)
-        os.close(fd)
-    except OSError as e:
-        raise OutputError(f"{path}: cannot write here ({e.strerror or e})") from e
-    try:
-        yield tmp
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as e:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        if isinstance(e, (OSError, RuntimeError)) and not isinstance(e, OutputError):
-            raise OutputError(f"{path}: cannot write ({e})") from e
-        raise
-
-
-def parse_flags(flag_values: flags.FlagValues, argv: list[str]) -> list[str] | None:
-    """Parse a command line into flag_values. Returns the arguments that are not flags, or None
-    after printing one line `program: what is wrong` to stderr (the caller exits with status 2)."""
-    try:
-        return flag_values(argv)
-    except flags.Error as e:
-        print(f"{os.path.basename(argv[0]) if argv else 'kpcn'}: {e}", file=sys.stderr)
-        return None
-
-
-def write_text_atomic(path: str, text: str) -> None:
-    """Write `text` to `path` so that `path` is either the old file or the complete new one."""
-    with atomic_output(path) as tmp:
-        with open(tmp, "w") as f:
-            f.write(text)

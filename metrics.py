@@ -1,4 +1,4 @@
-"""Image error metrics of SPEC section 5, defined once for training, evaluation and reports.
+"""Image error metrics of format §5, defined once for training, evaluation and reports.
 
 All take linear HDR images H x W x 3 (x: the estimate, r: the reference) over all pixels and
 channels; PSNR and SSIM are computed on the LDR image clip(x, 0, 1) ^ (1 / 2.2).
@@ -13,7 +13,7 @@ RELMSE_EPSILON = 0.01
 
 
 def ldr(image: np.ndarray) -> np.ndarray:
-    """The LDR display image of SPEC section 5: clip to [0, 1], then gamma 1/2.2."""
+    """The LDR display image of format §5: clip to [0, 1], then gamma 1/2.2."""
     return np.clip(np.asarray(image, dtype=np.float64), 0, 1) ** (1 / 2.2)
 
 

@@ -1,7 +1,7 @@
-"""The KPCN / DPCN networks (the release's `model.py`; ../shared/SPEC.md sections 3-4).
+"""The KPCN / DPCN networks (the release's `model.py`; docs/format.md §3-4).
 
 Two identical convolution stacks, one per component (diffuse, specular), read the 27-channel input
-of eq. 6 and predict either a k x k kernel per pixel (KPCN, eq. 2-3) or the colour (DPCN, eq. "1")
+of eq. 6 and predict either a k x k kernel per pixel (KPCN, eq. 2-3) or the colour (DPCN, direct prediction, unnumbered in the paper)
 in the component's transformed space; eq. 4 recombines the components into the final image.
 Tensors are NHWC. For an H x W input the outputs cover the central (H-k+1) x (W-k+1) region,
 for KPCN because each kernel needs its whole neighbourhood, for DPCN so both are compared alike.
@@ -29,7 +29,7 @@ MAX_NETWORK_INPUT = 1e10
 
 
 def FeedForward(config: Config, name: str) -> keras.Model:
-    """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (SPEC section 4).
+    """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (format §4).
 
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
@@ -64,7 +64,7 @@ def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor) -> tf.Tensor:
     return softmax_weighted_average(colour, logits)
 
 
-def ReconstructComponent(network_output: tf.Tensor, colour: tf.Tensor, config: Config) -> tf.Tensor:
+def reconstruct_component(network_output: tf.Tensor, colour: tf.Tensor, config: Config) -> tf.Tensor:
     """A component's denoised colour in its transformed space, [B, H-k+1, W-k+1, 3] float32:
     ApplyKernel for KPCN, the cropped network output for DPCN."""
     if config.model == "KPCN":
@@ -72,13 +72,13 @@ def ReconstructComponent(network_output: tf.Tensor, colour: tf.Tensor, config: C
     return tf.cast(crop_to_valid(network_output, config.reconPatchSize), tf.float32)
 
 
-def CombineComponents(diffuse: tf.Tensor, specular: tf.Tensor, albedo: tf.Tensor) -> tf.Tensor:
+def combine_components(diffuse: tf.Tensor, specular: tf.Tensor, albedo: tf.Tensor) -> tf.Tensor:
     """Eq. 4: c^ = (albedo + eps) * c^_diffuse + exp(c^_specular) - 1, all [B, h, w, 3] float32.
 
-    The inverses of utilities.DemodulateAlbedo and utilities.LogTransform, applied to tensors.
+    The inverses of utilities.demodulate_albedo and utilities.log_transform, applied to tensors.
     """
     specular = tf.minimum(specular, MAX_LOG_SPECULAR)
-    return utilities.ApplyAlbedo(diffuse, albedo) + utilities.ExpTransform(specular)
+    return utilities.ApplyAlbedo(diffuse, albedo) + utilities.exp_transform(specular)
 
 
 def EvaluateNetwork(data: dict[str, tf.Tensor], diffuseNetwork: keras.Model, specularNetwork: keras.Model,
@@ -94,17 +94,17 @@ def EvaluateNetwork(data: dict[str, tf.Tensor], diffuseNetwork: keras.Model, spe
     for component, network, key in (("diffuse", diffuseNetwork, "diffInput"),
                                     ("specular", specularNetwork, "specInput")):
         network_input = data[key]
-        colour = network_input[..., 0:config.outputChannels]  # c~, channels 0-2 (SPEC section 2)
-        outputs[component] = ReconstructComponent(network(network_input, training=training), colour, config)
+        colour = network_input[..., 0:config.outputChannels]  # c~, channels 0-2 (format §2)
+        outputs[component] = reconstruct_component(network(network_input, training=training), colour, config)
     albedo = crop_to_valid(tf.cast(data["albedo"], tf.float32), k)
-    outputs["final"] = CombineComponents(outputs["diffuse"], outputs["specular"], albedo)
+    outputs["final"] = combine_components(outputs["diffuse"], outputs["specular"], albedo)
     return outputs
 
 
 def Loss(output: tf.Tensor, target: tf.Tensor, errorFunc: str = "L1") -> tf.Tensor:
     """Mean loss over all pixels and channels, float32.
 
-    L1: |x - r|; L2: (x - r)^2; relL2: (x - r)^2 / (r^2 + 0.01), the SPEC section 5 relMSE.
+    L1: |x - r|; L2: (x - r)^2; relL2: (x - r)^2 / (r^2 + 0.01), the format §5 relMSE.
     """
     output, target = tf.cast(output, tf.float32), tf.cast(target, tf.float32)
     difference = output - target

@@ -1,8 +1,8 @@
 """Buffer files and the network input (the release's `utilities.py`).
 
-A buffer file is one multichannel OpenEXR per render (../shared/SPEC.md section 1). This module
+A buffer file is one multichannel OpenEXR per render (docs/format.md §1). This module
 reads and writes it, validates it, and turns it into the 27-channel input of eq. 6 for each
-component (SPEC section 2). `MakeNetworkInputs` is the single preprocessing function: training
+component (format §2). `make_network_inputs` is the single preprocessing function: training
 patches and whole-image evaluation both go through it, so the two cannot drift apart.
 
 Arrays are H x W x C (NHWC without the batch axis), float32 unless stated.
@@ -10,16 +10,19 @@ Arrays are H x W x C (NHWC without the batch axis), float32 unless stated.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import json
 import os
 import re
+import tempfile
 import warnings
 
 import numpy as np
 import OpenEXR
 
-# SPEC section 2.
-EPSILON = 0.00316            # albedo offset of the diffuse demodulation (eq. "red 4")
+# format §2.
+EPSILON = 0.00316            # albedo offset of the diffuse demodulation (the diffuse demodulation, unnumbered in the paper)
 SPECULAR_VARIANCE_EPS = 1e-5  # offset of the 'paper' specular variance (eq. 5)
 SPECULAR_VARIANCE_MODES = ("paper", "delta")
 
@@ -30,7 +33,7 @@ ALL_LAYERS = FEATURE_LAYERS + tuple(name + "Variance" for name in FEATURE_LAYERS
 REQUIRED_NOISY_LAYERS = tuple(name for name in ALL_LAYERS if name != "defaultVariance")
 REQUIRED_REFERENCE_LAYERS = ("default", "diffuse", "specular", "albedo")
 
-# Channel layout of diffInput / specInput (SPEC section 2 table): name -> (first, last + 1).
+# Channel layout of diffInput / specInput (format §2 table): name -> (first, last + 1).
 INPUT_CHANNEL_LAYOUT = {
     "colour": (0, 3),
     "gradNormal": (3, 9),
@@ -47,8 +50,68 @@ INPUT_CHANNELS = 27
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
-class BufferFileError(ValueError):
+# ================================================================================================
+# Errors, and writing files so that nothing already written is lost
+# ================================================================================================
+
+class KpcnError(Exception):
+    """The base class of the project's errors: bad input or a failed write, never a bug.
+
+    The message is one line that names the file or flag and what is wrong. Every command catches
+    this class alone (initialize.Command.run), so a programming error still shows its traceback.
+    """
+
+
+class BufferFileError(KpcnError, ValueError):
     """A buffer file that cannot be used; the message names the file and what is wrong."""
+
+
+class OutputError(KpcnError, OSError):
+    """An output file could not be written; the message names it. Nothing partial is left."""
+
+
+@contextlib.contextmanager
+def atomic_output(path: str, suffix: str = ".tmp"):
+    """Yield a temporary path in `path`'s folder; on success rename it to `path`, else remove it.
+
+    So `path` is always either the old file or the complete new one, whatever stops the writer
+    (an exception, a full disk, a kill: a killed writer leaves only a dot-prefixed temporary).
+    Failures to write become OutputError naming `path`.
+    """
+    directory = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=directory)
+        os.close(fd)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write here ({e.strerror or e})") from e
+    try:
+        yield tmp
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        if isinstance(e, (OSError, RuntimeError)) and not isinstance(e, OutputError):
+            raise OutputError(f"{path}: cannot write ({e})") from e
+        raise
+
+
+def make_folder(path: str) -> str:
+    """os.makedirs(path, exist_ok=True), failing with an OutputError that names the folder."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot make this folder ({e.strerror or e})") from e
+    return path
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write `text` to `path` so that `path` is either the old file or the complete new one."""
+    with atomic_output(path) as tmp:
+        with open(tmp, "w") as f:
+            f.write(text)
 
 
 class NonFiniteInputWarning(UserWarning):
@@ -56,7 +119,7 @@ class NonFiniteInputWarning(UserWarning):
 
 
 # ================================================================================================
-# Buffer files (SPEC section 1)
+# Buffer files (format §1)
 # ================================================================================================
 
 @dataclasses.dataclass
@@ -79,7 +142,7 @@ class BufferFile:
         return next(iter(self.layers.values())).shape[:2]
 
 
-# Channel names accepted for each kind of layer, in order of preference (SPEC section 1).
+# Channel names accepted for each kind of layer, in order of preference (format §1).
 _COLOUR_CHANNELS = (("R", "G", "B"),)
 _NORMAL_CHANNELS = (("R", "G", "B"), ("X", "Y", "Z"))
 _DEPTH_CHANNELS = (("Y",), ("Z",), ("R",))
@@ -104,7 +167,7 @@ def _channel_candidates(layer: str) -> list[tuple[str, ...]]:
     return candidates
 
 
-def ReadBuffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) -> BufferFile:
+def read_buffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) -> BufferFile:
     """Read a buffer file; every layer in `required` must be there, others are read when present.
 
     Half-float channels are converted to float32, 3-channel variances are averaged to one channel,
@@ -152,7 +215,7 @@ def ReadBuffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) ->
     return BufferFile(path=path, layers=layers, attributes=attributes, nonfinite=nonfinite)
 
 
-def WriteBuffers(path: str, layers: dict[str, np.ndarray], attributes: dict[str, object] | None = None,
+def write_buffers(path: str, layers: dict[str, np.ndarray], attributes: dict[str, object] | None = None,
                  half: bool = False) -> None:
     """Write a buffer file atomically (a temporary file in the same folder, then a rename).
 
@@ -182,14 +245,12 @@ def WriteBuffers(path: str, layers: dict[str, np.ndarray], attributes: dict[str,
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update(attributes or {})
 
-    from initialize import atomic_output
-
     with atomic_output(path, ".tmp.exr") as tmp:
         OpenEXR.File(header, channels).write(tmp)
 
 
 # ================================================================================================
-# Feature transforms (SPEC section 2). Each forward transform sits beside its inverse.
+# Feature transforms (format §2). Each forward transform sits beside its inverse.
 # They use only operators or dispatch on the array type, so model.py applies the inverses to
 # TensorFlow tensors with the same code.
 # ================================================================================================
@@ -202,7 +263,7 @@ def CalcGrad(image: np.ndarray) -> np.ndarray:
     """Finite differences of an H x W x C image -> H x W x 2C: [Gx (C), Gy (C)].
 
     Gx[:, x] = I[:, x] - I[:, x-1], Gy[y, :] = I[y, :] - I[y-1, :]; first column of Gx and first
-    row of Gy are 0 (SPEC section 2).
+    row of Gy are 0 (format §2).
     """
     gx = np.zeros_like(image)
     gy = np.zeros_like(image)
@@ -211,45 +272,45 @@ def CalcGrad(image: np.ndarray) -> np.ndarray:
     return np.concatenate([gx, gy], axis=-1)
 
 
-def DemodulateAlbedo(diffuse, albedo):
-    """Diffuse colour divided by albedo (eq. "red 4"): c~ = diffuse / (albedo + eps). H x W x 3."""
+def demodulate_albedo(diffuse, albedo):
+    """Diffuse colour divided by albedo (the diffuse demodulation, unnumbered in the paper): c~ = diffuse / (albedo + eps). H x W x 3."""
     return diffuse / (albedo + EPSILON)
 
 
 def ApplyAlbedo(irradiance, albedo):
-    """Inverse of DemodulateAlbedo (the diffuse term of eq. 4): (albedo + eps) * c~."""
+    """Inverse of demodulate_albedo (the diffuse term of eq. 4): (albedo + eps) * c~."""
     return irradiance * (albedo + EPSILON)
 
 
-def LogTransform(specular):
-    """Specular colour to log space (eq. "red 5"): c~ = log(1 + max(specular, 0))."""
+def log_transform(specular):
+    """Specular colour to log space (the specular log transform, unnumbered in the paper): c~ = log(1 + max(specular, 0))."""
     if _is_numpy(specular):
         return np.log1p(np.maximum(specular, 0))
     import tensorflow as tf
     return tf.math.log1p(tf.maximum(specular, 0))
 
 
-def ExpTransform(log_specular):
-    """Inverse of LogTransform (the specular term of eq. 4): exp(c~) - 1."""
+def exp_transform(log_specular):
+    """Inverse of log_transform (the specular term of eq. 4): exp(c~) - 1."""
     if _is_numpy(log_specular):
         return np.expm1(log_specular)
     import tensorflow as tf
     return tf.math.expm1(log_specular)
 
 
-def DiffuseVariance(diffuse_variance: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+def demodulated_diffuse_variance(diffuse_variance: np.ndarray, albedo: np.ndarray) -> np.ndarray:
     """Variance of the demodulated diffuse colour (eq. 5): var * mean_c((albedo + eps)^-2). H x W x 1."""
     return diffuse_variance * np.mean((albedo + EPSILON) ** -2.0, axis=-1, keepdims=True)
 
 
-def SpecularVariance(specular_variance: np.ndarray, specular: np.ndarray, mode: str = "paper") -> np.ndarray:
+def log_specular_variance(specular_variance: np.ndarray, specular: np.ndarray, mode: str = "paper") -> np.ndarray:
     """Variance of the log specular colour (eq. 5), H x W x 1.
 
     mode 'paper': var / (mean_c(log(1 + specular)) + 1e-5)^2 (the paper's approximation).
     mode 'delta': var / (1 + mean_c(max(specular, 0)))^2 (first-order exact: d log(1+x)/dx = 1/(1+x)).
     """
     if mode == "paper":
-        scale = np.mean(LogTransform(specular), axis=-1, keepdims=True) + SPECULAR_VARIANCE_EPS
+        scale = np.mean(log_transform(specular), axis=-1, keepdims=True) + SPECULAR_VARIANCE_EPS
     elif mode == "delta":
         scale = 1.0 + np.mean(np.maximum(specular, 0), axis=-1, keepdims=True)
     else:
@@ -257,29 +318,29 @@ def SpecularVariance(specular_variance: np.ndarray, specular: np.ndarray, mode: 
     return specular_variance / scale ** 2
 
 
-def MaxDepth(depth: np.ndarray) -> float:
+def depth_scale(depth: np.ndarray) -> float:
     """max_image(max(depth, 0)), ignoring non-finite values (the depth normalisation's scale)."""
     depth = _finite_float64(depth)
     return float(np.maximum(depth, 0).max()) if depth.size else 0.0
 
 
-def NormalizeDepth(depth: np.ndarray, depth_variance: np.ndarray,
-                   max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def normalize_depth(depth: np.ndarray, depth_variance: np.ndarray,
+                   scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Depth divided by the image's maximum depth, and its variance by the maximum squared.
 
     d = max(depth, 0) / max_image(depth), 0 where the maximum is 0. Both H x W x 1.
-    max_depth: the whole image's maximum (MaxDepth) when `depth` is a tile of it.
+    scale: the whole image's maximum (depth_scale) when `depth` is a tile of it.
     """
     depth = np.maximum(depth, 0)
-    if max_depth is None:
-        max_depth = float(depth.max()) if depth.size else 0.0
-    if max_depth <= 0:
+    if scale is None:
+        scale = float(depth.max()) if depth.size else 0.0
+    if scale <= 0:
         return np.zeros_like(depth), np.zeros_like(depth_variance)
-    return depth / max_depth, depth_variance / max_depth ** 2
+    return depth / scale, depth_variance / scale ** 2
 
 
 def _finite_float64(array) -> np.ndarray:
-    """float64 copy with non-finite values set to 0 (as ReadBuffers does for files)."""
+    """float64 copy with non-finite values set to 0 (as read_buffers does for files)."""
     return np.nan_to_num(np.asarray(array, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
 
 
@@ -288,25 +349,25 @@ def _to_float32(array: np.ndarray) -> np.ndarray:
     return np.clip(array, -_FLOAT32_MAX, _FLOAT32_MAX).astype(np.float32)
 
 
-def MakeNetworkInputs(layers: dict[str, np.ndarray], specularVarianceMode: str = "paper",
-                      maxDepth: float | None = None) -> dict[str, np.ndarray]:
+def make_network_inputs(layers: dict[str, np.ndarray], specular_variance_mode: str = "paper",
+                      depth_scale: float | None = None) -> dict[str, np.ndarray]:
     """The network inputs of eq. 6 from the layers of a noisy buffer file.
 
     Every channel is per pixel except the gradients (CalcGrad: the pixel above and to the left)
     and the depth scale (the image's maximum depth). A tile of an image therefore gets the
     image's features when it is cut one pixel larger at the top and left (that row and column
-    are then dropped) and `maxDepth` is the image's MaxDepth; whole-image evaluation does that.
+    are then dropped) and `depth_scale` is the image's depth_scale; whole-image evaluation does that.
 
     Returns float32 arrays:
-      diffInput, specInput: H x W x 27 in the SPEC section 2 order (INPUT_CHANNEL_LAYOUT);
+      diffInput, specInput: H x W x 27 in the format §2 order (INPUT_CHANNEL_LAYOUT);
       finalInput: the noisy `default`, H x W x 3;
       albedo: the noisy albedo (used by eq. 4 to remodulate), H x W x 3.
     Computed in float64 so the divisions by small albedo or variance scales do not lose precision.
     """
-    # ReadBuffers has already zeroed non-finite values of files; arrays from elsewhere get the same.
+    # read_buffers has already zeroed non-finite values of files; arrays from elsewhere get the same.
     f64 = {name: _finite_float64(layers[name]) for name in REQUIRED_NOISY_LAYERS}
     albedo = np.maximum(f64["albedo"], 0)  # a negative albedo is not physical; it could cancel eps
-    depth, depth_variance = NormalizeDepth(f64["depth"], f64["depthVariance"], maxDepth)
+    depth, depth_variance = normalize_depth(f64["depth"], f64["depthVariance"], depth_scale)
     shared = [
         CalcGrad(f64["normal"]), f64["normalVariance"],
         CalcGrad(depth), depth_variance,
@@ -316,19 +377,19 @@ def MakeNetworkInputs(layers: dict[str, np.ndarray], specularVarianceMode: str =
     def component(colour, variance):
         return _to_float32(np.concatenate([colour] + shared + [CalcGrad(colour), variance], axis=-1))
 
-    diffuse = DemodulateAlbedo(f64["diffuse"], albedo)
-    specular = LogTransform(f64["specular"])
+    diffuse = demodulate_albedo(f64["diffuse"], albedo)
+    specular = log_transform(f64["specular"])
     return {
-        "diffInput": component(diffuse, DiffuseVariance(f64["diffuseVariance"], albedo)),
-        "specInput": component(specular, SpecularVariance(f64["specularVariance"], f64["specular"],
-                                                          specularVarianceMode)),
+        "diffInput": component(diffuse, demodulated_diffuse_variance(f64["diffuseVariance"], albedo)),
+        "specInput": component(specular, log_specular_variance(f64["specularVariance"], f64["specular"],
+                                                          specular_variance_mode)),
         "finalInput": _to_float32(f64["default"]),
         "albedo": _to_float32(albedo),
     }
 
 
-def MakeTargets(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Training targets from a reference buffer file (SPEC section 2), float32 H x W x 3.
+def make_targets(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Training targets from a reference buffer file (format §2), float32 H x W x 3.
 
     diffGt: reference diffuse / (reference albedo + eps); specGt: log(1 + reference specular);
     finalGt: reference `default`.
@@ -336,8 +397,8 @@ def MakeTargets(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     f64 = {name: _finite_float64(layers[name]) for name in REQUIRED_REFERENCE_LAYERS}
     albedo = np.maximum(f64["albedo"], 0)
     return {
-        "diffGt": _to_float32(DemodulateAlbedo(f64["diffuse"], albedo)),
-        "specGt": _to_float32(LogTransform(f64["specular"])),
+        "diffGt": _to_float32(demodulate_albedo(f64["diffuse"], albedo)),
+        "specGt": _to_float32(log_transform(f64["specular"])),
         "finalGt": _to_float32(f64["default"]),
     }
 
@@ -352,16 +413,16 @@ def ConvertExrToTensor(noisyPath: str, referencePath: str | None = None,
     return _read_frame(noisyPath, referencePath, specularVarianceMode)[0]
 
 
-def _read_frame(noisyPath: str, referencePath: str | None, specularVarianceMode: str) -> tuple[dict, dict]:
+def _read_frame(noisy_path: str, reference_path: str | None, specular_variance_mode: str) -> tuple[dict, dict]:
     """ConvertExrToTensor's arrays and the noisy file's layers (patch sampling needs both; one read)."""
-    noisy = ReadBuffers(noisyPath, REQUIRED_NOISY_LAYERS)
-    data = MakeNetworkInputs(noisy.layers, specularVarianceMode)
-    if referencePath is not None:
-        reference = ReadBuffers(referencePath, REQUIRED_REFERENCE_LAYERS)
+    noisy = read_buffers(noisy_path, REQUIRED_NOISY_LAYERS)
+    data = make_network_inputs(noisy.layers, specular_variance_mode)
+    if reference_path is not None:
+        reference = read_buffers(reference_path, REQUIRED_REFERENCE_LAYERS)
         if reference.shape != noisy.shape:
-            raise BufferFileError(f"{referencePath}: reference is {reference.shape[1]}x{reference.shape[0]} "
-                                  f"but {noisyPath} is {noisy.shape[1]}x{noisy.shape[0]}")
-        data.update(MakeTargets(reference.layers))
+            raise BufferFileError(f"{reference_path}: reference is {reference.shape[1]}x{reference.shape[0]} "
+                                  f"but {noisy_path} is {noisy.shape[1]}x{noisy.shape[0]}")
+        data.update(make_targets(reference.layers))
     return data, noisy.layers
 
 
@@ -372,37 +433,37 @@ def _read_frame(noisyPath: str, referencePath: str | None, specularVarianceMode:
 _SPP_SUFFIX = re.compile(r"_\d+spp$")
 
 
-def ReferenceFor(noisyPath: str, gtDir: str) -> str:
-    """The reference of a noisy buffer file: gtDir/<same name>, else gtDir/<name without _<N>spp>.
+def reference_for(noisy_path: str, gt_dir: str) -> str:
+    """The reference of a noisy buffer file: gt_dir/<same name>, else gt_dir/<name without _<N>spp>.
 
     The release paired files by name; make_dataset.py renders one reference per scene variant
     for noisy renders at several sample counts, hence the fallback. Raises BufferFileError.
     """
-    name = os.path.basename(noisyPath)
-    same = os.path.join(gtDir, name)
+    name = os.path.basename(noisy_path)
+    same = os.path.join(gt_dir, name)
     if os.path.exists(same):
         return same
     stem, extension = os.path.splitext(name)
-    shared = os.path.join(gtDir, _SPP_SUFFIX.sub("", stem) + extension)
+    shared = os.path.join(gt_dir, _SPP_SUFFIX.sub("", stem) + extension)
     if shared != same and os.path.exists(shared):
         return shared
-    raise BufferFileError(f"{noisyPath}: no reference in {gtDir} (looked for {name}"
+    raise BufferFileError(f"{noisy_path}: no reference in {gt_dir} (looked for {name}"
                           + (f" and {os.path.basename(shared)})" if shared != same else ")"))
 
 
-def ListFrames(inputDir: str, gtDir: str | None) -> list[tuple[str, str | None]]:
-    """(noisy, reference) paths of every .exr in inputDir, sorted by name (reference None without gtDir)."""
-    if not os.path.isdir(inputDir):
-        raise BufferFileError(f"{inputDir}: no such folder of noisy buffer files")
-    names = sorted(n for n in os.listdir(inputDir) if n.lower().endswith(".exr") and not n.startswith("."))
+def list_frames(input_dir: str, gt_dir: str | None) -> list[tuple[str, str | None]]:
+    """(noisy, reference) paths of every .exr in input_dir, sorted by name (reference None without gt_dir)."""
+    if not os.path.isdir(input_dir):
+        raise BufferFileError(f"{input_dir}: no such folder of noisy buffer files")
+    names = sorted(n for n in os.listdir(input_dir) if n.lower().endswith(".exr") and not n.startswith("."))
     if not names:
-        raise BufferFileError(f"{inputDir}: no .exr buffer files")
-    return [(os.path.join(inputDir, n), ReferenceFor(os.path.join(inputDir, n), gtDir) if gtDir else None)
+        raise BufferFileError(f"{input_dir}: no .exr buffer files")
+    return [(os.path.join(input_dir, n), reference_for(os.path.join(input_dir, n), gt_dir) if gt_dir else None)
             for n in names]
 
 
 # ================================================================================================
-# Patches (SPEC section 6)
+# Patches (format §6)
 # ================================================================================================
 
 # Channels of specInput that differ from diffInput; the others (normal, depth, albedo and their
@@ -432,7 +493,7 @@ def _specular_input(diff_input, specular_only):
     return concat(parts, axis=-1)
 
 
-def PatchSamplingPdf(layers: dict[str, np.ndarray], patchSize: int) -> np.ndarray:
+def patch_sampling_pdf(layers: dict[str, np.ndarray], patch_size: int) -> np.ndarray:
     """Probability of each patch position (its top-left pixel), favouring hard regions.
 
     As in the release, the difficulty of a pixel comes from its colour and normal variance:
@@ -451,7 +512,7 @@ def PatchSamplingPdf(layers: dict[str, np.ndarray], patchSize: int) -> np.ndarra
         if term.mean() > 0:
             hardness += term / term.mean()
     integral = np.pad(hardness.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
-    p = patchSize
+    p = patch_size
     scores = integral[p:, p:] - integral[:-p, p:] - integral[p:, :-p] + integral[:-p, :-p]
     scores = np.maximum(scores, 0)
     uniform = np.full(scores.shape, 1.0 / scores.size)
@@ -460,18 +521,18 @@ def PatchSamplingPdf(layers: dict[str, np.ndarray], patchSize: int) -> np.ndarra
     return (1 - UNIFORM_SAMPLING_SHARE) * scores / scores.sum() + UNIFORM_SAMPLING_SHARE * uniform
 
 
-def PatchCount(height: int, width: int, patchSize: int, numPatchSamples: int) -> int:
-    """Patches drawn from a frame: numPatchSamples, fewer where the frame cannot hold that many
-    without each pixel being in more than MAX_PATCH_OVERLAP patches on average (SPEC section 6)."""
-    if height < patchSize or width < patchSize:
+def patch_count(height: int, width: int, patch_size: int, num_patch_samples: int) -> int:
+    """Patches drawn from a frame: num_patch_samples, fewer where the frame cannot hold that many
+    without each pixel being in more than MAX_PATCH_OVERLAP patches on average (format §6)."""
+    if height < patch_size or width < patch_size:
         return 0
-    positions = (height - patchSize + 1) * (width - patchSize + 1)
-    return int(min(numPatchSamples, positions, max(1, MAX_PATCH_OVERLAP * height * width // patchSize ** 2)))
+    positions = (height - patch_size + 1) * (width - patch_size + 1)
+    return int(min(num_patch_samples, positions, max(1, MAX_PATCH_OVERLAP * height * width // patch_size ** 2)))
 
 
-def SamplePatches(data: dict[str, np.ndarray], noisy_layers: dict[str, np.ndarray], config,
+def sample_patches(data: dict[str, np.ndarray], noisy_layers: dict[str, np.ndarray], config,
                   rng: np.random.Generator) -> tuple[list[dict[str, np.ndarray]], dict[str, int]]:
-    """Patches of one frame: PatchCount positions drawn without replacement from PatchSamplingPdf.
+    """Patches of one frame: patch_count positions drawn without replacement from patch_sampling_pdf.
 
     data: ConvertExrToTensor output with targets. Returns (patches, counts): each patch holds
     diffInput [P, P, 27], specOnly [P, P, 10], albedo [P, P, 3], diffGt/specGt/finalGt [c, c, 3]
@@ -480,10 +541,10 @@ def SamplePatches(data: dict[str, np.ndarray], noisy_layers: dict[str, np.ndarra
     """
     height, width = data["diffInput"].shape[:2]
     p, k = config.patchSize, config.reconPatchSize
-    count = PatchCount(height, width, p, config.numPatchSamples)
+    count = patch_count(height, width, p, config.numPatchSamples)
     if count == 0:
         return [], {"drawn": 0, "black": 0, "kept": 0}
-    pdf = PatchSamplingPdf(noisy_layers, p)
+    pdf = patch_sampling_pdf(noisy_layers, p)
     chosen = rng.choice(pdf.size, size=count, replace=False, p=pdf.ravel())
     margin = (k - 1) // 2
     patches, black = [], 0
@@ -515,7 +576,7 @@ RECORD_CONFIG_KEYS = ("patchSize", "reconPatchSize", "inputChannels", "outputCha
 WRITER_CONFIG_KEYS = RECORD_CONFIG_KEYS + ("numPatchSamples", "discardBlackPatches", "shuffleFiles", "seed")
 
 
-class RecordsError(ValueError):
+class RecordsError(KpcnError, ValueError):
     """TFRecords that cannot be used (missing, corrupted, made with other settings); names the file."""
 
 
@@ -524,7 +585,7 @@ def _tf():
     return tf
 
 
-def PatchShapes(config) -> dict[str, tuple[int, ...]]:
+def patch_shapes(config) -> dict[str, tuple[int, ...]]:
     """Shape of each float32 feature of a patch record."""
     p, c = config.patchSize, config.cropSize
     return {"diffInput": (p, p, config.inputChannels), "specOnly": (p, p, SPECULAR_ONLY_CHANNELS),
@@ -532,7 +593,7 @@ def PatchShapes(config) -> dict[str, tuple[int, ...]]:
             "specGt": (c, c, config.outputChannels), "finalGt": (c, c, config.outputChannels)}
 
 
-def SerializePatch(patch: dict[str, np.ndarray], frame: int) -> bytes:
+def serialize_patch(patch: dict[str, np.ndarray], frame: int) -> bytes:
     """One tf.train.Example: each float32 array as raw bytes, plus the frame index and position."""
     tf = _tf()
     feature = {name: tf.train.Feature(bytes_list=tf.train.BytesList(value=[np.ascontiguousarray(
@@ -542,9 +603,9 @@ def SerializePatch(patch: dict[str, np.ndarray], frame: int) -> bytes:
     return tf.train.Example(features=tf.train.Features(feature=feature)).SerializeToString()
 
 
-def PatchFeatureDescription(config) -> dict:
+def patch_feature_description(config) -> dict:
     tf = _tf()
-    description = {name: tf.io.FixedLenFeature([], tf.string) for name in PatchShapes(config)}
+    description = {name: tf.io.FixedLenFeature([], tf.string) for name in patch_shapes(config)}
     description["frame"] = tf.io.FixedLenFeature([], tf.int64)
     description["position"] = tf.io.FixedLenFeature([2], tf.int64)
     return description
@@ -554,17 +615,15 @@ def AddDataExr(serialized, config) -> dict:
     """Parse one record into the network's data dict (the release's AddDataExr):
     diffInput, specInput [P, P, 27], albedo [P, P, 3], diffGt, specGt, finalGt [c, c, 3]; frame, position."""
     tf = _tf()
-    parsed = tf.io.parse_single_example(serialized, PatchFeatureDescription(config))
+    parsed = tf.io.parse_single_example(serialized, patch_feature_description(config))
     data = {name: tf.reshape(tf.io.decode_raw(parsed[name], tf.float32), shape)
-            for name, shape in PatchShapes(config).items()}
+            for name, shape in patch_shapes(config).items()}
     data["specInput"] = _specular_input(data["diffInput"], data.pop("specOnly"))
     data["frame"], data["position"] = parsed["frame"], parsed["position"]
     return data
 
 
 def _write_records_atomic(path: str, records: list[bytes]) -> int:
-    from initialize import atomic_output
-
     tf = _tf()
     with atomic_output(path) as tmp:
         with tf.io.TFRecordWriter(tmp, options=tf.io.TFRecordOptions(compression_type="GZIP")) as writer:
@@ -573,19 +632,18 @@ def _write_records_atomic(path: str, records: list[bytes]) -> int:
     return os.path.getsize(path)
 
 
-def SidecarPath(recordsDir: str, dataName: str) -> str:
-    return os.path.join(recordsDir, dataName + ".json")
+def sidecar_path(records_dir: str, data_name: str) -> str:
+    return os.path.join(records_dir, data_name + ".json")
 
 
 def _record_config(config, keys) -> dict:
     return {k: getattr(config, k) for k in keys}
 
 
-def LoadSidecar(recordsDir: str, dataName: str, config, keys=RECORD_CONFIG_KEYS) -> dict:
+def load_sidecar(records_dir: str, data_name: str, config, keys=RECORD_CONFIG_KEYS) -> dict:
     """Read the JSON sidecar of a TFRecord set; refuses one made with other values of `keys`
     or another channel layout (RecordsError naming the file and the differences)."""
-    import json
-    path = SidecarPath(recordsDir, dataName)
+    path = sidecar_path(records_dir, data_name)
     try:
         with open(path) as f:
             sidecar = json.load(f)
@@ -617,24 +675,21 @@ def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True)
     own generator, so resuming gives the records an uninterrupted run would have written.
     Returns the sidecar.
     """
-    import json
     from tqdm import tqdm
 
-    from initialize import write_text_atomic
-
-    frames = ListFrames(config.inputDir, config.gtDir)
+    frames = list_frames(config.inputDir, config.gtDir)
     if config.shuffleFiles:
         order = np.random.default_rng(config.seed).permutation(len(frames))
         frames = [frames[i] for i in order]
-    os.makedirs(config.outputDir, exist_ok=True)
-    sidecar_path = SidecarPath(config.outputDir, config.dataName)
-    if os.path.exists(sidecar_path):
-        sidecar = LoadSidecar(config.outputDir, config.dataName, config, WRITER_CONFIG_KEYS)
+    make_folder(config.outputDir)
+    sidecar_file = sidecar_path(config.outputDir, config.dataName)
+    if os.path.exists(sidecar_file):
+        sidecar = load_sidecar(config.outputDir, config.dataName, config, WRITER_CONFIG_KEYS)
     else:
         sidecar = {"format": RECORDS_FORMAT, "config": _record_config(config, WRITER_CONFIG_KEYS),
                    "cropSize": config.cropSize,
                    "channelLayout": {k: list(v) for k, v in INPUT_CHANNEL_LAYOUT.items()},
-                   "features": {k: list(v) for k, v in PatchShapes(config).items()},
+                   "features": {k: list(v) for k, v in patch_shapes(config).items()},
                    "inputDir": os.path.abspath(config.inputDir), "gtDir": os.path.abspath(config.gtDir),
                    "shards": [], "skippedFrames": []}
     done = {f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]}
@@ -646,7 +701,7 @@ def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True)
                              "patches": sum(s["patches"] for s in shards),
                              "blackPatchesDropped": sum(f["black"] for s in shards for f in s["frames"]),
                              "skippedFrames": len(sidecar["skippedFrames"])}
-        write_text_atomic(sidecar_path, json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
+        write_text_atomic(sidecar_file, json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
 
     pending = [(i, noisy, ref) for i, (noisy, ref) in enumerate(frames) if os.path.basename(noisy) not in done]
     records, shard_frames = [], []
@@ -663,13 +718,13 @@ def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True)
     for i, noisy, reference in tqdm(pending, desc="patches", unit="frame", disable=not progress):
         data, noisy_layers = _read_frame(noisy, reference, config.specularVarianceMode)
         height, width = data["diffInput"].shape[:2]
-        if PatchCount(height, width, config.patchSize, config.numPatchSamples) == 0:
+        if patch_count(height, width, config.patchSize, config.numPatchSamples) == 0:
             sidecar["skippedFrames"].append({"noisy": os.path.basename(noisy),
                                              "reason": f"{width}x{height} is smaller than a patch"})
             continue
         rng = np.random.default_rng([config.seed, i])
-        patches, counts = SamplePatches(data, noisy_layers, config, rng)
-        records += [SerializePatch(patch, i) for patch in patches]
+        patches, counts = sample_patches(data, noisy_layers, config, rng)
+        records += [serialize_patch(patch, i) for patch in patches]
         shard_frames.append({"noisy": os.path.basename(noisy), "reference": os.path.basename(reference),
                              "size": [width, height], "id": i, **counts})
         if len(shard_frames) >= framesPerShard:
@@ -680,24 +735,24 @@ def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True)
     return sidecar
 
 
-def RecordFiles(recordsDir: str, dataName: str, config) -> tuple[list[str], dict]:
+def record_files(records_dir: str, data_name: str, config) -> tuple[list[str], dict]:
     """The shard files of a record set, checked against the sidecar (config, existence, size)."""
-    sidecar = LoadSidecar(recordsDir, dataName, config)
+    sidecar = load_sidecar(records_dir, data_name, config)
     files = []
     for shard in sidecar["shards"]:
-        path = os.path.join(recordsDir, shard["file"])
+        path = os.path.join(records_dir, shard["file"])
         if not os.path.exists(path):
-            raise RecordsError(f"{path}: listed in {SidecarPath(recordsDir, dataName)} but missing")
+            raise RecordsError(f"{path}: listed in {sidecar_path(records_dir, data_name)} but missing")
         if os.path.getsize(path) != shard["bytes"]:
             raise RecordsError(f"{path}: {os.path.getsize(path)} bytes, the sidecar says {shard['bytes']} "
                                "(truncated or rewritten)")
         files.append(path)
     if not files:
-        raise RecordsError(f"{SidecarPath(recordsDir, dataName)}: the record set has no patches")
+        raise RecordsError(f"{sidecar_path(records_dir, data_name)}: the record set has no patches")
     return files, sidecar
 
 
-def CheckRecordFiles(files: list[str]) -> None:
+def check_record_files(files: list[str]) -> None:
     """Read every record of every file; raises RecordsError naming the first corrupted file.
 
     tf.data reports a corrupted record without the file's name; the training loop calls this
@@ -721,7 +776,7 @@ def InputExr(recordsDir: str, config, dataName: str | None = None, training: boo
     (dataset, sidecar).
     """
     tf = _tf()
-    files, sidecar = RecordFiles(recordsDir, dataName or config.dataName, config)
+    files, sidecar = record_files(recordsDir, dataName or config.dataName, config)
     dataset = tf.data.TFRecordDataset(files, compression_type="GZIP", num_parallel_reads=1)
     dataset = dataset.map(lambda r: AddDataExr(r, config), num_parallel_calls=tf.data.AUTOTUNE,
                           deterministic=True)

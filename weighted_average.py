@@ -1,4 +1,4 @@
-"""The kernel application op of KPCN (eq. 3; ../shared/SPEC.md section 3).
+"""The kernel application op of KPCN (eq. 3; docs/format.md §3).
 
     out[b, y, x, c] = sum_{i, j < k} weights[b, y, x, i*k + j] * image[b, y + i, x + j, c]
 
@@ -167,7 +167,7 @@ def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation
 
 
 def weighted_average(image: tf.Tensor, weights: tf.Tensor, implementation: str = "auto") -> tf.Tensor:
-    """Apply per-pixel k x k kernels (SPEC section 3).
+    """Apply per-pixel k x k kernels (format §3).
 
     image: [B, H, W, C] float32 or bfloat16. weights: [B, H-k+1, W-k+1, k*k], k odd.
     implementation: 'auto', 'native' or 'xla' (module docstring).

@@ -14,7 +14,6 @@ Each memory figure is measured in a fresh subprocess: the peak resident set abov
 inputs allocated, first (compiling) call included.
 """
 
-import argparse
 import json
 import os
 import subprocess
@@ -28,6 +27,8 @@ sys.path.insert(0, ROOT)
 
 import numpy as np  # noqa: E402
 import tensorflow as tf  # noqa: E402
+
+from initialize import Command  # noqa: E402
 
 K = 21
 
@@ -130,35 +131,36 @@ def forward_timings(size, precision, repeats):
             "overhead_fraction": (full_s - bare_s) / full_s}
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", type=int, default=1000, help="output side for 1 Mpx figures")
-    parser.add_argument("--float32Size", type=int, default=512, help="output side of the float32 forward pass")
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--measure", help=argparse.SUPPRESS)
-    parser.add_argument("--implementation", help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.measure:
-        print(json.dumps(measure_kernel(args.size, args.measure, args.implementation)))
-        return
+COMMAND = Command("python benchmarks/benchmark_network.py", __doc__)
+COMMAND.flag("integer", "size", 1000, "Output side of the 1 Mpx figures.", lower_bound=64)
+COMMAND.flag("integer", "float32Size", 512, "Output side of the float32 forward pass.", lower_bound=64)
+COMMAND.flag("integer", "repeats", 2, "Timed repeats (the best is reported).", lower_bound=1)
+COMMAND.flag("enum", "measure", None, ["weighted_average", "ApplyKernel"],
+             "Internal: measure one kernel application in this process and print JSON.")
+COMMAND.flag("enum", "implementation", None, ["native", "xla"], "Internal: the implementation --measure uses.")
+
+def main(command: Command, arguments: list[str]) -> int:
+    if command.measure:
+        print(json.dumps(measure_kernel(command.size, command.measure, command.implementation)))
+        return 0
 
     print(f"TensorFlow {tf.__version__}, {os.cpu_count()} CPUs")
-    mpx = args.size ** 2 / 1e6
+    mpx = command.size ** 2 / 1e6
     seconds = {}
     for which in ("weighted_average", "ApplyKernel"):
         for implementation in ("native", "xla"):
-            out = subprocess.run([sys.executable, __file__, f"--size={args.size}", f"--measure={which}",
+            out = subprocess.run([sys.executable, __file__, f"--size={command.size}", f"--measure={which}",
                                   f"--implementation={implementation}"], capture_output=True, text=True, check=True)
             r = json.loads(out.stdout.strip().splitlines()[-1])
             seconds[which, implementation] = r["seconds"]
-            print(f"{which:16s} {implementation:6s} {args.size}x{args.size} k={K}: {r['seconds'] / mpx:.3f} s/Mpx, "
+            print(f"{which:16s} {implementation:6s} {command.size}x{command.size} k={K}: {r['seconds'] / mpx:.3f} s/Mpx, "
                   f"peak memory above inputs {r['peak_above_inputs'] / 2**30:.2f} GiB = "
                   f"{r['peak_above_inputs'] / r['weights_bytes']:.2f}x the float32 weights tensor "
                   f"({r['weights_bytes'] / 2**30:.2f} GiB; target <= 1.5x)")
         print(f"{which:16s} native speed-up over xla: {seconds[which, 'xla'] / seconds[which, 'native']:.2f}x")
 
-    for precision, size in (("mixed_bfloat16", args.size), ("float32", args.float32Size)):
-        r = forward_timings(size, precision, args.repeats)
+    for precision, size in (("mixed_bfloat16", command.size), ("float32", command.float32Size)):
+        r = forward_timings(size, precision, command.repeats)
         print(f"forward {precision:15s} at {size}x{size}: two networks {r['full_s_per_mpx']:.2f} s/Mpx, "
               f"bare convolution stack {r['bare_s_per_mpx']:.2f} s/Mpx, ratio {r['full_s_per_mpx'] / r['bare_s_per_mpx']:.3f}, "
               f"non-convolution {100 * r['overhead_fraction']:.1f}% of the forward pass"
@@ -166,4 +168,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(COMMAND.run(main, sys.argv))

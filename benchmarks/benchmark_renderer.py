@@ -2,13 +2,12 @@
 
 Both render the same scene, sensor (box filter) and spp in this process, best of `--repeats`
 after a warm-up render that compiles the kernels. The split integrator writes every layer of
-SPEC section 1 (beauty, diffuse, albedo, normal, depth; specular follows), also with per-sample
+format §1 (beauty, diffuse, albedo, normal, depth; specular follows), also with per-sample
 moments; `path` writes RGB only. Target (issue 3): at least 0.9x `path`'s samples/s.
 
 Usage: python benchmarks/benchmark_renderer.py [--size=256] [--spp=64] [--repeats=3]
 """
 
-import argparse
 import os
 import sys
 import time
@@ -18,8 +17,8 @@ sys.path.insert(0, ROOT)
 
 import numpy as np  # noqa: E402
 
-import render  # noqa: E402
-import scenes  # noqa: E402
+from initialize import Command  # noqa: E402
+from renderer import render, scenes  # noqa: E402
 
 
 def samples_per_second(mi, scene, sensor, integrator, size, spp, repeats):
@@ -32,27 +31,27 @@ def samples_per_second(mi, scene, sensor, integrator, size, spp, repeats):
     return size * size * spp / best
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--size", type=int, default=256)
-    parser.add_argument("--spp", type=int, default=64)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--scenes", default="cornell/1,caustics/1,studio/1,gallery/2")
-    args = parser.parse_args()
+COMMAND = Command("python benchmarks/benchmark_renderer.py", __doc__)
+COMMAND.flag("integer", "size", 256, "Image side.", lower_bound=1)
+COMMAND.flag("integer", "spp", 64, "Samples per pixel.", lower_bound=1)
+COMMAND.flag("integer", "repeats", 3, "Timed renders per integrator (the best is reported).", lower_bound=1)
+COMMAND.flag("list", "scenes", ["cornell/1", "caustics/1", "studio/1", "gallery/2"], "family/variant of each scene.")
+
+def main(command: Command, arguments: list[str]) -> int:
 
     mi = render.mitsuba()
     integrators = {"path": mi.load_dict({"type": "path"}),
                    "split": mi.load_dict({"type": "kpcn_split_path"}),
                    "split+moments": mi.load_dict({"type": "kpcn_split_path", "moments": True})}
-    print(f"renderer benchmark: {args.size}x{args.size}, {args.spp} spp, best of {args.repeats}, "
+    print(f"renderer benchmark: {command.size}x{command.size}, {command.spp} spp, best of {command.repeats}, "
           f"Mitsuba {mi.__version__} {render.VARIANT}, {os.cpu_count()} cores")
     print(f"{'scene':<14}" + "".join(f"{name:>16}" for name in integrators) + f"{'split/path':>12}{'+moments/path':>15}")
     ratios = []
-    for entry in args.scenes.split(","):
+    for entry in command.scenes:
         family, variant = entry.split("/")
         scene, camera, _ = scenes.load(family, variant=int(variant))
-        sensor = render.make_sensor(mi, camera, args.size, args.size, args.spp)
-        rates = {name: samples_per_second(mi, scene, sensor, integrator, args.size, args.spp, args.repeats)
+        sensor = render.make_sensor(mi, camera, command.size, command.size, command.spp)
+        rates = {name: samples_per_second(mi, scene, sensor, integrator, command.size, command.spp, command.repeats)
                  for name, integrator in integrators.items()}
         ratio, ratio_moments = rates["split"] / rates["path"], rates["split+moments"] / rates["path"]
         ratios.append(ratio)
@@ -62,4 +61,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(COMMAND.run(main, sys.argv))

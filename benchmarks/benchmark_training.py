@@ -5,14 +5,13 @@ given, fed by the real pipeline (GZIP TFRecords -> parse -> shuffle -> batch -> 
 synthetic buffer files; prints patches/s through both networks per phase and the share of time
 spent waiting for data. Target (issue 5, 2-core CPU, mixed_bfloat16): >= 7 patches/s.
 
-Evaluation: DenoiseImage on a synthetic image at the default tile size; prints seconds and the
+Evaluation: denoise_image on a synthetic image at the default tile size; prints seconds and the
 peak resident memory of the process (target: < 4 GB for any image size; tiles bound it).
 
 Usage: python benchmarks/benchmark_training.py [--steps=40] [--precision=mixed_bfloat16] [--evalSize=1024]
        [--evalTiles=256,512]
 """
 
-import argparse
 import os
 import subprocess
 import sys
@@ -23,11 +22,10 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-
 import denoiser  # noqa: E402
 import utilities  # noqa: E402
-from stability import random_layers  # noqa: E402
-from initialize import Config  # noqa: E402
+from initialize import Command, Config  # noqa: E402
+from reports.stability import synthetic_frame  # noqa: E402
 
 
 def peak_rss_gb() -> float:
@@ -38,26 +36,26 @@ def peak_rss_gb() -> float:
     return float("nan")
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=40, help="measured steps per phase (after 5 warm-up)")
-    parser.add_argument("--precision", default="mixed_bfloat16")
-    parser.add_argument("--evalSize", type=int, default=1024)
-    parser.add_argument("--evalTiles", default="256,512")
-    parser.add_argument("--evalTile", type=int, default=256)
-    parser.add_argument("--evalOnly", action="store_true")
-    args = parser.parse_args()
-    if args.evalOnly:
-        return evaluate_only(args)
+COMMAND = Command("python benchmarks/benchmark_training.py", __doc__)
+COMMAND.flag("integer", "steps", 40, "Measured steps per phase (after 5 warm-up steps).", lower_bound=1)
+COMMAND.flag("enum", "precision", "mixed_bfloat16", ["float32", "mixed_bfloat16"], "Keras dtype policy.")
+COMMAND.flag("integer", "evalSize", 1024, "Side of the evaluated image.", lower_bound=1)
+COMMAND.flag("list", "evalTiles", ["256", "512"], "Tile sizes of the evaluation figures (one process each).")
+COMMAND.flag("integer", "evalTile", 256, "Internal: the tile size of an --evalOnly run.", lower_bound=1)
+COMMAND.flag("boolean", "evalOnly", False, "Internal: only the evaluation figure, in this process.")
+
+def main(command: Command, arguments: list[str]) -> int:
+    if command.evalOnly:
+        return evaluate_only(command)
 
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(4):
-            layers = random_layers(256, 256, seed=i)
-            utilities.WriteBuffers(f"{tmp}/input/frame{i}.exr", layers)
-            utilities.WriteBuffers(f"{tmp}/gt/frame{i}.exr", layers)
-        warm, steps = 5, args.steps
+            layers = synthetic_frame(256, 256, seed=i)
+            utilities.write_buffers(f"{tmp}/input/frame{i}.exr", layers)
+            utilities.write_buffers(f"{tmp}/gt/frame{i}.exr", layers)
+        warm, steps = 5, command.steps
         config = Config.defaults(inputDir=f"{tmp}/input", gtDir=f"{tmp}/gt", outputDir=f"{tmp}/records",
-                                 checkpointDir=f"{tmp}/run", precision=args.precision,
+                                 checkpointDir=f"{tmp}/run", precision=command.precision,
                                  numIterations=warm + steps + 1, fineTuneIterations=warm + steps + 1,
                                  summaryEvery=1000, checkpointEvery=100000)
         start = time.perf_counter()
@@ -79,28 +77,29 @@ def main():
                   f"filling the shuffle buffer first took {summary['dataStartSeconds']:.1f} s)")
 
     # Evaluation in fresh processes, so the peak memory is that of evaluation alone.
-    for tile in args.evalTiles.split(","):
-        result = subprocess.run([sys.executable, __file__, "--evalOnly", f"--evalSize={args.evalSize}",
-                                 f"--evalTile={tile}", f"--precision={args.precision}"],
+    for tile in command.evalTiles:
+        result = subprocess.run([sys.executable, __file__, "--evalOnly", f"--evalSize={command.evalSize}",
+                                 f"--evalTile={tile}", f"--precision={command.precision}"],
                                 capture_output=True, text=True)
         print(result.stdout.strip() or result.stderr[-2000:])
 
 
-def evaluate_only(args):
+def evaluate_only(command):
     import model as kpcn
-    size = args.evalSize
-    config = Config.defaults(precision=args.precision, tileSize=args.evalTile)
+    size = command.evalSize
+    config = Config.defaults(precision=command.precision, tileSize=command.evalTile)
     model = kpcn.Denoiser(config)
-    layers = random_layers(size, size, seed=9)
+    layers = synthetic_frame(size, size, seed=9)
     before = peak_rss_gb()
-    denoiser.DenoiseImage(model, config, layers)        # traces the tile function
+    denoiser.denoise_image(model, config, layers)        # traces the tile function
     start = time.perf_counter()
-    result = denoiser.DenoiseImage(model, config, layers)
+    result = denoiser.denoise_image(model, config, layers)
     seconds = time.perf_counter() - start
     print(f"evaluation {size}x{size}, tile {config.tileSize} (+{config.receptiveRadius} px overlap, "
           f"{result['tiles']} tiles): {seconds:.1f} s ({seconds / (size * size / 1e6):.1f} s/Mpx), "
           f"peak resident memory {peak_rss_gb():.2f} GB ({before:.2f} GB with the model and the buffers; "
           f"target < 4)")
 
+
 if __name__ == "__main__":
-    main()
+    sys.exit(COMMAND.run(main, sys.argv))

@@ -1,4 +1,4 @@
-"""Shared test helpers: the repository root on sys.path, and random buffer layers."""
+"""Test set-up: the repository root on sys.path, Mitsuba before TensorFlow, the `layers` fixture."""
 
 import os
 import sys
@@ -11,12 +11,12 @@ if ROOT not in sys.path:
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-from stability import random_layers  # noqa: E402,F401  (every SPEC layer, random but plausible)
+from helpers import random_layers  # noqa: E402
 
-# Mitsuba's LLVM backend must be initialised before TensorFlow is imported (render.mitsuba).
-import render  # noqa: E402
+# Mitsuba's LLVM backend must be initialised before TensorFlow is imported (renderer.mitsuba).
+import renderer  # noqa: E402
 
-render.mitsuba()
+renderer.mitsuba()
 
 
 @pytest.fixture

@@ -6,10 +6,10 @@ import os
 import numpy as np
 import pytest
 
-import compare
+from reports import compare
 import denoiser
 import utilities as U
-from conftest import random_layers
+from helpers import random_layers
 from initialize import Config
 
 TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3, patchSize=13, precision="float32")
@@ -35,9 +35,9 @@ def test_oidn_removes_most_noise_from_a_noisy_constant_image():
 def test_results_table_lists_every_scene_and_method(tmp_path, tiny_weights):
     for name in ("a_0001", "b_0002"):
         layers = random_layers(20, 24, seed=len(name) + ord(name[0]))
-        U.WriteBuffers(f"{tmp_path}/input/{name}_16spp.exr", layers)
-        U.WriteBuffers(f"{tmp_path}/input/{name}_4spp.exr", layers)
-        U.WriteBuffers(f"{tmp_path}/gt/{name}.exr", layers)
+        U.write_buffers(f"{tmp_path}/input/{name}_16spp.exr", layers)
+        U.write_buffers(f"{tmp_path}/input/{name}_4spp.exr", layers)
+        U.write_buffers(f"{tmp_path}/gt/{name}.exr", layers)
     rows = compare.results_table(f"{tmp_path}/input", f"{tmp_path}/gt", 16, tiny_weights, f"{tmp_path}/out")
     assert [(r["scene"], r["method"]) for r in rows] == [(s, m) for s in ("a_0001", "b_0002") for m in compare.METHODS]
     assert all(r["relMSE"] == 0 for r in rows if r["method"] == "noisy")   # noisy == reference here

@@ -15,7 +15,8 @@ import tensorflow as tf
 import denoiser
 import metrics
 import utilities as U
-from conftest import ROOT, random_layers
+from conftest import ROOT
+from helpers import random_layers
 from initialize import Config
 
 TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3, patchSize=13, precision="float32",
@@ -29,8 +30,8 @@ def write_frames(folder, count=3, size=(30, 26), seed=0):
         noisy = random_layers(*size, seed=seed + i)
         reference = {k: v * 0.5 + 0.25 * v.mean() for k, v in noisy.items()}
         reference["default"] = reference["diffuse"] + reference["specular"]
-        U.WriteBuffers(f"{folder}/input/frame{i}_4spp.exr", noisy)
-        U.WriteBuffers(f"{folder}/gt/frame{i}.exr", reference)
+        U.write_buffers(f"{folder}/input/frame{i}_4spp.exr", noisy)
+        U.write_buffers(f"{folder}/gt/frame{i}.exr", reference)
 
 
 def tiny_config(tmp_path, **overrides):
@@ -55,25 +56,25 @@ def test_patch_pdf_favours_noisy_regions_and_sums_to_one():
     for name in ("diffuseVariance", "specularVariance", "normalVariance"):
         layers[name][:] = 1e-4
         layers[name][:20, :20] = 1.0          # the top-left quadrant is hard
-    pdf = U.PatchSamplingPdf(layers, 9)
+    pdf = U.patch_sampling_pdf(layers, 9)
     assert pdf.shape == (32, 32) and pdf.sum() == pytest.approx(1.0)
     assert pdf[:8, :8].mean() > 10 * pdf[-8:, -8:].mean()
     assert pdf.min() >= U.UNIFORM_SAMPLING_SHARE / pdf.size * 0.999   # easy regions stay possible
 
 
 def test_patch_count_caps_overlap_and_skips_small_frames():
-    assert U.PatchCount(720, 1280, 65, 400) == 400
-    assert U.PatchCount(256, 256, 65, 400) == 4 * 256 * 256 // 65 ** 2
-    assert U.PatchCount(64, 300, 65, 400) == 0
-    assert U.PatchCount(65, 65, 65, 400) == 1
+    assert U.patch_count(720, 1280, 65, 400) == 400
+    assert U.patch_count(256, 256, 65, 400) == 4 * 256 * 256 // 65 ** 2
+    assert U.patch_count(64, 300, 65, 400) == 0
+    assert U.patch_count(65, 65, 65, 400) == 1
 
 
 def test_patches_are_distinct_slices_of_the_frame_features(tmp_path):
     write_frames(tmp_path, count=1, size=(40, 36))
     config = tiny_config(tmp_path, numPatchSamples=20)
     data = U.ConvertExrToTensor(f"{tmp_path}/input/frame0_4spp.exr", f"{tmp_path}/gt/frame0.exr")
-    layers = U.ReadBuffers(f"{tmp_path}/input/frame0_4spp.exr").layers
-    patches, counts = U.SamplePatches(data, layers, config, np.random.default_rng(0))
+    layers = U.read_buffers(f"{tmp_path}/input/frame0_4spp.exr").layers
+    patches, counts = U.sample_patches(data, layers, config, np.random.default_rng(0))
     assert counts == {"drawn": 20, "black": 0, "kept": 20}
     positions = {tuple(p["position"]) for p in patches}
     assert len(positions) == 20
@@ -89,16 +90,16 @@ def test_patches_are_distinct_slices_of_the_frame_features(tmp_path):
 def test_black_patches_are_discarded(tmp_path):
     write_frames(tmp_path, count=1, size=(40, 60))
     path = f"{tmp_path}/input/frame0_4spp.exr"
-    layers = U.ReadBuffers(path).layers
+    layers = U.read_buffers(path).layers
     for name in ("default", "diffuse", "specular"):
         layers[name][:, :30] = 0                 # the left half is black
-    U.WriteBuffers(path, layers)
+    U.write_buffers(path, layers)
     data = U.ConvertExrToTensor(path, f"{tmp_path}/gt/frame0.exr")
     config = tiny_config(tmp_path, numPatchSamples=40)
-    patches, counts = U.SamplePatches(data, layers, config, np.random.default_rng(1))
+    patches, counts = U.sample_patches(data, layers, config, np.random.default_rng(1))
     assert counts["black"] > 0 and counts["kept"] == len(patches) == counts["drawn"] - counts["black"]
     assert all(np.any(data["finalInput"][y:y + 13, x:x + 13]) for y, x in (p["position"] for p in patches))
-    kept_all, _ = U.SamplePatches(data, layers, config.replace(discardBlackPatches=False), np.random.default_rng(1))
+    kept_all, _ = U.sample_patches(data, layers, config.replace(discardBlackPatches=False), np.random.default_rng(1))
     assert len(kept_all) == counts["drawn"]
 
 
@@ -106,7 +107,7 @@ def test_black_patches_are_discarded(tmp_path):
 
 def test_records_round_trip_to_the_frame_features(records, tmp_path):
     config = records
-    sidecar = json.load(open(U.SidecarPath(config.outputDir, config.dataName)))
+    sidecar = json.load(open(U.sidecar_path(config.outputDir, config.dataName)))
     assert sidecar["counts"]["frames"] == 3 and len(sidecar["shards"]) == 2
     assert sidecar["features"]["diffInput"] == [13, 13, 27] and sidecar["config"]["patchSize"] == 13
     dataset, _ = U.InputExr(config.outputDir, config, training=False, batchSize=1)
@@ -160,29 +161,29 @@ def test_interrupted_record_writing_resumes_to_the_same_records(tmp_path, monkey
 
 
 def test_truncated_and_corrupted_records_name_the_file(records):
-    files, _ = U.RecordFiles(records.outputDir, records.dataName, records)
+    files, _ = U.record_files(records.outputDir, records.dataName, records)
     with open(files[0], "r+b") as f:
         data = f.read()
         f.seek(len(data) // 2)
         f.write(bytes(b ^ 0xFF for b in data[len(data) // 2:len(data) // 2 + 64]))   # same size, bad bytes
     with pytest.raises(U.RecordsError, match=os.path.basename(files[0]) + ": corrupted TFRecord file"):
-        U.CheckRecordFiles(files)
+        U.check_record_files(files)
     with pytest.raises(U.RecordsError, match=os.path.basename(files[0]) + ": corrupted"):
         denoiser.train(records, progress=False)
     with open(files[1], "r+b") as f:
         f.truncate(100)
     with pytest.raises(U.RecordsError, match=os.path.basename(files[1]) + r": 100 bytes, the sidecar says"):
-        U.RecordFiles(records.outputDir, records.dataName, records)
+        U.record_files(records.outputDir, records.dataName, records)
 
 
 def test_reference_pairing(tmp_path):
     (tmp_path / "gt").mkdir()
     (tmp_path / "gt" / "a_0001.exr").write_bytes(b"")
     (tmp_path / "gt" / "b_16spp.exr").write_bytes(b"")
-    assert U.ReferenceFor("x/a_0001_16spp.exr", str(tmp_path / "gt")).endswith("gt/a_0001.exr")
-    assert U.ReferenceFor("x/b_16spp.exr", str(tmp_path / "gt")).endswith("gt/b_16spp.exr")
+    assert U.reference_for("x/a_0001_16spp.exr", str(tmp_path / "gt")).endswith("gt/a_0001.exr")
+    assert U.reference_for("x/b_16spp.exr", str(tmp_path / "gt")).endswith("gt/b_16spp.exr")
     with pytest.raises(U.BufferFileError, match="c_4spp.exr: no reference"):
-        U.ReferenceFor("x/c_4spp.exr", str(tmp_path / "gt"))
+        U.reference_for("x/c_4spp.exr", str(tmp_path / "gt"))
 
 
 # --- training ----------------------------------------------------------------------------------
@@ -218,7 +219,7 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     for a, b in zip(weights_of(reference), weights_of(again)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
     assert os.path.exists(f"{records.checkpointDir}/training.json")
-    import plot_training
+    from reports import plot_training
     scalars = plot_training.read_scalars(f"{records.checkpointDir}/logs")
     assert [step for step, _ in scalars["loss/final"]] == [2, 4, 6, 8, 9]     # summaryEvery=2, and the end
     assert all(value > 0 for _, value in scalars["speed/patches_per_second"])
@@ -404,9 +405,9 @@ def test_a_model_no_longer_used_is_freed_with_its_traced_functions(tmp_path):
     config = tiny_config(tmp_path, checkpointDir=str(tmp_path / "model"))
     model = denoiser.Trainer(config).model
     layers = random_layers(12, 10, seed=4)
-    first = denoiser.DenoiseImage(model, config, layers)["default"]
+    first = denoiser.denoise_image(model, config, layers)["default"]
     # the second call reuses the traced functions (equal up to oneDNN's threaded summation order)
-    np.testing.assert_allclose(denoiser.DenoiseImage(model, config, layers)["default"], first, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(denoiser.denoise_image(model, config, layers)["default"], first, rtol=1e-5, atol=1e-6)
     assert model.diffuseNetwork in denoiser._TILE_FUNCTIONS
     network, before = weakref.ref(model.diffuseNetwork), len(denoiser._TILE_FUNCTIONS)
     del model
@@ -418,8 +419,8 @@ def test_a_model_no_longer_used_is_freed_with_its_traced_functions(tmp_path):
 def test_tiled_equals_untiled_and_keeps_the_size(tiny_model, size):
     model, config, _ = tiny_model
     layers = random_layers(*size, seed=5)
-    whole = denoiser.DenoiseImage(model, config, layers, tileSize=1000)
-    tiled = denoiser.DenoiseImage(model, config, layers, tileSize=8)
+    whole = denoiser.denoise_image(model, config, layers, tile_size=1000)
+    tiled = denoiser.denoise_image(model, config, layers, tile_size=8)
     assert whole["tiles"] == 1 and tiled["tiles"] > 1
     for key in ("diffuse", "specular", "default"):
         assert tiled[key].shape == size + (3,)
@@ -437,11 +438,11 @@ def test_untiled_output_equals_the_network_on_the_padded_image(tiny_model):
     # The definition: reflect the buffers by m (one more pixel at the top and left for the
     # gradients), features of the whole padded image, drop that row and column, the network.
     padded_layers = {k: np.pad(v, ((m + 1, m), (m + 1, m), (0, 0)), mode="symmetric") for k, v in layers.items()}
-    data = U.MakeNetworkInputs(padded_layers)
+    data = U.make_network_inputs(padded_layers)
     direct = model({k: tf.constant(data[k][None, 1:, 1:]) for k in ("diffInput", "specInput", "albedo")})
     h = config.reconPatchSize // 2
     crop = lambda t: t.numpy()[0, m - h:m - h + 20, m - h:m - h + 17]  # noqa: E731
-    result = denoiser.DenoiseImage(model, config, layers, tileSize=8)
+    result = denoiser.denoise_image(model, config, layers, tile_size=8)
     np.testing.assert_allclose(result["diffuse"], crop(direct["diffuse"]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(result["default"], crop(direct["final"]), rtol=1e-5, atol=1e-5)
 
@@ -451,15 +452,15 @@ def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, t
     layers = random_layers(24, 30, seed=7)
     layers["specular"][:] = 0
     layers["default"] = layers["diffuse"].copy()
-    U.WriteBuffers(f"{tmp_path}/noisy.exr", layers)
-    U.WriteBuffers(f"{tmp_path}/ref.exr", layers)
+    U.write_buffers(f"{tmp_path}/noisy.exr", layers)
+    U.write_buffers(f"{tmp_path}/ref.exr", layers)
     report = denoiser.evaluate(f"{tmp_path}/noisy.exr", f"{tmp_path}/out/den.exr", weights, f"{tmp_path}/ref.exr",
-                               tileSize=16)
+                               tile_size=16)
     saved = json.load(open(f"{tmp_path}/out/den.json"))
     assert saved["skippedComponents"] == ["specular"] == report["skippedComponents"]
     assert set(saved["seconds"]) == {"read", "features", "network", "total"}
     assert saved["tiling"] == {"tileSize": 16, "overlap": 5, "tiles": 4, "tileInputShape": [26, 26]}
-    out = U.ReadBuffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
+    out = U.read_buffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
     assert out.shape == (24, 30) and not np.any(out.layers["specular"])
     np.testing.assert_allclose(out.layers["default"], out.layers["diffuse"], rtol=1e-6)
     assert saved["metrics"]["denoised"]["relMSE"] == pytest.approx(metrics.relmse(out.layers["default"], layers["default"]))

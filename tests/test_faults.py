@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-import initialize
 import utilities as U
-from conftest import ROOT, random_layers
+from conftest import ROOT
+from helpers import random_layers
 
 ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
 
@@ -38,7 +38,7 @@ def final_files(folder):
     return sorted(os.path.join(d, n) for d, _, names in os.walk(folder) for n in names if not n.startswith("."))
 
 
-DATASET = ["make_dataset.py", "--families=cornell,studio", "--variants=2", "--spp=2,4", "--passes=2",
+DATASET = ["-m", "renderer", "dataset", "--families=cornell,studio", "--variants=2", "--spp=2,4", "--passes=2",
            "--referenceSpp=64", "--width=40", "--height=32"]
 
 
@@ -49,14 +49,14 @@ def test_killed_dataset_rendering_resumes_to_the_same_files(tmp_path, seed):
     kill_when(DATASET + [f"--outputDir={killed}"], lambda: len(final_files(killed)) >= 2, delay)
     for path in final_files(killed):             # whatever is under a final name is complete
         if path.endswith(".exr"):
-            U.ReadBuffers(path, required=())
+            U.read_buffers(path, required=())
     assert run(*DATASET, f"--outputDir={killed}").returncode == 0
     assert run(*DATASET, f"--outputDir={whole}").returncode == 0
     names = [os.path.relpath(p, killed) for p in final_files(killed)]
     assert names == [os.path.relpath(p, whole) for p in final_files(whole)] and len(names) == 13
     for name in names:
         if name.endswith(".exr"):
-            a, b = U.ReadBuffers(f"{killed}/{name}"), U.ReadBuffers(f"{whole}/{name}")
+            a, b = U.read_buffers(f"{killed}/{name}"), U.read_buffers(f"{whole}/{name}")
             for layer in a.layers:
                 # the renderer repeats itself up to float rounding (LLVM's threaded accumulation)
                 np.testing.assert_allclose(a.layers[layer], b.layers[layer], rtol=1e-5, atol=1e-7,
@@ -66,8 +66,8 @@ def test_killed_dataset_rendering_resumes_to_the_same_files(tmp_path, seed):
 def test_killed_record_writing_resumes_to_the_same_records(tmp_path):
     for i in range(8):
         layers = random_layers(48, 40, seed=i)
-        U.WriteBuffers(f"{tmp_path}/input/f{i}.exr", layers)
-        U.WriteBuffers(f"{tmp_path}/gt/f{i}.exr", layers)
+        U.write_buffers(f"{tmp_path}/input/f{i}.exr", layers)
+        U.write_buffers(f"{tmp_path}/gt/f{i}.exr", layers)
     flags = ["denoiser.py", "--mode=data", f"--inputDir={tmp_path}/input", f"--gtDir={tmp_path}/gt",
              "--patchSize=13", "--reconPatchSize=5", "--numPatchSamples=10", "--framesPerShard=1"]
     killed, whole = str(tmp_path / "killed"), str(tmp_path / "whole")
@@ -96,9 +96,9 @@ def test_killed_record_writing_resumes_to_the_same_records(tmp_path):
 def test_unwritable_output_names_the_file(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
-    with pytest.raises(initialize.OutputError, match="a_file/sub/x.exr: cannot write here"):
-        U.WriteBuffers(str(blocker / "sub" / "x.exr"), random_layers(4, 4))
-    result = run("render.py", "--scene=cornell", "--spp=2", "--passes=2", "--width=4", "--height=4",
+    with pytest.raises(U.OutputError, match="a_file/sub/x.exr: cannot write here"):
+        U.write_buffers(str(blocker / "sub" / "x.exr"), random_layers(4, 4))
+    result = run("-m", "renderer", "render", "--scene=cornell", "--spp=2", "--passes=2", "--width=4", "--height=4",
                  f"--output={blocker}/sub/x.exr")
     assert result.returncode == 1 and "a_file/sub/x.exr: cannot write here" in result.stderr
     assert "Traceback" not in result.stderr
@@ -108,7 +108,7 @@ def test_full_disk_leaves_nothing_and_names_the_file(tmp_path, monkeypatch):
     import OpenEXR
 
     path = tmp_path / "out.exr"
-    U.WriteBuffers(str(path), random_layers(4, 4, seed=1))      # the old, complete file
+    U.write_buffers(str(path), random_layers(4, 4, seed=1))      # the old, complete file
     before = path.read_bytes()
 
     class FullDisk:
@@ -121,19 +121,19 @@ def test_full_disk_leaves_nothing_and_names_the_file(tmp_path, monkeypatch):
             raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(OpenEXR, "File", FullDisk)
-    with pytest.raises(initialize.OutputError, match=r"out.exr: cannot write .*No space left on device"):
-        U.WriteBuffers(str(path), random_layers(4, 4, seed=2))
+    with pytest.raises(U.OutputError, match=r"out.exr: cannot write .*No space left on device"):
+        U.write_buffers(str(path), random_layers(4, 4, seed=2))
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["out.exr"]                   # no temporary left behind
 
 
 def test_truncated_exr_names_the_file(tmp_path):
     path = tmp_path / "cut.exr"
-    U.WriteBuffers(str(path), random_layers(30, 30))
+    U.write_buffers(str(path), random_layers(30, 30))
     data = path.read_bytes()
     path.write_bytes(data[:len(data) // 2])
     with pytest.raises(U.BufferFileError, match="cut.exr: cannot be read as OpenEXR"):
-        U.ReadBuffers(str(path))
+        U.read_buffers(str(path))
     result = run("denoiser.py", "--mode=evaluate", f"--input={path}", f"--output={tmp_path}/o.exr",
                  f"--weights={tmp_path}/none.weights.h5")
     assert result.returncode == 1 and "Traceback" not in result.stderr
@@ -145,14 +145,14 @@ def test_truncated_exr_names_the_file(tmp_path):
     (["denoiser.py", "--mode=train", "--outputDir=/no/such/records"], "/no/such/records/TrainData.json: no TFRecord sidecar"),
     (["denoiser.py", "--mode=evaluate", "--input=/no/such.exr", "--weights=/no/such.weights.h5"],
      "/no/such.weights.h5: no such weights file"),
-    (["make_dataset.py", "--spp=4,-2"], "--variants, --spp and --referenceSpp must be at least 1"),
-    (["make_dataset.py", "--families=atlantis"], "unknown scene 'atlantis'"),
-    (["render.py", "--scene=atlantis"], "unknown scene 'atlantis'"),
+    (["-m", "renderer", "dataset", "--spp=4,-2"], "--variants, --spp and --referenceSpp must be at least 1"),
+    (["-m", "renderer", "dataset", "--families=atlantis"], "unknown scene 'atlantis'"),
+    (["-m", "renderer", "render", "--scene=atlantis"], "unknown scene 'atlantis'"),
 ])
 def test_bad_flags_give_one_clear_line(args, message, tmp_path):
     # The run folder is under tmp_path: a failed start must not create it (it once wrote config.json
     # into the repository's runs/kpcn, the default --checkpointDir).
-    extra = (f"--outputDir={tmp_path}/o" if args[0] == "make_dataset.py"
+    extra = (f"--outputDir={tmp_path}/o" if args[:3] == ["-m", "renderer", "dataset"]
              else f"--checkpointDir={tmp_path}/run" if args[0] == "denoiser.py" else "--seed=0")
     result = run(*args, extra)
     assert result.returncode in (1, 2), result.stderr[-2000:]
@@ -170,7 +170,7 @@ def test_weights_of_another_architecture_from_the_command_line(tmp_path):
                              precision="float32", checkpointDir=str(tmp_path))
     weights = denoiser.Trainer(config).export(str(tmp_path / "m.weights.h5"))
     config.replace(numLayers=4).save(denoiser.config_path_for_weights(weights))
-    U.WriteBuffers(str(tmp_path / "n.exr"), random_layers(8, 8))
+    U.write_buffers(str(tmp_path / "n.exr"), random_layers(8, 8))
     result = run("denoiser.py", "--mode=evaluate", f"--input={tmp_path}/n.exr", f"--weights={weights}",
                  f"--output={tmp_path}/o.exr")
     assert result.returncode == 1 and "m.weights.h5: cannot be loaded into the KPCN" in result.stderr
@@ -178,7 +178,7 @@ def test_weights_of_another_architecture_from_the_command_line(tmp_path):
 
 
 def test_mitsuba_after_tensorflow_is_a_clear_error():
-    result = subprocess.run([sys.executable, "-c", "import tensorflow, render\ntry:\n    render.mitsuba()\n"
-                             "except render.RenderError as e:\n    print(e)"], cwd=ROOT, capture_output=True,
+    result = subprocess.run([sys.executable, "-c", "import tensorflow, renderer\ntry:\n    renderer.mitsuba()\n"
+                             "except renderer.RenderError as e:\n    print(e)"], cwd=ROOT, capture_output=True,
                             text=True, env=ENV, timeout=120)
     assert "Mitsuba must be initialised before TensorFlow" in result.stdout

@@ -1,4 +1,4 @@
-"""FeedForward, ApplyKernel, EvaluateNetwork and Loss (SPEC sections 3-5)."""
+"""FeedForward, ApplyKernel, EvaluateNetwork and Loss (format §3-5)."""
 
 import keras
 import numpy as np
@@ -7,14 +7,14 @@ import tensorflow as tf
 
 import model as M
 import utilities as U
-from conftest import random_layers
+from helpers import random_layers
 from initialize import Config
 
 TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, patchSize=13, precision="float32")
 
 
 def batch_from_layers(layers_list, mode="paper"):
-    inputs = [U.MakeNetworkInputs(layers, mode) for layers in layers_list]
+    inputs = [U.make_network_inputs(layers, mode) for layers in layers_list]
     return {key: tf.constant(np.stack([x[key] for x in inputs])) for key in ("diffInput", "specInput", "albedo")}
 
 
@@ -88,10 +88,10 @@ def test_kpcn_returns_a_constant_image():
 def test_eq4_inverts_the_input_transforms():
     """Feeding the (cropped) transformed components to eq. 4 gives back default = diffuse + specular."""
     layers = random_layers(9, 9, seed=3)
-    x = U.MakeNetworkInputs(layers)
+    x = U.make_network_inputs(layers)
     k = 3
     crop = lambda a: M.crop_to_valid(tf.constant(a[None]), k)  # noqa: E731
-    final = M.CombineComponents(crop(x["diffInput"][..., :3]), crop(x["specInput"][..., :3]), crop(x["albedo"]))
+    final = M.combine_components(crop(x["diffInput"][..., :3]), crop(x["specInput"][..., :3]), crop(x["albedo"]))
     np.testing.assert_allclose(final.numpy()[0], layers["default"][1:-1, 1:-1], rtol=1e-5, atol=1e-6)
 
 
@@ -131,7 +131,7 @@ def test_extreme_logits_and_colours_give_finite_output():
     out = M.ApplyKernel(tf.constant(logits), tf.constant(colour)).numpy()
     assert np.isfinite(out).all()
     np.testing.assert_allclose(out, 1e5, rtol=1e-5)
-    final = M.CombineComponents(tf.constant(out), tf.fill(out.shape, 1e4), tf.ones(out.shape))
+    final = M.combine_components(tf.constant(out), tf.fill(out.shape, 1e4), tf.ones(out.shape))
     assert np.isfinite(final.numpy()).all()
 
 

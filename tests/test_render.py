@@ -7,8 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-import render
-import scenes
+from renderer import render, scenes
 import utilities
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -144,7 +143,7 @@ def test_distinct_seeds_give_independent_noise_and_equal_seeds_repeat(mi):
 def test_every_family_renders_finite_layers(mi, family, tmp_path):
     path = str(tmp_path / f"{family}.exr")
     summary = render.render_to_file(path, family, spp=4, passes=2, seed=0, width=12, height=8, variant=3)
-    buffer = utilities.ReadBuffers(path)
+    buffer = utilities.read_buffers(path)
     assert buffer.shape == (8, 12) and not buffer.nonfinite
     assert buffer.attributes["kpcn.scene"] == f"{family}/3" and buffer.attributes["kpcn.spp"] == 4
     assert summary["samples_per_second"] > 0
@@ -175,7 +174,7 @@ def test_xml_scene_keeps_its_film_size_and_uses_our_integrator(mi, tmp_path):
     xml.write_text(XML)
     out = str(tmp_path / "xml.exr")
     render.render_to_file(out, str(xml), spp=8, passes=2, seed=0, width=None, height=None)
-    buffer = utilities.ReadBuffers(out)
+    buffer = utilities.read_buffers(out)
     assert buffer.shape == (10, 20)
     centre = buffer.layers["albedo"][5, 10]
     np.testing.assert_allclose(centre, [0.5, 0.5, 0.5], rtol=1e-5)
@@ -185,7 +184,7 @@ def test_xml_scene_keeps_its_film_size_and_uses_our_integrator(mi, tmp_path):
     assert buffer.layers["specular"][0, 0].mean() == pytest.approx(1.0, rel=1e-4)
     assert 0.2 < buffer.layers["diffuse"][5, 10].mean() < 0.6
     render.render_to_file(out, str(xml), spp=4, passes=2, seed=0, width=8, height=6)
-    assert utilities.ReadBuffers(out).shape == (6, 8)
+    assert utilities.read_buffers(out).shape == (6, 8)
 
 
 def run_cli(*args):
@@ -202,7 +201,7 @@ def run_cli(*args):
     (["--nosuchflag=1"], 2, "nosuchflag"),
 ])
 def test_cli_bad_arguments_give_one_clear_line(tmp_path, args, rc, message):
-    result = run_cli("render.py", f"--output={tmp_path}/x.exr", "--width=4", "--height=4", *args)
+    result = run_cli("-m", "renderer", "render", f"--output={tmp_path}/x.exr", "--width=4", "--height=4", *args)
     assert result.returncode == rc, result.stderr
     assert message in result.stderr
     assert "Traceback" not in result.stderr
@@ -211,10 +210,10 @@ def test_cli_bad_arguments_give_one_clear_line(tmp_path, args, rc, message):
 
 def test_cli_renders_a_buffer_file(tmp_path):
     out = tmp_path / "sub" / "cli.exr"
-    result = run_cli("render.py", "--scene=studio", "--spp=4", "--passes=2", "--seed=9", "--width=10",
+    result = run_cli("-m", "renderer", "render", "--scene=studio", "--spp=4", "--passes=2", "--seed=9", "--width=10",
                      "--height=6", f"--output={out}")
     assert result.returncode == 0, result.stderr
-    buffer = utilities.ReadBuffers(str(out))
+    buffer = utilities.read_buffers(str(out))
     assert buffer.shape == (6, 10)
     assert buffer.attributes["kpcn.seed"] == 9 and buffer.attributes["kpcn.passes"] == 2
     assert buffer.attributes["kpcn.renderer"].startswith("kpcn-split-path")
@@ -222,14 +221,14 @@ def test_cli_renders_a_buffer_file(tmp_path):
 
 # --- the dataset command -------------------------------------------------------------------------
 
-import make_dataset  # noqa: E402
+from renderer import dataset  # noqa: E402
 
 
 def small_dataset(output_dir, **overrides):
     args = dict(output_dir=str(output_dir), families=["cornell", "studio"], variants=2, first_variant=0,
                 spp_list=[2, 4], passes=2, reference_spp=8, width=8, height=6, progress=False)
     args.update(overrides)
-    return make_dataset.make_dataset(**args)
+    return dataset.make_dataset(**args)
 
 
 def test_dataset_layout_and_resume(mi, tmp_path):
@@ -239,8 +238,8 @@ def test_dataset_layout_and_resume(mi, tmp_path):
     inputs = sorted(os.listdir(tmp_path / "input"))
     assert inputs == sorted(f"{f}_{v:04d}_{s}spp.exr" for f in ("cornell", "studio") for v in (0, 1) for s in (2, 4))
     assert sorted(os.listdir(tmp_path / "gt")) == sorted(f"{f}_{v:04d}.exr" for f in ("cornell", "studio") for v in (0, 1))
-    reference = utilities.ReadBuffers(str(tmp_path / "gt" / "cornell_0001.exr"))
-    noisy = utilities.ReadBuffers(str(tmp_path / "input" / "cornell_0001_2spp.exr"))
+    reference = utilities.read_buffers(str(tmp_path / "gt" / "cornell_0001.exr"))
+    noisy = utilities.read_buffers(str(tmp_path / "input" / "cornell_0001_2spp.exr"))
     assert reference.attributes["kpcn.spp"] == 8 and noisy.attributes["kpcn.spp"] == 2
     assert reference.attributes["kpcn.seed"] != noisy.attributes["kpcn.seed"]
     assert noisy.attributes["kpcn.passes"] == 2
@@ -252,7 +251,7 @@ def test_dataset_layout_and_resume(mi, tmp_path):
     again = small_dataset(tmp_path)
     assert again == {"rendered": 1, "skipped": 11, "seconds": again["seconds"]}
     assert os.path.getmtime(tmp_path / "gt" / "cornell_0000.exr") == mtime
-    assert utilities.ReadBuffers(str(tmp_path / "input" / "studio_0000_4spp.exr")).shape == (6, 8)
+    assert utilities.read_buffers(str(tmp_path / "input" / "studio_0000_4spp.exr")).shape == (6, 8)
 
 
 def test_dataset_refuses_other_settings_and_bad_shards(mi, tmp_path):
@@ -266,7 +265,7 @@ def test_dataset_refuses_other_settings_and_bad_shards(mi, tmp_path):
 
 
 def test_dataset_jobs_are_dealt_to_shards_without_overlap():
-    jobs = make_dataset.jobs(["a", "b"], 3, 5, [4, 16])
+    jobs = dataset.jobs(["a", "b"], 3, 5, [4, 16])
     assert len(jobs) == len(set(jobs)) == 2 * 3 * 3
     shards = [[j for i, j in enumerate(jobs) if i % 3 == s] for s in range(3)]
     assert set(sum(shards, [])) == set(jobs)

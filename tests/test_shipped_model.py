@@ -14,14 +14,14 @@ from conftest import ROOT
 
 import denoiser
 import metrics
-import render
+from renderer import render
 import utilities as U
 
 WEIGHTS = os.path.join(ROOT, "weights", "kpcn.weights.h5")
 
 
 def component_error(estimate, reference, final_reference):
-    """Squared error of one component relative to the final image (relMSE's normalisation, SPEC 5),
+    """Squared error of one component relative to the final image (relMSE's normalisation, format §5),
     so the errors of the two components are on one scale."""
     return float(np.mean((estimate - reference) ** 2 / (final_reference ** 2 + metrics.RELMSE_EPSILON)))
 
@@ -42,10 +42,10 @@ def test_each_network_lowers_the_error_of_its_component(shipped, tmp_path, famil
         paths[role] = str(tmp_path / f"{role}.exr")
         render.render_to_file(paths[role], family, spp, passes=4, seed=seed, width=96, height=96,
                               variant=variant, assets_dir=assets_dir)
-    noisy = U.ReadBuffers(paths["noisy"]).layers
-    reference = U.ReadBuffers(paths["reference"]).layers
+    noisy = U.read_buffers(paths["noisy"]).layers
+    reference = U.read_buffers(paths["reference"]).layers
     model, config = shipped
-    out = denoiser.DenoiseImage(model, config, noisy)
+    out = denoiser.denoise_image(model, config, noisy)
     final = reference["default"]
     errors = {}
     for name in ("diffuse", "specular"):

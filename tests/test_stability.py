@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-import stability
+from reports import stability
 import utilities as U
 from conftest import ROOT
 
@@ -57,9 +57,9 @@ def test_specular_zero_everywhere_skips_the_specular_network(models):
 def test_non_finite_input_is_counted_and_warned_about(tmp_path):
     layers, _ = stability.case_layers("NaN in every layer")
     path = str(tmp_path / "nan.exr")
-    U.WriteBuffers(path, layers)
+    U.write_buffers(path, layers)
     with pytest.warns(U.NonFiniteInputWarning, match="nan.exr: layer 'default' has"):
-        buffer = U.ReadBuffers(path)
+        buffer = U.read_buffers(path)
     assert set(buffer.nonfinite) == set(layers) and all(v > 0 for v in buffer.nonfinite.values())
 
 
@@ -70,7 +70,7 @@ def test_half_float_fireflies_overflow_to_inf_and_are_zeroed(tmp_path):
 
 
 def test_release_layout_reads_back_the_same_layers(tmp_path):
-    source = stability.random_layers(18, 21, seed=15)
+    source = stability.synthetic_frame(18, 21, seed=15)
     layers, messages = stability.case_layers(stability.FILE_CASES[1], str(tmp_path))
     assert not messages
     for name in U.REQUIRED_NOISY_LAYERS + ("default",):
@@ -83,7 +83,7 @@ def test_network_input_clamp_keeps_float32_max_variances_finite(models):
 
 
 def test_report_command_prints_every_case():
-    result = subprocess.run([sys.executable, "stability.py", "--precisions=float32"], cwd=ROOT, capture_output=True,
+    result = subprocess.run([sys.executable, "-m", "reports.stability", "--precisions=float32"], cwd=ROOT, capture_output=True,
                             text=True, timeout=600, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     for case in ALL_CASES:

@@ -1,4 +1,4 @@
-"""Buffer files and the 27-channel input, against NumPy references written from ../shared/SPEC.md."""
+"""Buffer files and the 27-channel input, against NumPy references written from docs/format.md."""
 
 import warnings
 
@@ -7,14 +7,14 @@ import OpenEXR
 import pytest
 
 import utilities as U
-from conftest import random_layers
+from helpers import random_layers
 
 EPS = 0.00316
 
 
-# ---------------------------------------------------------------- references from the SPEC text
+# ---------------------------------------------------------------- references from the text of docs/format.md
 def grad_reference(image):
-    """SPEC: Gx[:, x] = I[:, x] - I[:, x-1], Gy[y, :] = I[y, :] - I[y-1, :], first column/row 0."""
+    """format §2: Gx[:, x] = I[:, x] - I[:, x-1], Gy[y, :] = I[y, :] - I[y-1, :], first column/row 0."""
     h, w, c = image.shape
     out = np.zeros((h, w, 2 * c))
     for y in range(h):
@@ -28,7 +28,7 @@ def grad_reference(image):
 
 
 def input_reference(layers, mode):
-    """The SPEC section 2 table, channel group by channel group."""
+    """The format §2 table, channel group by channel group."""
     L = {k: v.astype(np.float64) for k, v in layers.items()}
     max_depth = L["depth"].max()
     d = L["depth"] / max_depth
@@ -78,28 +78,28 @@ def test_calcgrad_matches_loop_reference_on_random_data():
 def test_albedo_demodulation_round_trip():
     rng = np.random.default_rng(1)
     diffuse, albedo = rng.random((6, 5, 3)) * 10, rng.random((6, 5, 3))
-    irradiance = U.DemodulateAlbedo(diffuse, albedo)
+    irradiance = U.demodulate_albedo(diffuse, albedo)
     np.testing.assert_allclose(irradiance, diffuse / (albedo + EPS))
     np.testing.assert_allclose(U.ApplyAlbedo(irradiance, albedo), diffuse, rtol=1e-12)
     # float32 round trip to float tolerance
     d32, a32 = diffuse.astype(np.float32), albedo.astype(np.float32)
-    np.testing.assert_allclose(U.ApplyAlbedo(U.DemodulateAlbedo(d32, a32), a32), d32, rtol=1e-6)
+    np.testing.assert_allclose(U.ApplyAlbedo(U.demodulate_albedo(d32, a32), a32), d32, rtol=1e-6)
 
 
 def test_log_exp_round_trip_and_negative_clamp():
     specular = np.random.default_rng(2).random((4, 4, 3)) * 1e4
-    np.testing.assert_allclose(U.LogTransform(specular), np.log(1 + specular))
-    np.testing.assert_allclose(U.ExpTransform(U.LogTransform(specular)), specular, rtol=1e-12)
+    np.testing.assert_allclose(U.log_transform(specular), np.log(1 + specular))
+    np.testing.assert_allclose(U.exp_transform(U.log_transform(specular)), specular, rtol=1e-12)
     s32 = specular.astype(np.float32)
-    np.testing.assert_allclose(U.ExpTransform(U.LogTransform(s32)), s32, rtol=1e-5)
-    assert U.LogTransform(np.array([-3.0]))[0] == 0.0
+    np.testing.assert_allclose(U.exp_transform(U.log_transform(s32)), s32, rtol=1e-5)
+    assert U.log_transform(np.array([-3.0]))[0] == 0.0
 
 
 def test_transforms_accept_tensorflow_tensors():
     tf = pytest.importorskip("tensorflow")
     x = np.array([[0.5, 2.0, 100.0]], dtype=np.float32)
     albedo = np.array([[0.2, 0.0, 1.0]], dtype=np.float32)
-    np.testing.assert_allclose(U.ExpTransform(U.LogTransform(tf.constant(x))).numpy(), x, rtol=1e-5)
+    np.testing.assert_allclose(U.exp_transform(U.log_transform(tf.constant(x))).numpy(), x, rtol=1e-5)
     np.testing.assert_allclose(U.ApplyAlbedo(tf.constant(x), albedo).numpy(), x * (albedo + EPS), rtol=1e-6)
 
 
@@ -107,14 +107,14 @@ def test_transforms_accept_tensorflow_tensors():
 def test_specular_variance_modes(mode):
     rng = np.random.default_rng(3)
     specular, variance = rng.random((3, 4, 3)) * 3, rng.random((3, 4, 1))
-    got = U.SpecularVariance(variance, specular, mode)
+    got = U.log_specular_variance(variance, specular, mode)
     if mode == "paper":
         expected = variance / (np.log1p(specular).mean(-1, keepdims=True) + 1e-5) ** 2
     else:
         expected = variance / (1 + specular.mean(-1, keepdims=True)) ** 2
     np.testing.assert_allclose(got, expected, rtol=1e-12)
     with pytest.raises(ValueError, match="specularVarianceMode"):
-        U.SpecularVariance(variance, specular, "bogus")
+        U.log_specular_variance(variance, specular, "bogus")
 
 
 def test_delta_mode_is_the_first_order_variance_of_the_log():
@@ -123,23 +123,23 @@ def test_delta_mode_is_the_first_order_variance_of_the_log():
     mean, sigma = 2.0, 0.01
     samples = mean + sigma * rng.standard_normal(200_000)
     measured = np.var(np.log1p(samples))
-    predicted = U.SpecularVariance(np.full((1, 1, 1), sigma ** 2), np.full((1, 1, 3), mean), "delta")[0, 0, 0]
+    predicted = U.log_specular_variance(np.full((1, 1, 1), sigma ** 2), np.full((1, 1, 3), mean), "delta")[0, 0, 0]
     assert abs(measured / predicted - 1) < 0.02
 
 
 def test_depth_normalisation():
     depth = np.array([[0.0, 2.0], [4.0, -1.0]])[..., None]
-    d, v = U.NormalizeDepth(depth, np.full_like(depth, 8.0))
+    d, v = U.normalize_depth(depth, np.full_like(depth, 8.0))
     np.testing.assert_allclose(d[..., 0], [[0, 0.5], [1, 0]])
     np.testing.assert_allclose(v, 0.5)
-    d, v = U.NormalizeDepth(np.zeros((2, 2, 1)), np.ones((2, 2, 1)))
+    d, v = U.normalize_depth(np.zeros((2, 2, 1)), np.ones((2, 2, 1)))
     assert not d.any() and not v.any()
 
 
 # ---------------------------------------------------------------- the 27 channels
 @pytest.mark.parametrize("mode", ["paper", "delta"])
 def test_network_input_matches_spec_table_channel_by_channel(layers, mode):
-    got = U.MakeNetworkInputs(layers, mode)
+    got = U.make_network_inputs(layers, mode)
     expected = input_reference(layers, mode)
     for key in ("diffInput", "specInput"):
         assert got[key].shape == (7, 9, 27) and got[key].dtype == np.float32
@@ -158,7 +158,7 @@ def test_channel_layout_covers_27_channels_in_order():
 
 def test_targets_use_the_reference_albedo():
     ref = random_layers(5, 6, seed=9)
-    t = U.MakeTargets(ref)
+    t = U.make_targets(ref)
     np.testing.assert_allclose(t["diffGt"], ref["diffuse"] / (ref["albedo"] + EPS), rtol=1e-6)
     np.testing.assert_allclose(t["specGt"], np.log1p(ref["specular"]), rtol=1e-6)
     np.testing.assert_array_equal(t["finalGt"], ref["default"])
@@ -166,9 +166,9 @@ def test_targets_use_the_reference_albedo():
 
 def test_convert_exr_to_tensor(tmp_path, layers):
     noisy, ref = str(tmp_path / "noisy.exr"), str(tmp_path / "ref.exr")
-    U.WriteBuffers(noisy, layers)
+    U.write_buffers(noisy, layers)
     reference = random_layers(7, 9, seed=5)
-    U.WriteBuffers(ref, reference)
+    U.write_buffers(ref, reference)
     data = U.ConvertExrToTensor(noisy, ref, specularVarianceMode="delta")
     assert set(data) == {"diffInput", "specInput", "finalInput", "albedo", "diffGt", "specGt", "finalGt"}
     expected = input_reference(layers, "delta")
@@ -180,8 +180,8 @@ def test_convert_exr_to_tensor(tmp_path, layers):
 
 def test_convert_refuses_reference_of_another_size(tmp_path, layers):
     noisy, ref = str(tmp_path / "noisy.exr"), str(tmp_path / "ref.exr")
-    U.WriteBuffers(noisy, layers)
-    U.WriteBuffers(ref, random_layers(8, 9))
+    U.write_buffers(noisy, layers)
+    U.write_buffers(ref, random_layers(8, 9))
     with pytest.raises(U.BufferFileError, match="ref.exr.*noisy.exr"):
         U.ConvertExrToTensor(noisy, ref)
 
@@ -190,8 +190,8 @@ def test_convert_refuses_reference_of_another_size(tmp_path, layers):
 def test_exr_write_read_is_bit_exact_with_attributes(tmp_path, layers):
     path = str(tmp_path / "frame.exr")
     attributes = {"kpcn.spp": 16, "kpcn.passes": 4, "kpcn.seed": 7, "kpcn.scene": "cornell", "kpcn.renderer": "test"}
-    U.WriteBuffers(path, layers, attributes)
-    buffers = U.ReadBuffers(path)
+    U.write_buffers(path, layers, attributes)
+    buffers = U.read_buffers(path)
     assert buffers.attributes == attributes
     assert set(buffers.layers) == set(U.ALL_LAYERS)
     for name, array in layers.items():
@@ -202,8 +202,8 @@ def test_exr_write_read_is_bit_exact_with_attributes(tmp_path, layers):
 
 def test_half_float_files_are_read_as_float32(tmp_path, layers):
     path = str(tmp_path / "half.exr")
-    U.WriteBuffers(path, layers, half=True)
-    buffers = U.ReadBuffers(path)
+    U.write_buffers(path, layers, half=True)
+    buffers = U.read_buffers(path)
     assert all(a.dtype == np.float32 for a in buffers.layers.values())
     np.testing.assert_array_equal(buffers.layers["diffuse"], layers["diffuse"].astype(np.float16).astype(np.float32))
 
@@ -234,7 +234,7 @@ def test_release_layout_variants(tmp_path, layers):
         ch[f"{name}Variance.Y"] = layers[name + "Variance"][..., 0]
     path = str(tmp_path / "release.exr")
     write_raw(path, ch)
-    buffers = U.ReadBuffers(path)
+    buffers = U.read_buffers(path)
     np.testing.assert_array_equal(buffers.layers["default"], layers["default"])
     np.testing.assert_array_equal(buffers.layers["normal"], layers["normal"])
     np.testing.assert_array_equal(buffers.layers["depth"], layers["depth"])
@@ -245,26 +245,26 @@ def test_release_layout_variants(tmp_path, layers):
 
 def test_depth_as_r_channel(tmp_path, layers):
     path = str(tmp_path / "depth_r.exr")
-    U.WriteBuffers(path, {k: v for k, v in layers.items() if k != "depth"})
+    U.write_buffers(path, {k: v for k, v in layers.items() if k != "depth"})
     ch = {name: OpenEXR.File(path, separate_channels=True).channels()[name].pixels
           for name in OpenEXR.File(path, separate_channels=True).channels()}
     ch["depth.R"] = layers["depth"][..., 0]
     write_raw(path, ch)
-    np.testing.assert_array_equal(U.ReadBuffers(path).layers["depth"], layers["depth"])
+    np.testing.assert_array_equal(U.read_buffers(path).layers["depth"], layers["depth"])
 
 
 @pytest.mark.parametrize("missing", ["albedo", "specularVariance", "depth", "normal"])
 def test_missing_layer_names_the_layer_and_the_file(tmp_path, layers, missing):
     path = str(tmp_path / "incomplete.exr")
-    U.WriteBuffers(path, {k: v for k, v in layers.items() if k != missing})
+    U.write_buffers(path, {k: v for k, v in layers.items() if k != missing})
     with pytest.raises(U.BufferFileError, match=f"incomplete.exr: missing layer '{missing}'"):
-        U.ReadBuffers(path)
+        U.read_buffers(path)
 
 
 def test_reference_needs_only_colour_layers(tmp_path, layers):
     path = str(tmp_path / "ref.exr")
-    U.WriteBuffers(path, {k: layers[k] for k in U.REQUIRED_REFERENCE_LAYERS})
-    assert set(U.ReadBuffers(path, U.REQUIRED_REFERENCE_LAYERS).layers) == set(U.REQUIRED_REFERENCE_LAYERS)
+    U.write_buffers(path, {k: layers[k] for k in U.REQUIRED_REFERENCE_LAYERS})
+    assert set(U.read_buffers(path, U.REQUIRED_REFERENCE_LAYERS).layers) == set(U.REQUIRED_REFERENCE_LAYERS)
 
 
 def test_nonfinite_values_become_zero_and_are_counted(tmp_path, layers):
@@ -275,9 +275,9 @@ def test_nonfinite_values_become_zero_and_are_counted(tmp_path, layers):
     bad["depth"] = layers["depth"].copy()
     bad["depth"][0, 0, 0] = -np.inf
     path = str(tmp_path / "nan.exr")
-    U.WriteBuffers(path, bad)
+    U.write_buffers(path, bad)
     with pytest.warns(U.NonFiniteInputWarning) as record:
-        buffers = U.ReadBuffers(path)
+        buffers = U.read_buffers(path)
     messages = sorted(str(w.message) for w in record)
     assert len(messages) == 2
     assert messages[0].endswith("nan.exr: layer 'depth' has 1 non-finite values (first at y=0, x=0); they were set to 0")
@@ -293,36 +293,36 @@ def test_nonfinite_values_become_zero_and_are_counted(tmp_path, layers):
 def test_make_network_inputs_zeroes_nonfinite_arrays(layers):
     bad = dict(layers)
     bad["albedo"] = np.full_like(layers["albedo"], np.nan)
-    data = U.MakeNetworkInputs(bad)
+    data = U.make_network_inputs(bad)
     assert all(np.isfinite(v).all() for v in data.values())
     np.testing.assert_allclose(data["diffInput"][..., :3], layers["diffuse"] / EPS, rtol=1e-6)
 
 
 def test_unreadable_files_name_the_file(tmp_path, layers):
     with pytest.raises(U.BufferFileError, match="nothere.exr: no such buffer file"):
-        U.ReadBuffers(str(tmp_path / "nothere.exr"))
+        U.read_buffers(str(tmp_path / "nothere.exr"))
     garbage = tmp_path / "garbage.exr"
     garbage.write_bytes(b"this is not an exr file" * 10)
     with pytest.raises(U.BufferFileError, match="garbage.exr: cannot be read"):
-        U.ReadBuffers(str(garbage))
+        U.read_buffers(str(garbage))
     good = str(tmp_path / "good.exr")
-    U.WriteBuffers(good, layers)
+    U.write_buffers(good, layers)
     data = open(good, "rb").read()
     truncated = tmp_path / "truncated.exr"
     truncated.write_bytes(data[: len(data) // 2])
     with pytest.raises(U.BufferFileError, match="truncated.exr"):
-        U.ReadBuffers(str(truncated))
+        U.read_buffers(str(truncated))
 
 
 def test_write_refuses_bad_layers_and_keeps_the_old_file(tmp_path, layers):
     path = str(tmp_path / "frame.exr")
-    U.WriteBuffers(path, layers)
+    U.write_buffers(path, layers)
     before = open(path, "rb").read()
     with pytest.raises(ValueError, match="frame.exr: layer 'albedo' must be H x W x 3"):
-        U.WriteBuffers(path, {**layers, "albedo": layers["albedo"][..., :2]})
+        U.write_buffers(path, {**layers, "albedo": layers["albedo"][..., :2]})
     with pytest.raises(ValueError, match="frame.exr: layer 'depth' is"):
-        U.WriteBuffers(path, {**layers, "depth": np.zeros((3, 3, 1))})
+        U.write_buffers(path, {**layers, "depth": np.zeros((3, 3, 1))})
     with pytest.raises(ValueError, match="unknown layers"):
-        U.WriteBuffers(path, {**layers, "visibility": layers["depth"]})
+        U.write_buffers(path, {**layers, "visibility": layers["depth"]})
     assert open(path, "rb").read() == before
     assert [p.name for p in tmp_path.iterdir()] == ["frame.exr"]

@@ -1,4 +1,4 @@
-"""weighted_average (SPEC section 3) against a naive loop, exact small cases and gradients."""
+"""weighted_average (format §3) against a naive loop, exact small cases and gradients."""
 
 import numpy as np
 import pytest

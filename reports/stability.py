@@ -1,16 +1,16 @@
 """Numerical stability on extreme input: the cases of the stability suite and its report.
 
-    python stability.py [--precisions=float32,mixed_bfloat16] [--weights=weights/kpcn.weights.h5]
+    python -m reports.stability [--precisions=float32,mixed_bfloat16] [--weights=weights/kpcn.weights.h5]
 
 Every case builds the layers of a noisy buffer file that real renders produce now and then
 (fireflies, black or constant images, NaN/Inf from broken shaders, degenerate sizes, the release's
-file layouts, half floats) and runs it through the features (MakeNetworkInputs), KPCN and DPCN
+file layouts, half floats) and runs it through the features (make_network_inputs), KPCN and DPCN
 (whole-image evaluation, tiny random networks unless --weights is given), in float32 and bfloat16.
 The report prints, per case: input range, output range, NaN/Inf count of the output, warnings and
 seconds. What each case must give is in EXPECTED: finite output, or the named error.
 
 What the code does about each (documented where it happens):
-- non-finite values in a buffer become 0, counted and warned about (ReadBuffers / MakeNetworkInputs);
+- non-finite values in a buffer become 0, counted and warned about (read_buffers / make_network_inputs);
 - float64 feature arithmetic, clamped to the float32 range when cast (no overflow to Inf);
 - negative albedo clamped to 0 before the division by albedo + eps;
 - network inputs clamped to +-MAX_NETWORK_INPUT inside FeedForward, so activations cannot overflow
@@ -30,27 +30,47 @@ import warnings
 import numpy as np
 
 import utilities
+from initialize import Command, Config
 
 
-def random_layers(height, width, seed=0):
-    """Every SPEC section 1 layer, random but plausible: default = diffuse + specular."""
+def synthetic_frame(height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """The layers of a small, plausible noisy render that the cases then make extreme.
+
+    A glossy sphere in front of a checkered wall, lit from the upper left: sphere normals and depth,
+    a Lambertian diffuse component and a Blinn-Phong highlight in the specular one, each multiplied
+    by independent noise of mean 1; the variance layers are that noise's variance of each layer.
+    default = diffuse + specular. Every layer H x W x 3 or H x W x 1, float32, any size down to 1x1.
+    """
     rng = np.random.default_rng(seed)
-    f = lambda *shape: rng.random((height, width) + shape, dtype=np.float32)  # noqa: E731
-    diffuse = 2 * f(3)
-    specular = 5 * f(3) ** 4
-    normal = rng.normal(size=(height, width, 3)).astype(np.float32)
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    u, v = (2 * x + 1) / max(width, 1) - 1, (2 * y + 1) / max(height, 1) - 1
+    radius2 = (u ** 2 + v ** 2) / 0.6
+    sphere = radius2 < 1
+    nz = np.sqrt(np.clip(1 - radius2, 0, 1))
+    normal = np.where(sphere[..., None], np.stack([u, -v, nz], -1) / np.sqrt(0.6 + nz[..., None] ** 2 * 0.4),
+                      np.array([0.0, 0.0, 1.0]))
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    layers = {
-        "default": diffuse + specular,
-        "diffuse": diffuse,
-        "specular": specular,
-        "albedo": f(3),
-        "normal": normal,
-        "depth": 10 * f(1),
-    }
-    for name in list(layers):
-        layers[name + "Variance"] = 0.1 * f(1)
-    return layers
+    checker = ((np.floor(x / 4) + np.floor(y / 4)) % 2)[..., None]
+    albedo = np.where(sphere[..., None], rng.uniform(0.2, 0.8, 3), 0.2 + 0.5 * checker * rng.uniform(0.5, 1, 3))
+    light = np.array([-0.5, 0.5, 0.7]) / np.linalg.norm([-0.5, 0.5, 0.7])
+    shade = np.maximum(normal @ light, 0)[..., None] * 2 + 0.1
+    half = (light + [0, 0, 1]) / np.linalg.norm(light + [0, 0, 1])
+    highlight = np.where(sphere, 5 * np.maximum(normal @ half, 0) ** 40, 0)[..., None] * np.ones(3)
+    depth = np.where(sphere, 3 - nz, 4.0)[..., None]
+    clean = {"diffuse": albedo * shade, "specular": highlight, "albedo": albedo, "normal": normal, "depth": depth}
+    noise_variance = {"diffuse": 0.3, "specular": 1.0, "albedo": 0.01, "normal": 0.001, "depth": 0.001}
+    layers, variances = {}, {}
+    for name, value in clean.items():
+        relative = noise_variance[name]
+        # gamma noise of mean 1 and variance `relative`: non-negative, as radiance is
+        noise = rng.gamma(1 / relative, relative, value.shape) if name in ("diffuse", "specular") else \
+            1 + rng.normal(0, np.sqrt(relative), value.shape)
+        layers[name] = value * noise
+        variances[name] = relative * np.mean(value ** 2, axis=-1, keepdims=True)
+    layers["default"] = layers["diffuse"] + layers["specular"]
+    variances["default"] = variances["diffuse"] + variances["specular"]
+    layers.update({f"{name}Variance": value for name, value in variances.items()})
+    return {name: value.astype(np.float32) for name, value in layers.items()}
 
 
 # Cases: name -> function(rng) -> layers. Sizes are small so the suite runs in seconds.
@@ -66,7 +86,7 @@ def _with(layers, **changes):
 
 
 def _fireflies(rng):
-    layers = random_layers(24, 24, seed=1)
+    layers = synthetic_frame(24, 24, seed=1)
     for name in ("default", "diffuse", "specular"):
         layers[name][rng.integers(0, 24, 12), rng.integers(0, 24, 12)] = 1e6
     layers["diffuse"][:8] *= 1e-8
@@ -77,7 +97,7 @@ def _fireflies(rng):
 
 def _poisoned(value):
     def make(rng):
-        layers = random_layers(20, 22, seed=2)
+        layers = synthetic_frame(20, 22, seed=2)
         for name in layers:
             flat = layers[name].reshape(-1)
             flat[rng.choice(flat.size, max(1, flat.size // 20), replace=False)] = value
@@ -86,30 +106,30 @@ def _poisoned(value):
 
 
 def _constant(rng):
-    layers = random_layers(23, 19, seed=3)
+    layers = synthetic_frame(23, 19, seed=3)
     return _with(layers, diffuse=0.3, specular=0.2, albedo=0.5, normal=[0, 0, 1], depth=2.0,
                  **{f"{n}Variance": 0.0 for n in utilities.FEATURE_LAYERS})
 
 
 CASES = {
     "fireflies 1e6, radiance 1e-8": _fireflies,
-    "zero albedo": lambda rng: _with(random_layers(20, 20, seed=4), albedo=0.0),
-    "albedo of 1": lambda rng: _with(random_layers(20, 20, seed=5), albedo=1.0),
-    "black image": lambda rng: _with(random_layers(20, 20, seed=6), diffuse=0.0, specular=0.0),
+    "zero albedo": lambda rng: _with(synthetic_frame(20, 20, seed=4), albedo=0.0),
+    "albedo of 1": lambda rng: _with(synthetic_frame(20, 20, seed=5), albedo=1.0),
+    "black image": lambda rng: _with(synthetic_frame(20, 20, seed=6), diffuse=0.0, specular=0.0),
     "constant image": _constant,
     "NaN in every layer": _poisoned(np.nan),
     "+Inf in every layer": _poisoned(np.inf),
     "-Inf in every layer": _poisoned(-np.inf),
     "negative values in every layer": _poisoned(-5.0),
-    "specular zero everywhere": lambda rng: _with(random_layers(20, 20, seed=7), specular=0.0),
-    "huge variances (3e38)": lambda rng: _with(random_layers(20, 20, seed=8),
+    "specular zero everywhere": lambda rng: _with(synthetic_frame(20, 20, seed=7), specular=0.0),
+    "huge variances (3e38)": lambda rng: _with(synthetic_frame(20, 20, seed=8),
                                                **{f"{n}Variance": 3e38 for n in utilities.FEATURE_LAYERS}),
-    "float32-max radiance": lambda rng: _with(random_layers(16, 16, seed=9), diffuse=3e38, specular=3e38),
-    "smaller than a patch (40x30)": lambda rng: random_layers(30, 40, seed=10),
-    "smaller than the kernel (7x5)": lambda rng: random_layers(5, 7, seed=11),
-    "odd, non-square (13x29)": lambda rng: random_layers(29, 13, seed=12),
-    "1 pixel wide (1x17)": lambda rng: random_layers(17, 1, seed=13),
-    "1 pixel (1x1)": lambda rng: random_layers(1, 1, seed=14),
+    "float32-max radiance": lambda rng: _with(synthetic_frame(16, 16, seed=9), diffuse=3e38, specular=3e38),
+    "smaller than a patch (40x30)": lambda rng: synthetic_frame(30, 40, seed=10),
+    "smaller than the kernel (7x5)": lambda rng: synthetic_frame(5, 7, seed=11),
+    "odd, non-square (13x29)": lambda rng: synthetic_frame(29, 13, seed=12),
+    "1 pixel wide (1x17)": lambda rng: synthetic_frame(17, 1, seed=13),
+    "1 pixel (1x1)": lambda rng: synthetic_frame(1, 1, seed=14),
 }
 # Cases that go through a file (half floats, the release's layouts): name -> how it is written.
 FILE_CASES = ("half-float EXR", "release layout (R/G/B, X/Y/Z normal, Z depth, RGB variances)")
@@ -123,7 +143,7 @@ BEHAVIOUR = {
     "black image": "both components are zero everywhere: neither network runs, output 0",
     "constant image": "KPCN weights sum to 1, so the constant comes back (up to float rounding)",
     "NaN in every layer": "set to 0 with a NonFiniteInputWarning (file reads) or silently in "
-                          "MakeNetworkInputs (arrays), counted per layer",
+                          "make_network_inputs (arrays), counted per layer",
     "+Inf in every layer": "as NaN",
     "-Inf in every layer": "as NaN",
     "negative values in every layer": "negative albedo clamped to 0; negative specular clamped to 0 "
@@ -179,12 +199,12 @@ def case_layers(name: str, folder: str | None = None) -> tuple[dict[str, np.ndar
             import tempfile
             folder = folder or tempfile.mkdtemp()
             path = os.path.join(folder, name.split(" ")[0].replace("-", "_") + ".exr")
-            source = _fireflies(rng) if name == "half-float EXR" else random_layers(18, 21, seed=15)
+            source = _fireflies(rng) if name == "half-float EXR" else synthetic_frame(18, 21, seed=15)
             if name == "half-float EXR":
-                utilities.WriteBuffers(path, source, half=True)     # 1e6 overflows half: Inf on read
+                utilities.write_buffers(path, source, half=True)     # 1e6 overflows half: Inf on read
             else:
                 write_release_layout(path, source)
-            layers = utilities.ReadBuffers(path).layers
+            layers = utilities.read_buffers(path).layers
     return layers, [str(w.message) for w in caught]
 
 
@@ -201,12 +221,12 @@ def run_case(name: str, models: dict, folder: str | None = None) -> dict:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         start = time.perf_counter()
-        features = utilities.MakeNetworkInputs(layers)
+        features = utilities.make_network_inputs(layers)
         row["features non-finite"] = int(sum(np.size(v) - np.isfinite(v).sum() for v in features.values()))
         row["features seconds"] = time.perf_counter() - start
         for label, (model, config) in models.items():
             start = time.perf_counter()
-            result = denoiser.DenoiseImage(model, config, layers, tileSize=16)
+            result = denoiser.denoise_image(model, config, layers, tile_size=16)
             out = result["default"]
             row[f"{label} output range"] = (float(np.nanmin(out)), float(np.nanmax(out))) if out.size else (0, 0)
             row[f"{label} non-finite"] = int(out.size - np.isfinite(out).sum())
@@ -220,7 +240,6 @@ def run_case(name: str, models: dict, folder: str | None = None) -> dict:
 def tiny_models(precisions=("float32", "mixed_bfloat16"), seed: int = 0) -> dict:
     """Random tiny KPCN and DPCN networks, weights spread so that outputs vary (not trained)."""
     import model as kpcn
-    from initialize import Config
 
     models = {}
     rng = np.random.default_rng(seed)
@@ -257,20 +276,16 @@ def report(models: dict | None = None) -> list[dict]:
     return rows
 
 
-def main(argv) -> int:
-    from absl import flags
+COMMAND = Command("python -m reports.stability", __doc__)
+COMMAND.flag("list", "precisions", ["float32", "mixed_bfloat16"], "Precisions of the tiny models.")
+COMMAND.flag("string", "weights", None, "Also run a trained model (weights with its config beside).")
 
-    from initialize import parse_flags
 
-    f = flags.FlagValues()
-    flags.DEFINE_list("precisions", ["float32", "mixed_bfloat16"], "Precisions of the tiny models.", flag_values=f)
-    flags.DEFINE_string("weights", None, "Also run a trained model (weights with its config beside).", flag_values=f)
-    if parse_flags(f, argv) is None:
-        return 2
-    models = tiny_models(tuple(f.precisions))
-    if f.weights:
+def main(command: Command, arguments: list[str]) -> int:
+    models = tiny_models(tuple(command.precisions))
+    if command.weights:
         import denoiser
-        models["trained"] = denoiser.load_model(f.weights)
+        models["trained"] = denoiser.load_model(command.weights)
     rows = report(models)
     bad = [r["case"] for r in rows for m in models if r[f"{m} non-finite"]]
     print(f"{len(rows)} cases x {len(models)} models: " + (f"NON-FINITE OUTPUT in {sorted(set(bad))}" if bad
@@ -279,4 +294,4 @@ def main(argv) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv))
+    sys.exit(COMMAND.run(main, sys.argv))

@@ -1,94 +1,34 @@
-"""Training data from Mitsuba 3: the buffer file of SPEC section 1, rendered in one pass.
+r"""Render one buffer file (format §1) with Mitsuba 3.
 
-    python render.py --scene=cornell --spp=16 --passes=4 --seed=1 --width=256 --height=256 \
+    python -m renderer render --scene=cornell --spp=16 --passes=4 --seed=1 --width=256 --height=256 \
         --output=out/cornell.exr
-    python render.py --scene=path/to/scene.xml --spp=64 --output=out/scene.exr
+    python -m renderer render --scene=path/to/scene.xml --spp=64 --output=out/scene.exr
 
 `SplitPathIntegrator` is a unidirectional path tracer with next-event estimation and multiple
 importance sampling (the estimator of Mitsuba's built-in `path`) that also writes, per sample, the
 diffuse/specular split, albedo, shading normal and depth. The pixel variance of every layer comes
 from `passes` independent renders with distinct seeds (or, with --varianceMethod=moments, from
-per-sample second moments). The pixel filter is always a box (SPEC section 1).
+per-sample second moments). The pixel filter is always a box (format §1).
 
-The dataset command (noisy/reference pairs of randomized scene variants) is `make_dataset.py`;
-the scene families are in `scenes.py`.
+`SplitPathIntegrator` is in integrator.py, the scene families in scenes.py, and the dataset command
+(noisy/reference pairs of randomized scene variants) in dataset.py.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import subprocess
-import sys
 import time
 
 import numpy as np
 
 import utilities
+from initialize import Command
+from renderer import scenes
+from renderer.backend import VARIANT, RenderError, mitsuba, stream_seed
 
-VARIANT = "llvm_ad_rgb"
 RENDERER_NAME = "kpcn-split-path (Mitsuba {version}, {variant})"
-
 VARIANCE_METHODS = ("passes", "moments")
 DEFAULT_SIZE = (256, 256)
-
-
-class RenderError(ValueError):
-    """A render that cannot be made as asked (bad scene, bad setting); the message says why."""
-
-
-# ================================================================================================
-# Mitsuba set-up
-# ================================================================================================
-
-_mitsuba = None
-
-
-def libllvm_path() -> str:
-    """The libLLVM.so.19.1 that drjit needs (DRJIT_LIBLLVM_PATH, else Debian's libllvm19)."""
-    path = os.environ.get("DRJIT_LIBLLVM_PATH")
-    if path:
-        return path
-    try:
-        files = subprocess.run(["dpkg", "-L", "libllvm19"], capture_output=True, text=True,
-                               check=True).stdout.split()
-        path = next(f for f in files if f.endswith("/libLLVM.so.19.1"))
-    except (OSError, subprocess.CalledProcessError, StopIteration) as e:
-        raise RenderError("Mitsuba's LLVM backend needs LLVM 19: install Debian's libllvm19 "
-                          "(`make llvm`) or set DRJIT_LIBLLVM_PATH to libLLVM.so.19.1") from e
-    return path
-
-
-def mitsuba():
-    """Import Mitsuba with the LLVM variant (once), pointing drjit at LLVM 19 first.
-
-    In a process that also uses TensorFlow, call this before TensorFlow is imported."""
-    global _mitsuba
-    if _mitsuba is None:
-        if "tensorflow" in sys.modules:
-            # TensorFlow's own LLVM symbols break drjit's LLVM backend when TF is loaded first
-            # (the process dies in the first render); loading Mitsuba first works.
-            raise RenderError("Mitsuba must be initialised before TensorFlow is imported: call "
-                              "render.mitsuba() before importing tensorflow (or denoiser/model)")
-        os.environ["DRJIT_LIBLLVM_PATH"] = libllvm_path()
-        import mitsuba as mi
-        mi.set_variant(VARIANT)
-        import split_path_integrator  # defines and registers the integrator; needs the variant set
-        split_path_integrator.register()
-        _mitsuba = mi
-    return _mitsuba
-
-
-def stream_seed(*parts) -> int:
-    """A 31-bit render seed from any parts (scene, variant, "noisy"/"reference", pass index).
-
-    Mitsuba seeds each sample's random stream from (seed, sample index), so two renders with the
-    same seed reuse their streams. Seeds derived from different parts differ (up to a 2^-31
-    chance), which keeps noisy input, reference and the variance passes independent.
-    """
-    digest = hashlib.sha256(repr(parts).encode()).digest()
-    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
-
+__all__ = ["RenderError", "mitsuba", "stream_seed", "render_layers", "render_to_file", "header_attributes"]
 
 # ================================================================================================
 # Rendering a scene into the layers of a buffer file
@@ -117,7 +57,8 @@ def make_sensor(mi, camera: dict, width: int, height: int, spp: int):
 
 def _split_channels(image: np.ndarray, moments: bool) -> dict[str, np.ndarray]:
     """The mi.render output (H x W x C) as named per-sample-mean layers."""
-    from split_path_integrator import MOMENT_LAYERS, SAMPLE_LAYERS
+    # integrator.py defines a Mitsuba class, which needs the variant: import it once mitsuba() ran.
+    from renderer.integrator import MOMENT_LAYERS, SAMPLE_LAYERS
 
     out = {"default": image[..., 0:3]}
     offset = 3
@@ -136,14 +77,14 @@ def _split_channels(image: np.ndarray, moments: bool) -> dict[str, np.ndarray]:
 
 def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes: int, seed: int,
                   variance_method: str = "passes", max_depth: int = -1) -> dict[str, np.ndarray]:
-    """Render every SPEC section 1 layer; returns name -> float32 H x W x 3 or H x W x 1.
+    """Render every format §1 layer; returns name -> float32 H x W x 3 or H x W x 1.
 
     passes: with variance_method "passes", the spp are split over `passes` renders with distinct
         seeds (stream_seed(seed, p)); the variance of the pixel mean of each layer is the spread
         of the pass means, var / passes (passes - 1 degrees of freedom). With "moments", one render
         with per-sample second moments: var = (E[x^2] - E[x]^2) / (spp - 1) (spp - 1 degrees of
         freedom; 0 at 1 spp).
-    Each layer's variance is the mean over its channels (SPEC section 1).
+    Each layer's variance is the mean over its channels (format §1).
     """
     mi = mitsuba()
     if variance_method not in VARIANCE_METHODS:
@@ -189,7 +130,7 @@ def renderer_name() -> str:
 
 def header_attributes(spp: int, passes: int, seed: int, label: str, variance_method: str,
                       seconds: float) -> dict:
-    """The SPEC section 1 header attributes of a render (plus its render time)."""
+    """The format §1 header attributes of a render (plus its render time)."""
     return {"kpcn.spp": int(spp), "kpcn.passes": int(passes if variance_method == "passes" else 1),
             "kpcn.seed": int(seed), "kpcn.scene": label, "kpcn.renderer": renderer_name(),
             "kpcn.renderSeconds": float(seconds)}
@@ -203,8 +144,6 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
     width, height: None keeps an XML scene's film size (DEFAULT_SIZE for a family).
     Returns a summary {"seconds", "samples_per_second", "width", "height", "attributes"}.
     """
-    import scenes
-
     mitsuba()
     scene, camera, label = scenes.load(scene_name, variant=variant, assets_dir=assets_dir)
     default_width, default_height = camera.get("size", DEFAULT_SIZE)
@@ -214,7 +153,7 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
                            max_depth)
     seconds = time.perf_counter() - start
     attributes = header_attributes(spp, passes, seed, label, variance_method, seconds)
-    utilities.WriteBuffers(output, layers, attributes)
+    utilities.write_buffers(output, layers, attributes)
     return {"seconds": seconds, "samples_per_second": width * height * spp / seconds,
             "width": width, "height": height, "attributes": attributes}
 
@@ -223,51 +162,26 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
 # Command line
 # ================================================================================================
 
-def _define_flags(flag_values):
-    from absl import flags
-
-    flags.DEFINE_string("scene", "cornell", "A built-in scene family (see scenes.py) or a Mitsuba 3 "
-                        "XML file.", flag_values=flag_values)
-    flags.DEFINE_integer("variant", 0, "Randomized variant of a built-in family.", flag_values=flag_values)
-    flags.DEFINE_integer("spp", 16, "Samples per pixel (all passes together).", flag_values=flag_values)
-    flags.DEFINE_integer("passes", 4, "Independent passes for the variance (must divide spp).",
-                         flag_values=flag_values)
-    flags.DEFINE_enum("varianceMethod", "passes", list(VARIANCE_METHODS),
-                      "Pixel variance from independent passes or from per-sample second moments.",
-                      flag_values=flag_values)
-    flags.DEFINE_integer("seed", 0, "Seed of the render (each pass derives its own).", flag_values=flag_values)
-    flags.DEFINE_integer("width", None, "Image width in pixels (default: the XML film's, or 256).",
-                         flag_values=flag_values)
-    flags.DEFINE_integer("height", None, "Image height in pixels (default: the XML film's, or 256).",
-                         flag_values=flag_values)
-    flags.DEFINE_integer("maxDepth", -1, "Longest path (-1: unlimited, Russian roulette ends paths).",
-                         flag_values=flag_values)
-    flags.DEFINE_string("assetsDir", None, "Folder of meshes/ and textures/ for the built-in "
-                        "families (default: ../shared/assets when it exists).", flag_values=flag_values)
-    flags.DEFINE_string("output", "out/render.exr", "Buffer file to write.", flag_values=flag_values)
+COMMAND = Command("python -m renderer render", __doc__)
+COMMAND.flag("string", "scene", "cornell", "A built-in scene family (renderer/scenes.py) or a Mitsuba 3 XML file.")
+COMMAND.flag("integer", "variant", 0, "Randomized variant of a built-in family.")
+COMMAND.flag("integer", "spp", 16, "Samples per pixel (all passes together).")
+COMMAND.flag("integer", "passes", 4, "Independent passes for the variance (must divide spp).")
+COMMAND.flag("enum", "varianceMethod", "passes", list(VARIANCE_METHODS),
+             "Pixel variance from independent passes or from per-sample second moments.")
+COMMAND.flag("integer", "seed", 0, "Seed of the render (each pass derives its own).")
+COMMAND.flag("integer", "width", None, "Image width in pixels (default: the XML film's, or 256).")
+COMMAND.flag("integer", "height", None, "Image height in pixels (default: the XML film's, or 256).")
+COMMAND.flag("integer", "maxDepth", -1, "Longest path (-1: unlimited, Russian roulette ends paths).")
+COMMAND.flag("string", "assetsDir", None, "Folder of meshes/ and textures/ for the built-in families "
+             "(default: ../shared/assets when it exists).")
+COMMAND.flag("string", "output", "out/render.exr", "Buffer file to write.")
 
 
-def main(argv: list[str]) -> int:
-    from absl import flags
-
-    from initialize import parse_flags
-
-    flag_values = flags.FlagValues()
-    _define_flags(flag_values)
-    if parse_flags(flag_values, argv) is None:
-        return 2
-    f = flag_values
-    try:
-        summary = render_to_file(f.output, f.scene, f.spp, f.passes, f.seed, f.width, f.height,
-                                 f.varianceMethod, f.maxDepth, f.assetsDir, f.variant)
-    except (ValueError, OSError) as e:  # RenderError, BufferFileError, unwritable output
-        print(f"render.py: {e}", file=sys.stderr)
-        return 1
+def main(command: Command, arguments: list[str]) -> int:
+    f = command
+    summary = render_to_file(f.output, f.scene, f.spp, f.passes, f.seed, f.width, f.height,
+                             f.varianceMethod, f.maxDepth, f.assetsDir, f.variant)
     print(f"{f.output}: {summary['width']}x{summary['height']}, {f.spp} spp in {summary['seconds']:.1f} s "
           f"({summary['samples_per_second'] / 1e6:.2f} M samples/s)")
     return 0
-
-
-if __name__ == "__main__":
-    import render  # one module object for this file, so RenderError is the class scenes.py raises
-    sys.exit(render.main(sys.argv))

@@ -1,20 +1,20 @@
 """A PNG contact sheet of every layer of some buffer files (one row per file).
 
-    python contact_sheet.py --output=out/contact_sheet.png data/train/input/*.exr
+    python -m renderer contact-sheet --output=out/contact_sheet.png data/train/input/*.exr
 
-Colour layers are shown as the LDR image of SPEC section 5 (clip to [0, 1], gamma 1/2.2), normals
+Colour layers are shown as the LDR image of format §5 (clip to [0, 1], gamma 1/2.2), normals
 as 0.5 n + 0.5, depth divided by its maximum, and variances as log10, spread over the file's range.
 """
 
 from __future__ import annotations
 
 import os
-import sys
 
 import numpy as np
 
 import utilities
-from initialize import atomic_output, parse_flags
+from initialize import Command, UsageError
+from utilities import atomic_output
 
 SHOWN_LAYERS = utilities.ALL_LAYERS
 
@@ -40,7 +40,7 @@ def contact_sheet(paths: list[str], output: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    buffers = [utilities.ReadBuffers(p, required=()) for p in paths]
+    buffers = [utilities.read_buffers(p, required=()) for p in paths]
     columns = [name for name in SHOWN_LAYERS if any(name in b.layers for b in buffers)]
     height, width = buffers[0].shape
     scale = 1.6 / max(height, width) * max(width, height)
@@ -65,26 +65,13 @@ def contact_sheet(paths: list[str], output: str) -> None:
     plt.close(figure)
 
 
-def main(argv: list[str]) -> int:
-    from absl import flags
+COMMAND = Command("python -m renderer contact-sheet", __doc__)
+COMMAND.flag("string", "output", "out/contact_sheet.png", "PNG to write.")
 
-    flag_values = flags.FlagValues()
-    flags.DEFINE_string("output", "out/contact_sheet.png", "PNG to write.", flag_values=flag_values)
-    arguments = parse_flags(flag_values, argv)
-    if arguments is None:
-        return 2
-    paths = arguments[1:]
+
+def main(command: Command, paths: list[str]) -> int:
     if not paths:
-        print("contact_sheet.py: give one or more buffer files", file=sys.stderr)
-        return 2
-    try:
-        contact_sheet(paths, flag_values.output)
-    except utilities.BufferFileError as e:
-        print(f"contact_sheet.py: {e}", file=sys.stderr)
-        return 1
-    print(f"wrote {flag_values.output} ({len(paths)} files)")
+        raise UsageError("give one or more buffer files")
+    contact_sheet(paths, command.output)
+    print(f"wrote {command.output} ({len(paths)} files)")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv))

@@ -1,6 +1,6 @@
-"""Render a dataset of randomized scene variants as noisy/reference buffer-file pairs.
+r"""Render a dataset of randomized scene variants as noisy/reference buffer-file pairs.
 
-    python make_dataset.py --outputDir=data/train --families=cornell,studio,caustics,textured,clutter \
+    python -m renderer dataset --outputDir=data/train --families=cornell,studio,caustics,textured,clutter \
         --variants=20 --spp=4,16,64 --referenceSpp=1024 --width=256 --height=256 [--shard=0 --numShards=2]
 
 Layout (what `utilities.GenerateTrainingData` reads as inputDir / gtDir):
@@ -10,7 +10,7 @@ Layout (what `utilities.GenerateTrainingData` reads as inputDir / gtDir):
     <outputDir>/dataset.json                            the settings (a resumed run must match)
 
 A noisy file's reference is the file of the same name in gt/, else the name without the
-`_<spp>spp` suffix (utilities.ReferenceFor). Every file is written atomically, so an interrupted
+`_<spp>spp` suffix (utilities.reference_for). Every file is written atomically, so an interrupted
 run leaves only complete files; running the same command again skips them and renders the rest.
 Jobs are dealt round-robin to `--numShards` processes or machines by `--shard`.
 Seeds: noisy render stream_seed(family, variant, "noisy", spp), reference
@@ -21,33 +21,31 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 
-from absl import flags
 from tqdm import tqdm
 
-import render
-import scenes
 import utilities
-from initialize import parse_flags, write_text_atomic
+from initialize import Command, UsageError
+from renderer import render, scenes
+from utilities import write_text_atomic
 
 # Its own flag set: these names (outputDir, width, ...) mean other things in initialize.py.
-FLAGS = flags.FlagValues()
-flags.DEFINE_string("outputDir", "data/train", "Dataset folder (input/, gt/ and dataset.json go there).", flag_values=FLAGS)
-flags.DEFINE_list("families", ["cornell", "studio", "caustics", "textured", "clutter"],
-                  "Built-in scene families (scenes.FAMILIES) or Mitsuba XML files.", flag_values=FLAGS)
-flags.DEFINE_integer("variants", 10, "Randomized variants per family.", flag_values=FLAGS)
-flags.DEFINE_integer("firstVariant", 0, "Index of the first variant (a test set uses other indices).", flag_values=FLAGS)
-flags.DEFINE_list("spp", ["4", "16", "64"], "Sample counts of the noisy renders.", flag_values=FLAGS)
-flags.DEFINE_integer("passes", 4, "Variance passes of the noisy renders (must divide every spp; "
-                     "renders with fewer spp use per-sample moments).", flag_values=FLAGS)
-flags.DEFINE_integer("referenceSpp", 1024, "Samples per pixel of the reference.", flag_values=FLAGS)
-flags.DEFINE_integer("width", 256, "Image width.", flag_values=FLAGS)
-flags.DEFINE_integer("height", 256, "Image height.", flag_values=FLAGS)
-flags.DEFINE_integer("shard", 0, "This process's shard, in [0, numShards).", flag_values=FLAGS)
-flags.DEFINE_integer("numShards", 1, "Number of processes or machines sharing the jobs.", flag_values=FLAGS)
-flags.DEFINE_string("assetsDir", None, "Assets folder for the families (default ../shared/assets).", flag_values=FLAGS)
+COMMAND = Command("python -m renderer dataset", __doc__)
+COMMAND.flag("string", "outputDir", "data/train", "Dataset folder (input/, gt/ and dataset.json go there).")
+COMMAND.flag("list", "families", ["cornell", "studio", "caustics", "textured", "clutter"],
+             "Built-in scene families (renderer/scenes.py FAMILIES) or Mitsuba XML files.")
+COMMAND.flag("integer", "variants", 10, "Randomized variants per family.")
+COMMAND.flag("integer", "firstVariant", 0, "Index of the first variant (a test set uses other indices).")
+COMMAND.flag("list", "spp", ["4", "16", "64"], "Sample counts of the noisy renders.")
+COMMAND.flag("integer", "passes", 4, "Variance passes of the noisy renders (must divide every spp; "
+             "renders with fewer spp use per-sample moments).")
+COMMAND.flag("integer", "referenceSpp", 1024, "Samples per pixel of the reference.")
+COMMAND.flag("integer", "width", 256, "Image width.")
+COMMAND.flag("integer", "height", 256, "Image height.")
+COMMAND.flag("integer", "shard", 0, "This process's shard, in [0, numShards).")
+COMMAND.flag("integer", "numShards", 1, "Number of processes or machines sharing the jobs.")
+COMMAND.flag("string", "assetsDir", None, "Assets folder for the families (default ../shared/assets).")
 
 SETTINGS_FILE = "dataset.json"
 
@@ -120,7 +118,7 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
     settings = {"width": width, "height": height, "referenceSpp": reference_spp, "passes": passes,
                 "families": list(families), "spp": sorted(spp_list),
                 "renderer": render.renderer_name()}
-    os.makedirs(output_dir, exist_ok=True)
+    utilities.make_folder(output_dir)
     check_settings(output_dir, settings)
 
     mine = [j for i, j in enumerate(jobs(families, variants, first_variant, spp_list)) if i % num_shards == shard]
@@ -131,26 +129,19 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
     for family, variant, spp in bar:
         bar.set_postfix_str(f"{family}/{variant} {'reference' if spp is None else f'{spp} spp'}")
         layers, attributes, seconds = render_job(family, variant, spp, cache, settings, assets_dir)
-        utilities.WriteBuffers(job_path(output_dir, family, variant, spp), layers, attributes)
+        utilities.write_buffers(job_path(output_dir, family, variant, spp), layers, attributes)
         total_seconds += seconds
     return {"rendered": len(todo), "skipped": len(mine) - len(todo), "seconds": total_seconds}
 
 
-def main(argv):
-    if parse_flags(FLAGS, argv) is None:
-        return 2
+def main(command: Command, arguments: list[str]) -> int:
+    f = command
     try:
-        spp_list = [int(s) for s in FLAGS.spp]
-        summary = make_dataset(FLAGS.outputDir, FLAGS.families, FLAGS.variants, FLAGS.firstVariant,
-                               spp_list, FLAGS.passes, FLAGS.referenceSpp, FLAGS.width, FLAGS.height,
-                               FLAGS.shard, FLAGS.numShards, FLAGS.assetsDir)
-    except (ValueError, OSError) as e:  # RenderError, BufferFileError, a bad --spp entry, OutputError
-        print(f"make_dataset.py: {e}", file=sys.stderr)
-        return 1
-    print(f"{FLAGS.outputDir}: rendered {summary['rendered']} files in {summary['seconds']:.0f} s, "
+        spp_list = [int(s) for s in f.spp]
+    except ValueError as e:
+        raise UsageError(f"--spp must be a comma-separated list of integers (got {','.join(f.spp)})") from e
+    summary = make_dataset(f.outputDir, f.families, f.variants, f.firstVariant, spp_list, f.passes,
+                           f.referenceSpp, f.width, f.height, f.shard, f.numShards, f.assetsDir)
+    print(f"{f.outputDir}: rendered {summary['rendered']} files in {summary['seconds']:.0f} s, "
           f"skipped {summary['skipped']} already there")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv))

@@ -1,8 +1,8 @@
-"""KPCN against the noisy input and Open Image Denoise: result tables and error against run time.
+r"""KPCN against the noisy input and Open Image Denoise: result tables and error against run time.
 
-    python compare.py --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 \
+    python -m reports.compare --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 \
         --weights=weights/kpcn.weights.h5 --output=out/results
-    python compare.py --mode=timing --scene=gallery --variant=0 --maxSpp=64 \
+    python -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 \
         --weights=weights/kpcn.weights.h5 --output=out/timing
 
 table: every noisy file with the given spp -> results.csv (one row per scene and method) and
@@ -25,7 +25,8 @@ import numpy as np
 
 import metrics
 import utilities
-from initialize import atomic_output, parse_flags, write_text_atomic
+from initialize import Command
+from utilities import atomic_output, write_text_atomic
 
 METHODS = ("noisy", "KPCN", "OIDN")
 
@@ -44,7 +45,7 @@ def oidn_denoise(layers: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
 
 
 def comparison_png(path: str, images: dict[str, np.ndarray], errors: dict[str, dict] | None = None) -> None:
-    """Images side by side (LDR of SPEC section 5), each titled with its relMSE / SSIM when given."""
+    """Images side by side (LDR of format §5), each titled with its relMSE / SSIM when given."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -80,16 +81,16 @@ def results_table(input_dir: str, gt_dir: str, spp: int, weights: str, output_di
 
     model, config = denoiser.load_model(weights)
     rows = []
-    frames = [(n, r) for n, r in utilities.ListFrames(input_dir, gt_dir) if n.endswith(f"_{spp}spp.exr")]
+    frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp}spp.exr")]
     if not frames:
         raise utilities.BufferFileError(f"{input_dir}: no files ending in _{spp}spp.exr")
-    os.makedirs(output_dir, exist_ok=True)
+    utilities.make_folder(output_dir)
     for noisy_path, reference_path in frames:
         scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
-        noisy = utilities.ReadBuffers(noisy_path)
-        reference = utilities.ReadBuffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+        noisy = utilities.read_buffers(noisy_path)
+        reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
         start = time.perf_counter()
-        kpcn_image = denoiser.DenoiseImage(model, config, noisy.layers, tile_size)["default"]
+        kpcn_image = denoiser.denoise_image(model, config, noisy.layers, tile_size)["default"]
         kpcn_seconds = time.perf_counter() - start
         oidn_image, oidn_seconds = oidn_denoise(noisy.layers)
         images = {"noisy": noisy.layers["default"], "KPCN": kpcn_image, "OIDN": oidn_image}
@@ -124,8 +125,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
                        width: int = 256, height: int = 256, reference_spp: int = 1024, seed: int = 0) -> list[dict]:
     """Render seconds, denoise seconds and errors of noisy / KPCN / OIDN for spp = 1, 2, 4, ..., max_spp,
     plus the noisy image at the spp costing as much as render + KPCN; writes timing.csv and timing.png."""
-    import render
-    import scenes
+    from renderer import render, scenes
 
     render.mitsuba()   # before TensorFlow (denoiser) is imported
     import denoiser
@@ -136,7 +136,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
                                      render.stream_seed(label, "reference", seed))["default"]
     # warm-up: compile the render kernels and trace the network once
     warm = render.render_layers(scene, camera, width, height, 2, 2, 1)
-    denoiser.DenoiseImage(model, config, warm)
+    denoiser.denoise_image(model, config, warm)
     rows = []
 
     def noisy_render(spp):
@@ -153,7 +153,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
         layers, render_seconds = noisy_render(spp)
         per_spp.append(render_seconds / spp)
         start = time.perf_counter()
-        kpcn_image = denoiser.DenoiseImage(model, config, layers)["default"]
+        kpcn_image = denoiser.denoise_image(model, config, layers)["default"]
         kpcn_seconds = time.perf_counter() - start
         oidn_image, oidn_seconds = oidn_denoise(layers)
         for method, image, seconds in (("noisy", layers["default"], 0.0), ("KPCN", kpcn_image, kpcn_seconds),
@@ -168,7 +168,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
         rows.append({"scene": label, "spp": equal_spp, "method": f"noisy at KPCN's time ({row['spp']} spp)",
                      "renderSeconds": render_seconds, "denoiseSeconds": 0.0, "totalSeconds": render_seconds,
                      **metrics.all_metrics(layers["default"], reference)})
-    os.makedirs(output_dir, exist_ok=True)
+    utilities.make_folder(output_dir)
     _write_csv(os.path.join(output_dir, "timing.csv"), rows)
     _timing_plot(os.path.join(output_dir, "timing.png"), rows, label)
     return rows
@@ -196,35 +196,30 @@ def _timing_plot(path: str, rows: list[dict], label: str) -> None:
     plt.close(figure)
 
 
-def main(argv) -> int:
-    from absl import flags
+COMMAND = Command("python -m reports.compare", __doc__)
+COMMAND.flag("enum", "mode", "table", ["table", "timing"], "table: metrics per test file; timing: error against time.")
+COMMAND.flag("string", "inputDir", "data/test/input", "table: noisy buffer files.")
+COMMAND.flag("string", "gtDir", "data/test/gt", "table: reference buffer files.")
+COMMAND.flag("integer", "spp", 16, "table: the sample count of the files to compare.")
+COMMAND.flag("string", "scene", "gallery", "timing: scene family or XML file.")
+COMMAND.flag("integer", "variant", 0, "timing: variant of the family.")
+COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).")
+COMMAND.flag("integer", "size", 256, "timing: image side.")
+COMMAND.flag("integer", "referenceSpp", 1024, "timing: reference spp.")
+COMMAND.flag("string", "weights", "weights/kpcn.weights.h5", "Weights (with <name>.config.json beside).")
+COMMAND.flag("string", "output", "out/results", "Output folder.")
 
-    f = flags.FlagValues()
-    flags.DEFINE_enum("mode", "table", ["table", "timing"], "table: metrics per test file; timing: error against time.", flag_values=f)
-    flags.DEFINE_string("inputDir", "data/test/input", "table: noisy buffer files.", flag_values=f)
-    flags.DEFINE_string("gtDir", "data/test/gt", "table: reference buffer files.", flag_values=f)
-    flags.DEFINE_integer("spp", 16, "table: the sample count of the files to compare.", flag_values=f)
-    flags.DEFINE_string("scene", "gallery", "timing: scene family or XML file.", flag_values=f)
-    flags.DEFINE_integer("variant", 0, "timing: variant of the family.", flag_values=f)
-    flags.DEFINE_integer("maxSpp", 64, "timing: the largest spp (a power of two).", flag_values=f)
-    flags.DEFINE_integer("size", 256, "timing: image side.", flag_values=f)
-    flags.DEFINE_integer("referenceSpp", 1024, "timing: reference spp.", flag_values=f)
-    flags.DEFINE_string("weights", "weights/kpcn.weights.h5", "Weights (with <name>.config.json beside).", flag_values=f)
-    flags.DEFINE_string("output", "out/results", "Output folder.", flag_values=f)
-    if parse_flags(f, argv) is None:
-        return 2
-    try:
-        if f.mode == "table":
-            rows = results_table(f.inputDir, f.gtDir, f.spp, f.weights, f.output)
-            print(markdown_table(rows))
-        else:
-            rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp)
-            print(json.dumps(rows, indent=1))
-    except (ValueError, OSError) as e:
-        print(f"compare.py: {e}", file=sys.stderr)
-        return 1
+
+def main(command: Command, arguments: list[str]) -> int:
+    f = command
+    if f.mode == "table":
+        rows = results_table(f.inputDir, f.gtDir, f.spp, f.weights, f.output)
+        print(markdown_table(rows))
+    else:
+        rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp)
+        print(json.dumps(rows, indent=1))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv))
+    sys.exit(COMMAND.run(main, sys.argv))

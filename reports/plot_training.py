@@ -1,6 +1,6 @@
 """Loss curves of a training run (from its TensorBoard logs) as a PNG.
 
-    python plot_training.py --checkpointDir=runs/kpcn --output=docs/training_curves.png
+    python -m reports.plot_training --checkpointDir=runs/kpcn --output=docs/training_curves.png
 """
 
 from __future__ import annotations
@@ -9,6 +9,9 @@ import os
 import sys
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+from initialize import Command, Config  # noqa: E402
+from utilities import KpcnError, atomic_output  # noqa: E402
 
 
 def read_scalars(log_dir: str) -> dict[str, list[tuple[int, float]]]:
@@ -32,8 +35,6 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-
-    from initialize import atomic_output
 
     scalars = read_scalars(log_dir)
     figure, (losses, validation, networks) = plt.subplots(1, 3, figsize=(16, 4))
@@ -72,27 +73,21 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
     plt.close(figure)
 
 
-def main(argv) -> int:
-    from absl import flags
+COMMAND = Command("python -m reports.plot_training", __doc__)
+COMMAND.flag("string", "checkpointDir", "runs/kpcn", "Training run folder (its logs/ are read).")
+COMMAND.flag("string", "output", "docs/training_curves.png", "PNG to write.")
 
-    from initialize import Config, parse_flags
 
-    f = flags.FlagValues()
-    flags.DEFINE_string("checkpointDir", "runs/kpcn", "Training run folder (its logs/ are read).", flag_values=f)
-    flags.DEFINE_string("output", "docs/training_curves.png", "PNG to write.", flag_values=f)
-    if parse_flags(f, argv) is None:
-        return 2
-
-    log_dir = os.path.join(f.checkpointDir, "logs")
+def main(command: Command, arguments: list[str]) -> int:
+    log_dir = os.path.join(command.checkpointDir, "logs")
     if not os.path.isdir(log_dir):
-        print(f"plot_training.py: {log_dir}: no TensorBoard logs", file=sys.stderr)
-        return 1
-    config_path = os.path.join(f.checkpointDir, "config.json")
+        raise KpcnError(f"{log_dir}: no TensorBoard logs")
+    config_path = os.path.join(command.checkpointDir, "config.json")
     start = Config.load(config_path).numIterations if os.path.exists(config_path) else None
-    plot(log_dir, f.output, start)
-    print(f"wrote {f.output}")
+    plot(log_dir, command.output, start)
+    print(f"wrote {command.output}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv))
+    sys.exit(COMMAND.run(main, sys.argv))

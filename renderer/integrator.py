@@ -1,4 +1,4 @@
-"""The renderer's integrator: a Mitsuba 3 path tracer that writes every SPEC section 1 layer.
+"""The renderer's integrator: a Mitsuba 3 path tracer that writes every format §1 layer.
 
 Imported by render.mitsuba() after the variant is set (Mitsuba's Python types depend on it).
 """
@@ -19,7 +19,7 @@ def mis_weight(pdf_a, pdf_b):
 
 
 class SplitPathIntegrator(mi.SamplingIntegrator):
-    """Path tracer (NEE + MIS) writing every SPEC section 1 layer per sample.
+    """Path tracer (NEE + MIS) writing every format §1 layer per sample.
 
     Channels per sample: the beauty `L` (RGB), then `diffuse` RGB, `albedo` RGB, `normal` XYZ,
     `depth`, and with `moments` the per-layer sums of squares (MOMENT_LAYERS order).

@@ -25,9 +25,9 @@ import os
 
 import numpy as np
 
-from render import RenderError, mitsuba, stream_seed
+from renderer.backend import RenderError, mitsuba, stream_seed
 
-DEFAULT_ASSETS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "shared", "assets")
+DEFAULT_ASSETS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "assets")
 CONDUCTORS = ("Au", "Ag", "Al", "Cu", "Cr")
 
 
@@ -106,7 +106,7 @@ def _material(rng, assets: Assets, kinds=None):
     elif kind == "glass":
         bsdf = {"type": "dielectric", "int_ior": float(rng.uniform(1.3, 1.8))}
     else:
-        raise ValueError(kind)
+        raise AssertionError(kind)   # kinds are the names above
     return {"type": "twosided", "bsdf": bsdf} if kind in ("diffuse", "textured") else bsdf
 
 
