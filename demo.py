@@ -18,7 +18,7 @@ import time
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
-from initialize import Command  # noqa: E402
+from initialize import SHIPPED_WEIGHTS, Command  # noqa: E402
 from renderer import render  # noqa: E402
 
 # Mitsuba's LLVM backend must be set up before TensorFlow is imported (by denoiser, in run()).
@@ -28,7 +28,7 @@ COMMAND.flag("integer", "variant", 2, "Variant of the family.")
 COMMAND.flag("integer", "spp", 16, "Samples per pixel of the noisy render.")
 COMMAND.flag("integer", "referenceSpp", 1024, "Samples per pixel of the reference.")
 COMMAND.flag("integer", "size", 256, "Image side in pixels.")
-COMMAND.flag("string", "weights", "weights/kpcn.weights.h5", "Shipped weights (config beside them).")
+COMMAND.flag("string", "weights", SHIPPED_WEIGHTS, "Shipped weights (config beside them).")
 COMMAND.flag("string", "output", "out/demo", "Output folder.")
 
 

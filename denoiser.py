@@ -3,8 +3,8 @@ r"""Training and whole-image evaluation (the release's denoiser.py).
     python denoiser.py --mode=data --inputDir=data/train/input --gtDir=data/train/gt --outputDir=data/records
     python denoiser.py --mode=train --outputDir=data/records [--validationDir=data/val_records] \
         --checkpointDir=runs/kpcn --numIterations=20000 --fineTuneIterations=2000
-    python denoiser.py --mode=evaluate --input=NOISY.exr [--reference=REF.exr] --output=out/OUT.exr \
-        [--weights=runs/kpcn/model.weights.h5] [--tileSize=256]
+    python denoiser.py --input=NOISY.exr --output=out/OUT.exr [--reference=REF.exr] \
+        [--weights=runs/kpcn/model.weights.h5] [--tileSize=256]     (--mode=evaluate, the shipped model)
 
 Training follows the paper: phase 1 trains the diffuse and specular networks each on its own loss
 (two Adam optimisers, `learningRate`), phase 2 fine-tunes both on the loss of the final image
@@ -379,14 +379,19 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
 # Whole-image evaluation
 # ================================================================================================
 
-def load_model(weights: str) -> tuple[kpcn.Denoiser, Config]:
-    """Rebuild the model from the config saved beside a weights file, then load the weights."""
+def load_model(weights: str, precision: str | None = None) -> tuple[kpcn.Denoiser, Config]:
+    """Rebuild the model from the config saved beside a weights file, then load the weights.
+
+    precision: run in this dtype policy ('auto', 'float32', 'mixed_bfloat16') instead of the one
+    it was trained in (the variables are float32 either way)."""
     config_path = config_path_for_weights(weights)
     if not os.path.exists(weights):
         raise WeightsError(f"{weights}: no such weights file")
     if not os.path.exists(config_path):
         raise WeightsError(f"{weights}: no config beside the weights (expected {config_path})")
     config = Config.load(config_path)
+    if precision:
+        config = config.replace(precision=precision)
     denoiser = kpcn.Denoiser(config)
     try:
         denoiser.load_weights(weights)
@@ -488,11 +493,13 @@ def _write_png_atomic(path: str, image: np.ndarray) -> None:
 
 
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
-             tile_size: int | None = None, denoiser=None, config: Config | None = None) -> dict:
-    """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON."""
+             tile_size: int | None = None, denoiser=None, config: Config | None = None,
+             precision: str = "auto") -> dict:
+    """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON.
+    precision: of a model loaded here (load_model); the JSON says which ran."""
     total_start = time.perf_counter()
     if denoiser is None:
-        denoiser, config = load_model(weights)
+        denoiser, config = load_model(weights, precision)
     start = time.perf_counter()
     noisy = utilities.read_buffers(input_path)
     read_seconds = time.perf_counter() - start
@@ -506,6 +513,7 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     height, width = noisy.shape
     report = {
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
+        "precision": denoiser.precision,
         "size": [width, height],
         "tiling": {"tileSize": tile_size or config.tileSize, "overlap": config.receptiveRadius,
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
@@ -550,8 +558,9 @@ def main(command, arguments) -> int:
     else:
         if not command.input:
             raise KpcnError("--mode=evaluate needs --input=NOISY.exr")
-        weights = command.weights or os.path.join(config.checkpointDir, WEIGHTS_NAME)
-        report = evaluate(command.input, command.output, weights, command.reference, command.tileSize)
+        weights = command.weights or initialize.SHIPPED_WEIGHTS
+        report = evaluate(command.input, command.output, weights, command.reference, command.tileSize,
+                          precision=command.precision)
         line = f"{command.output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
         if "metrics" in report:
             line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "

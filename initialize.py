@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import textwrap
 from typing import Any, Callable
@@ -104,13 +105,43 @@ class Command:
             return 1
 
 
+PRECISIONS = ("auto", "float32", "mixed_bfloat16")
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def resolve_precision(precision: str, flags_of_cpu: set[str] | None = None, gpu: bool | None = None) -> str:
+    """The dtype policy `precision` stands for: 'auto' is mixed_bfloat16 where bfloat16 is fast (a GPU,
+    or a CPU with AMX-BF16 or AVX512-BF16) and float32 elsewhere: on an AVX2-only CPU bfloat16 was
+    measured no faster than float32 and moves output pixels by up to 0.15."""
+    if precision != "auto":
+        return precision
+    if gpu is None:
+        import tensorflow as tf   # only here: the flags must not import TensorFlow
+        gpu = bool(tf.config.list_physical_devices("GPU"))
+    flags_of_cpu = cpu_flags() if flags_of_cpu is None else flags_of_cpu
+    return "mixed_bfloat16" if gpu or {"amx_bf16", "avx512_bf16"} & flags_of_cpu else "float32"
+
+
 DENOISER = Command("python denoiser.py", """
     The KPCN denoiser (the release's denoiser.py): buffer files -> TFRecord patches, training,
     whole-image evaluation.
 
         python denoiser.py --mode=data --inputDir=NOISY_DIR --gtDir=REFERENCE_DIR --outputDir=RECORDS_DIR
         python denoiser.py --mode=train --outputDir=RECORDS_DIR [--validationDir=DIR] --checkpointDir=RUN_DIR
-        python denoiser.py --mode=evaluate --input=NOISY.exr [--reference=REF.exr] --output=OUT.exr
+        python denoiser.py --input=NOISY.exr --output=OUT.exr [--reference=REF.exr] [--weights=W]
+
+    --mode=evaluate is the default, and the shipped model (weights/kpcn.weights.h5) the default weights.
     """)
 FLAGS = DENOISER.flags
 
@@ -142,8 +173,9 @@ _define("enum", "model", "KPCN", ["KPCN", "DPCN"],
 _define("integer", "numLayers", 9, "Convolution layers per network (L).")
 _define("integer", "numKernels", 100, "Width (channels) of the hidden layers.")
 _define("integer", "kernelSize", 5, "Side of every convolution kernel.")
-_define("enum", "precision", "mixed_bfloat16", ["float32", "mixed_bfloat16"],
-                  "Keras dtype policy of the convolutions; softmax and kernel application stay float32.")
+_define("enum", "precision", "auto", list(PRECISIONS),
+        "Keras dtype policy of the convolutions (softmax and kernel application stay float32); auto: "
+        "mixed_bfloat16 on a GPU or a CPU with AMX or AVX512-BF16, float32 elsewhere (resolve_precision).")
 
 # --- Training ----------------------------------------------------------------------------------
 _define("enum", "errorFunc", "L1", ["L1", "L2", "relL2"], "Loss function.")
@@ -179,10 +211,12 @@ _define("string", "input", None, "Evaluate: the noisy buffer file.")
 _define("string", "reference", None, "Evaluate: the reference buffer file (for metrics).")
 _define("string", "output", "out/denoised.exr", "Evaluate: the denoised EXR; .png and .json go beside it.")
 _define("string", "weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
-                    "(default: <checkpointDir>/model.weights.h5).")
+        "(default: the shipped model, weights/kpcn.weights.h5 in the repository).")
 _define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation.")
 
 FINAL_LAYER_SIZE_DPCN = 3  # DPCN predicts RGB directly.
+# The shipped model (its config beside it), the default of every command that denoises.
+SHIPPED_WEIGHTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights", "kpcn.weights.h5")
 
 
 @dataclasses.dataclass(frozen=True)

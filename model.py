@@ -15,7 +15,7 @@ import keras
 import tensorflow as tf
 
 import utilities
-from initialize import Config
+from initialize import Config, resolve_precision
 from weighted_average import crop_to_valid, softmax_weighted_average
 
 # Largest log-space specular value whose exp is finite in float32 (exp(88) = 1.7e38); only an
@@ -120,15 +120,17 @@ def Loss(output: tf.Tensor, target: tf.Tensor, errorFunc: str = "L1") -> tf.Tens
 class Denoiser(keras.Model):
     """The diffuse and specular networks as one Keras model (one weights file, one checkpoint).
 
-    call(data) -> EvaluateNetwork(data, ...) outputs. Built under the dtype policy of config.precision.
+    call(data) -> EvaluateNetwork(data, ...) outputs. Built under the dtype policy of config.precision
+    (`precision`: the resolved one, initialize.resolve_precision).
     """
 
     def __init__(self, config: Config, **kwargs):
         super().__init__(**kwargs)
         self.config = config
         # The dtype policy applies to layers built while it is set; restore the caller's after.
+        self.precision = resolve_precision(config.precision)   # 'auto' -> what this machine runs fast
         previous = keras.mixed_precision.dtype_policy()
-        keras.mixed_precision.set_dtype_policy(config.precision)
+        keras.mixed_precision.set_dtype_policy(self.precision)
         try:
             self.diffuseNetwork = FeedForward(config, "diffuse")
             self.specularNetwork = FeedForward(config, "specular")

@@ -24,7 +24,8 @@ Two implementations of the forward pass, chosen by `implementation`:
            one pass over the weights, with the softmax of eq. 2 fused in for `softmax_weighted_average`
            (2.5x faster than XLA + tf.nn.softmax at 1 Mpx, k = 21, on the 2-core CPU). It has no
            XLA kernel, so code compiled with jit_compile must ask for 'xla'.
-  'auto'   (default) 'native' when the library is built and KPCN_NATIVE is not 0, else 'xla'.
+  'auto'   (default) 'native' when the library is built, KPCN_NATIVE is not 0 and there is no GPU,
+           else 'xla'.
 Both use the same hand-written gradients.
 """
 
@@ -48,11 +49,17 @@ def native_op():
     return tf.load_op_library(_LIBRARY)
 
 
+@functools.lru_cache(maxsize=None)
+def _gpus() -> bool:
+    return bool(tf.config.list_physical_devices("GPU"))
+
+
 def _resolve(implementation: str) -> str:
     if implementation not in IMPLEMENTATIONS:
         raise ValueError(f"weighted_average: implementation must be one of {IMPLEMENTATIONS}, got '{implementation}'")
     if implementation == "auto":
-        return "native" if native_op() is not None else "xla"
+        # The native op is a CPU kernel: with a GPU, the XLA implementation runs on the GPU instead.
+        return "native" if native_op() is not None and not _gpus() else "xla"
     if implementation == "native" and native_op() is None:
         raise RuntimeError(f"weighted_average: the native op is not built ({_LIBRARY}); run `make native`")
     return implementation

@@ -2,6 +2,8 @@
 
   kernel application (weighted_average, and ApplyKernel = crop + softmax + weighted_average) at
   1 Mpx with k = 21: seconds and peak memory against the size of its weights tensor;
+  the CPU model, its bfloat16 features and what --precision=auto picks; how far the shipped model's
+  output moves between the two precisions on one frame;
   the two-network forward pass per Mpx in float32 and mixed_bfloat16, each against the bare
   convolution stack of the same shapes (the ratio is the overhead of everything that is not
   convolution: casts, crop, softmax, kernel application, eq. 4).
@@ -28,7 +30,7 @@ sys.path.insert(0, ROOT)
 import numpy as np  # noqa: E402
 import tensorflow as tf  # noqa: E402
 
-from initialize import Command  # noqa: E402
+from initialize import Command, cpu_flags, resolve_precision  # noqa: E402
 
 K = 21
 
@@ -131,6 +133,27 @@ def forward_timings(size, precision, repeats):
             "overhead_fraction": (full_s - bare_s) / full_s}
 
 
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return "unknown CPU"
+
+
+def precision_difference(size: int = 256) -> dict:
+    """The shipped model's output on one frame in both precisions: how far bfloat16 moves pixels."""
+    import denoiser
+    from initialize import SHIPPED_WEIGHTS
+    from reports.stability import synthetic_frame
+
+    layers = synthetic_frame(size, size, seed=3)
+    outputs = [denoiser.denoise_image(*denoiser.load_model(SHIPPED_WEIGHTS, precision), layers)["default"]
+               for precision in ("float32", "mixed_bfloat16")]
+    difference = np.abs(outputs[1].astype(np.float64) - outputs[0])
+    return {"max": float(difference.max()), "mean": float(difference.mean()), "peak": float(np.abs(outputs[0]).max())}
+
+
 COMMAND = Command("python benchmarks/benchmark_network.py", __doc__)
 COMMAND.flag("integer", "size", 1000, "Output side of the 1 Mpx figures.", lower_bound=64)
 COMMAND.flag("integer", "float32Size", 512, "Output side of the float32 forward pass.", lower_bound=64)
@@ -144,7 +167,10 @@ def main(command: Command, arguments: list[str]) -> int:
         print(json.dumps(measure_kernel(command.size, command.measure, command.implementation)))
         return 0
 
-    print(f"TensorFlow {tf.__version__}, {os.cpu_count()} CPUs")
+    flags_of_cpu = cpu_flags()
+    print(f"TensorFlow {tf.__version__}, {os.cpu_count()} CPUs, {cpu_model()}; bfloat16 hardware: "
+          f"{', '.join(sorted({'amx_bf16', 'avx512_bf16'} & flags_of_cpu)) or 'none'} "
+          f"(avx2: {'avx2' in flags_of_cpu}); --precision=auto runs {resolve_precision('auto')} here")
     mpx = command.size ** 2 / 1e6
     seconds = {}
     for which in ("weighted_average", "ApplyKernel"):
@@ -165,6 +191,9 @@ def main(command: Command, arguments: list[str]) -> int:
               f"bare convolution stack {r['bare_s_per_mpx']:.2f} s/Mpx, ratio {r['full_s_per_mpx'] / r['bare_s_per_mpx']:.3f}, "
               f"non-convolution {100 * r['overhead_fraction']:.1f}% of the forward pass"
               + (" (targets: <= 10 s/Mpx, <= 15%)" if precision == "mixed_bfloat16" else ""))
+    difference = precision_difference()
+    print(f"shipped model, 256x256 synthetic frame: |mixed_bfloat16 - float32| output max {difference['max']:.4g}, "
+          f"mean {difference['mean']:.3g} (values up to {difference['peak']:.3g})")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Compile the native kernel-application op against the installed TensorFlow.
 
 Usage: python native/build.py  -> native/_weighted_average_op.so (skipped when up to date).
-The op is optional: weighted_average.py falls back to its XLA implementation without it.
+The op is optional: weighted_average.py falls back to its XLA implementation without it, so a
+build that fails (another compiler, another CPU) prints one line and exits 0.
 """
 
 import os
@@ -25,8 +26,16 @@ def main():
                + tf.sysconfig.get_compile_flags() + tf.sysconfig.get_link_flags())
     print("building", os.path.relpath(LIBRARY), file=sys.stderr)
     try:
-        subprocess.run(command, check=True)
+        result = subprocess.run(command, capture_output=True, text=True)
+        if result.returncode != 0:
+            errors = [line for line in result.stderr.splitlines() if "error" in line] or result.stderr.splitlines()[-1:]
+            print(f"native/build.py: the native op did not build ({(errors or ['no output'])[0].strip()}); "
+                  "kernel application uses the XLA implementation", file=sys.stderr)
+            return
         os.replace(tmp, LIBRARY)
+    except OSError as e:   # no compiler
+        print(f"native/build.py: the native op did not build ({e}); kernel application uses the XLA "
+              "implementation", file=sys.stderr)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

@@ -45,7 +45,8 @@ COMMAND.flag("integer", "width", 256, "Image width.")
 COMMAND.flag("integer", "height", 256, "Image height.")
 COMMAND.flag("integer", "shard", 0, "This process's shard, in [0, numShards).")
 COMMAND.flag("integer", "numShards", 1, "Number of processes or machines sharing the jobs.")
-COMMAND.flag("string", "assetsDir", None, "Assets folder for the families (default ../shared/assets).")
+COMMAND.flag("string", "assetsDir", None, "Assets folder for the families (default: the repository's "
+             "assets/); recorded in dataset.json, and a dataset refuses renders of other assets.")
 
 SETTINGS_FILE = "dataset.json"
 
@@ -71,9 +72,12 @@ def check_settings(output_dir: str, settings: dict) -> None:
     """Write the dataset's settings, or refuse to add to a dataset made with other settings."""
     path = os.path.join(output_dir, SETTINGS_FILE)
     if os.path.exists(path):
-        with open(path) as f:
-            existing = json.load(f)
-        keys = ("width", "height", "referenceSpp", "passes", "renderer")
+        try:
+            with open(path) as f:
+                existing = json.load(f)
+        except (OSError, ValueError) as e:
+            raise render.RenderError(f"{path}: unreadable dataset settings ({e})") from e
+        keys = ("width", "height", "referenceSpp", "passes", "renderer", "assets")
         different = {k: (existing.get(k), settings[k]) for k in keys if existing.get(k) != settings[k]}
         if different:
             raise render.RenderError(f"{path}: this dataset was made with other settings "
@@ -100,7 +104,9 @@ def render_job(family, variant, spp, scene_cache, settings, assets_dir):
     start = time.perf_counter()
     layers = render.render_layers(scene, camera, settings["width"], settings["height"], spp, passes, seed, method)
     seconds = time.perf_counter() - start
-    return layers, render.header_attributes(spp, passes, seed, label, method, seconds), seconds
+    attributes = render.header_attributes(spp, passes, seed, label, method, seconds,
+                                          scenes.assets_identity(family, assets_dir))
+    return layers, attributes, seconds
 
 
 def make_dataset(output_dir, families, variants, first_variant, spp_list, passes, reference_spp,
@@ -116,6 +122,7 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
             raise render.RenderError(f"unknown scene '{family}': give a Mitsuba 3 XML file or one of "
                                      f"{', '.join(scenes.FAMILIES)}")
     settings = {"width": width, "height": height, "referenceSpp": reference_spp, "passes": passes,
+                "assets": scenes.Assets(assets_dir).identity,
                 "families": list(families), "spp": sorted(spp_list),
                 "renderer": render.renderer_name()}
     utilities.make_folder(output_dir)

@@ -129,11 +129,12 @@ def renderer_name() -> str:
 
 
 def header_attributes(spp: int, passes: int, seed: int, label: str, variance_method: str,
-                      seconds: float) -> dict:
-    """The format §1 header attributes of a render (plus its render time)."""
+                      seconds: float, assets: str) -> dict:
+    """The format §1 header attributes of a render, plus its render time and the assets it used
+    (scenes.assets_identity)."""
     return {"kpcn.spp": int(spp), "kpcn.passes": int(passes if variance_method == "passes" else 1),
             "kpcn.seed": int(seed), "kpcn.scene": label, "kpcn.renderer": renderer_name(),
-            "kpcn.renderSeconds": float(seconds)}
+            "kpcn.renderSeconds": float(seconds), "kpcn.assets": assets}
 
 
 def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: int, width: int | None,
@@ -152,7 +153,8 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
     layers = render_layers(scene, camera, width, height, spp, passes, seed, variance_method,
                            max_depth)
     seconds = time.perf_counter() - start
-    attributes = header_attributes(spp, passes, seed, label, variance_method, seconds)
+    attributes = header_attributes(spp, passes, seed, label, variance_method, seconds,
+                                   scenes.assets_identity(scene_name, assets_dir))
     utilities.write_buffers(output, layers, attributes)
     return {"seconds": seconds, "samples_per_second": width * height * spp / seconds,
             "width": width, "height": height, "attributes": attributes}
@@ -174,7 +176,7 @@ COMMAND.flag("integer", "width", None, "Image width in pixels (default: the XML 
 COMMAND.flag("integer", "height", None, "Image height in pixels (default: the XML film's, or 256).")
 COMMAND.flag("integer", "maxDepth", -1, "Longest path (-1: unlimited, Russian roulette ends paths).")
 COMMAND.flag("string", "assetsDir", None, "Folder of meshes/ and textures/ for the built-in families "
-             "(default: ../shared/assets when it exists).")
+             "(default: the repository's assets/; a folder without them: procedural stand-ins).")
 COMMAND.flag("string", "output", "out/render.exr", "Buffer file to write.")
 
 

@@ -14,20 +14,24 @@ rotation, camera). Together the families cover:
 | `clutter`  | dozens of small objects at many depths under sun and sky (depth complexity)    |
 | `gallery`  | rough conductors and plastics over a range of roughness, mirror panels          |
 
-The families use ../shared/assets (meshes, environment maps, textures) when that folder is found,
-and procedural stand-ins (spheres, cubes, generated skies and textures) when it is not, so every
-family renders on a bare checkout.
+The families use the repository's assets/ folder (meshes, environment maps, textures; see its
+README) by default, or the folder given as `assets_dir`; a folder without them gives procedural
+stand-ins (spheres, cubes, generated skies and textures). `Assets.identity` names what was used,
+so buffer files and datasets record it.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 
 import numpy as np
 
 from renderer.backend import RenderError, mitsuba, stream_seed
 
-DEFAULT_ASSETS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "assets")
+DEFAULT_ASSETS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets")
+PROCEDURAL = "procedural"
 CONDUCTORS = ("Au", "Ag", "Al", "Cu", "Cr")
 
 
@@ -49,6 +53,27 @@ class Assets:
         self.meshes = files("meshes", (".ply", ".obj"))
         self.envmaps = files("textures", (".exr", ".hdr"))
         self.textures = files("textures", (".png", ".jpg", ".jpeg"))
+
+    @property
+    def identity(self) -> str:
+        """`assets-<12 hex>`: SHA-256 over the names and bytes of the files the families use, so two
+        folders with the same files have one identity; `procedural` when there are none."""
+        used = self.meshes + self.envmaps + self.textures
+        if not used:
+            return PROCEDURAL
+        return "assets-" + _digest(tuple((os.path.relpath(f, self.directory), os.path.getsize(f),
+                                          os.path.getmtime(f)) for f in used), tuple(used))[:12]
+
+
+@functools.lru_cache(maxsize=8)
+def _digest(key: tuple, files: tuple[str, ...]) -> str:
+    """SHA-256 of the files' relative names and contents (cached per name, size and time)."""
+    sha = hashlib.sha256()
+    for (name, _, _), path in zip(key, files):
+        sha.update(name.encode() + b"\0")
+        with open(path, "rb") as f:
+            sha.update(hashlib.sha256(f.read()).digest())
+    return sha.hexdigest()
 
 
 # ================================================================================================
@@ -319,6 +344,12 @@ def _camera_from_sensor(sensor, path: str) -> dict:
             "to_world": mi.ScalarTransform4f(matrix),
             "near_clip": float(params["near_clip"]), "far_clip": float(params["far_clip"]),
             "size": tuple(int(v) for v in sensor.film().size())}
+
+
+def assets_identity(name: str, assets_dir: str | None = None) -> str:
+    """What the scene `name` takes its assets from: Assets.identity for a family, `xml` for an XML
+    file (its own files)."""
+    return Assets(assets_dir).identity if name in FAMILIES else "xml"
 
 
 def load(name: str, variant: int = 0, assets_dir: str | None = None):

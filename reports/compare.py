@@ -25,7 +25,7 @@ import numpy as np
 
 import metrics
 import utilities
-from initialize import Command
+from initialize import SHIPPED_WEIGHTS, Command
 from utilities import atomic_output, write_text_atomic
 
 METHODS = ("noisy", "KPCN", "OIDN")
@@ -79,7 +79,7 @@ def results_table(input_dir: str, gt_dir: str, spp: int, weights: str, output_di
     """Noisy / KPCN / OIDN metrics for every `<name>_<spp>spp.exr` of input_dir; writes CSV and Markdown."""
     import denoiser
 
-    model, config = denoiser.load_model(weights)
+    model, config = denoiser.load_model(weights, "auto")
     rows = []
     frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp}spp.exr")]
     if not frames:
@@ -130,7 +130,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
     render.mitsuba()   # before TensorFlow (denoiser) is imported
     import denoiser
 
-    model, config = denoiser.load_model(weights)
+    model, config = denoiser.load_model(weights, "auto")
     scene, camera, label = scenes.load(scene_name, variant=variant)
     reference = render.render_layers(scene, camera, width, height, reference_spp, 4,
                                      render.stream_seed(label, "reference", seed))["default"]
@@ -206,7 +206,7 @@ COMMAND.flag("integer", "variant", 0, "timing: variant of the family.")
 COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).")
 COMMAND.flag("integer", "size", 256, "timing: image side.")
 COMMAND.flag("integer", "referenceSpp", 1024, "timing: reference spp.")
-COMMAND.flag("string", "weights", "weights/kpcn.weights.h5", "Weights (with <name>.config.json beside).")
+COMMAND.flag("string", "weights", SHIPPED_WEIGHTS, "Weights (with <name>.config.json beside).")
 COMMAND.flag("string", "output", "out/results", "Output folder.")
 
 

@@ -13,6 +13,7 @@ import pytest
 import tensorflow as tf
 
 import denoiser
+import initialize
 import metrics
 import utilities as U
 from conftest import ROOT
@@ -485,3 +486,16 @@ def test_cli_evaluate_without_input_gives_one_line():
     result = subprocess.run([sys.executable, "denoiser.py", "--mode=evaluate"], cwd=ROOT, capture_output=True,
                             text=True, timeout=120, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
     assert result.returncode == 1 and "needs --input" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_cli_evaluate_uses_the_shipped_model_by_default(tmp_path):
+    # from another folder, with no --weights and no --mode: what a new user types
+    U.write_buffers(str(tmp_path / "noisy.exr"), random_layers(12, 14, seed=8))
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "denoiser.py"), "--input=noisy.exr",
+                             "--output=out/den.exr"], cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                            env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.load(open(tmp_path / "out" / "den.json"))
+    assert report["weights"] == os.path.join(ROOT, "weights", "kpcn.weights.h5")
+    assert report["precision"] == initialize.resolve_precision("auto", gpu=False)   # auto, said in the JSON
+    assert U.read_buffers(str(tmp_path / "out" / "den.exr"), required=("default",)).shape == (12, 14)

@@ -95,3 +95,15 @@ def test_config_of_an_older_run_loads_new_values_as_defaults(tmp_path):
     path.write_text(json.dumps(data))
     with pytest.raises(ValueError, match="old.json: not a valid run config .*noSuchFlag"):
         Config.load(str(path))
+
+
+def test_auto_precision_is_bfloat16_only_where_the_hardware_has_it():
+    resolve = initialize.resolve_precision
+    assert resolve("auto", {"avx2", "fma"}, gpu=False) == "float32"                     # the AVX2 EPYC
+    assert resolve("auto", {"avx2", "avx512f", "amx_bf16"}, gpu=False) == "mixed_bfloat16"  # Sapphire Rapids
+    assert resolve("auto", {"avx512_bf16"}, gpu=False) == "mixed_bfloat16"
+    assert resolve("auto", set(), gpu=True) == "mixed_bfloat16"
+    assert resolve("float32", {"amx_bf16"}, gpu=True) == "float32"                    # explicit wins
+    assert resolve("mixed_bfloat16", set(), gpu=False) == "mixed_bfloat16"
+    expected = "mixed_bfloat16" if {"amx_bf16", "avx512_bf16"} & initialize.cpu_flags() else "float32"
+    assert resolve("auto", gpu=False) == expected                                     # this machine

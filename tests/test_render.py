@@ -1,6 +1,7 @@
 """The renderer: layer semantics, agreement with Mitsuba's `path`, variance, scenes, CLI, dataset."""
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -262,6 +263,34 @@ def test_dataset_refuses_other_settings_and_bad_shards(mi, tmp_path):
         small_dataset(tmp_path, shard=2, num_shards=2)
     with pytest.raises(render.RenderError, match="unknown scene 'nope'"):
         small_dataset(tmp_path, families=["nope"])
+
+
+def test_assets_come_from_the_repository_and_are_recorded(mi, tmp_path):
+    assert os.path.commonpath([scenes.DEFAULT_ASSETS_DIR, ROOT]) == ROOT     # nothing from outside
+    default = scenes.Assets(None)
+    assert default.meshes and default.envmaps and default.textures
+    assert default.identity.startswith("assets-")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert scenes.Assets(str(empty)).identity == scenes.PROCEDURAL
+    copy = tmp_path / "copy"
+    shutil.copytree(scenes.DEFAULT_ASSETS_DIR, copy)
+    assert scenes.Assets(str(copy)).identity == default.identity           # contents, not the path
+    with open(copy / "textures" / "image_001.png", "ab") as f:
+        f.write(b"\0")
+    assert scenes.Assets(str(copy)).identity != default.identity
+    for assets_dir, expected in ((None, default.identity), (str(empty), scenes.PROCEDURAL)):
+        out = str(tmp_path / "a.exr")
+        render.render_to_file(out, "studio", 2, passes=2, seed=0, width=4, height=4, assets_dir=assets_dir)
+        assert utilities.read_buffers(out).attributes["kpcn.assets"] == expected
+
+
+def test_dataset_refuses_renders_of_other_assets(mi, tmp_path):
+    small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(render.RenderError, match="other settings.*'assets'"):
+        small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2], assets_dir=str(empty))
 
 
 def test_dataset_jobs_are_dealt_to_shards_without_overlap():

@@ -32,7 +32,7 @@ def shipped():
 
 
 # studio (a glossy floor under an environment map) and gallery (a family never trained on);
-# with ../shared/assets and with the procedural fallback a clone without it gets.
+# with the repository's assets and with procedural stand-ins (--assetsDir of a folder without assets).
 @pytest.mark.parametrize("family, variant", [("studio", 100), ("gallery", 0)])
 @pytest.mark.parametrize("assets", ["default", "none"])
 def test_each_network_lowers_the_error_of_its_component(shipped, tmp_path, family, variant, assets):

@@ -1,11 +1,18 @@
 """weighted_average (format §3) against a naive loop, exact small cases and gradients."""
 
+import os
+import shutil
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import tensorflow as tf
 
 import weighted_average as WA
 from weighted_average import softmax_weighted_average, weighted_average
+
+from conftest import ROOT
 
 IMPLEMENTATIONS = ["native", "xla"]
 
@@ -216,3 +223,16 @@ def test_extreme_logits_and_colours_stay_finite(implementation):
     # bright pixel give 3e38 / 5, still finite.
     np.testing.assert_allclose(out, softmax_reference(image, logits), rtol=1e-5)
     assert out.max() == pytest.approx(6e37, rel=1e-5)
+
+
+def test_a_native_build_that_fails_is_one_line_and_leaves_the_xla_path(tmp_path):
+    native = tmp_path / "native"
+    native.mkdir()
+    shutil.copy(os.path.join(ROOT, "native", "build.py"), native / "build.py")
+    (native / "weighted_average_op.cc").write_text("this is not C++\n")
+    result = subprocess.run([sys.executable, str(native / "build.py")], capture_output=True, text=True,
+                            timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = [line for line in result.stderr.splitlines() if line.startswith("native/build.py:")]
+    assert len(lines) == 1 and "did not build" in lines[0] and "XLA" in lines[0]
+    assert not any(p.name.endswith(".so") or ".tmp" in p.name for p in native.iterdir())
