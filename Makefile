@@ -1,5 +1,6 @@
 # `make test` and `make demo` set themselves up on a fresh machine: a virtual environment from the
-# pinned requirements.txt and Debian's libllvm19 for Mitsuba's LLVM backend.
+# requirements (requirements.txt: every role of requirements/, versions pinned in
+# requirements/constraints.txt) and Debian's libllvm19 for Mitsuba's LLVM backend.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -7,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train train-continue results clean-venv
 
-$(STAMP): requirements.txt
+$(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
 	touch $(STAMP)

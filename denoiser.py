@@ -5,6 +5,7 @@ r"""Training and whole-image evaluation (the release's denoiser.py).
         --checkpointDir=runs/kpcn --numIterations=20000 --fineTuneIterations=2000
     python denoiser.py --input=NOISY.exr --output=out/OUT.exr [--reference=REF.exr] \
         [--weights=runs/kpcn/model.weights.h5] [--tileSize=256]     (--mode=evaluate, the shipped model)
+    python denoiser.py --input='renders/*.exr' --output=out/denoised/ [--reference=renders/gt/]
 
 Training follows the paper: phase 1 trains the diffuse and specular networks each on its own loss
 (two Adam optimisers, `learningRate`), phase 2 fine-tunes both on the loss of the final image
@@ -16,6 +17,8 @@ model.config.json), which evaluation rebuilds the model from.
 
 from __future__ import annotations
 
+import glob
+import hashlib
 import json
 import math
 import os
@@ -410,7 +413,7 @@ def reflect_index(index: np.ndarray, size: int) -> np.ndarray:
 
 
 def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.ndarray],
-                 tile_size: int | None = None) -> dict:
+                 tile_size: int | None = None, progress: bool = False) -> dict:
     """Denoise a whole image of any size, tile by tile.
 
     layers: the noisy buffer file's layers (read_buffers). The image is extended on every side by
@@ -422,7 +425,7 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
     the same values as for training patches, and no whole-image feature arrays (27 channels x 2
     per pixel), so memory beyond the buffers is bounded by the tile size. All windows have one
     shape, so the network is traced once. A component whose noisy buffer is zero everywhere is not
-    run; its output is zero.
+    run; its output is zero. progress: a tqdm bar over the tiles (frames of more than one tile).
     Returns {"diffuse", "specular" (transformed spaces), "diffuseLinear", "specularLinear",
              "default" (linear), each H x W x 3 float32; "skipped": [components], "tiles",
              "tileShape" (window h, w), "featureSeconds", "networkSeconds"}.
@@ -439,7 +442,10 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
     out = {name: np.zeros((height, width, c), np.float32) for name in networks}
     albedo = np.zeros((height, width, c), np.float32)
     feature_seconds = network_seconds = 0.0
-    for y, x in [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]:
+    from tqdm import tqdm
+
+    origins = [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]
+    for y, x in tqdm(origins, desc="tiles", unit="tile", leave=False, disable=not progress or len(origins) < 2):
         start = time.perf_counter()
         row_index = reflect_index(np.arange(y - m - 1, y + tile_h + m), height)
         col_index = reflect_index(np.arange(x - m - 1, x + tile_w + m), width)
@@ -486,24 +492,27 @@ def _tile_function(network, config: Config):
 
 
 def _write_png_atomic(path: str, image: np.ndarray) -> None:
-    import matplotlib.image
+    """The display image (format §5) as an 8-bit PNG (imageio: the denoiser needs no plotting library)."""
+    import imageio.v3 as iio
 
     with atomic_output(path, ".tmp.png") as tmp:
-        matplotlib.image.imsave(tmp, metrics.ldr(image).astype(np.float32))
+        iio.imwrite(tmp, np.round(metrics.ldr(image[..., :3]) * 255).astype(np.uint8), extension=".png")
 
 
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
              tile_size: int | None = None, denoiser=None, config: Config | None = None,
-             precision: str = "auto") -> dict:
+             precision: str = "auto", progress: bool = False, weights_digest: str | None = None) -> dict:
     """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON.
-    precision: of a model loaded here (load_model); the JSON says which ran."""
+    precision: of a model loaded here (load_model); the JSON says which ran. The JSON also records
+    what the output was made from (input, its size and time, the weights' SHA-256), which
+    evaluate_frames compares to skip a frame already done."""
     total_start = time.perf_counter()
     if denoiser is None:
         denoiser, config = load_model(weights, precision)
     start = time.perf_counter()
     noisy = utilities.read_buffers(input_path)
     read_seconds = time.perf_counter() - start
-    result = denoise_image(denoiser, config, noisy.layers, tile_size)
+    result = denoise_image(denoiser, config, noisy.layers, tile_size, progress)
     base = os.path.splitext(output_path)[0]
     utilities.write_buffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
                                          "specular": result["specularLinear"]},
@@ -514,6 +523,9 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     report = {
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
         "precision": denoiser.precision,
+        "madeFrom": _made_from(input_path, weights_digest or (file_digest(weights) if weights else None),
+                               denoiser.precision,
+                               reference_path),
         "size": [width, height],
         "tiling": {"tileSize": tile_size or config.tileSize, "overlap": config.receptiveRadius,
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
@@ -532,8 +544,121 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
                              "noisy": metrics.all_metrics(noisy.layers["default"], ref)}
         report["reference"] = reference_path
     report["seconds"]["total"] = time.perf_counter() - total_start
+    # Written last: a JSON beside the EXR and PNG means the frame is complete (each write is atomic).
     write_text_atomic(base + ".json", json.dumps(report, indent=2) + "\n")
     return report
+
+
+# ================================================================================================
+# Batch evaluation: many frames, one model
+# ================================================================================================
+
+def file_digest(path: str) -> str:
+    """SHA-256 of a file (the weights an output was made with)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _made_from(input_path: str, weights_digest: str | None, precision: str, reference_path: str | None) -> dict:
+    """What an output depends on: a frame whose recorded madeFrom equals this is already done."""
+    status = os.stat(input_path)
+    return {"input": os.path.abspath(input_path), "inputBytes": status.st_size, "inputMtimeNs": status.st_mtime_ns,
+            "weightsSha256": weights_digest, "precision": precision,
+            "reference": os.path.abspath(reference_path) if reference_path else None}
+
+
+def resolve_inputs(pattern: str) -> list[str]:
+    """The noisy buffer files --input names: one file, every *.exr of a folder, or a glob; sorted."""
+    if os.path.isdir(pattern):
+        files = glob.glob(os.path.join(glob.escape(pattern), "*.exr"))
+    elif glob.has_magic(pattern):
+        files = [f for f in glob.glob(pattern) if os.path.isfile(f)]
+    else:
+        if not os.path.isfile(pattern):
+            raise utilities.BufferFileError(f"{pattern}: no such file or folder")
+        return [pattern]
+    if not files:
+        raise utilities.BufferFileError(f"{pattern}: no .exr file there" if os.path.isdir(pattern)
+                                        else f"{pattern}: matches no file")
+    return sorted(files)
+
+
+def is_batch(pattern: str, output: str | None) -> bool:
+    """Whether --input/--output ask for a folder of outputs (several frames, or a folder as --output)."""
+    return (os.path.isdir(pattern) or glob.has_magic(pattern) or output is not None and
+            (output.endswith(os.sep) or os.path.isdir(output)))
+
+
+def output_for(noisy_path: str, output_dir: str) -> str:
+    return os.path.join(output_dir, os.path.splitext(os.path.basename(noisy_path))[0] + ".exr")
+
+
+def frame_is_done(output_path: str, made_from: dict) -> bool:
+    """The outputs of a frame exist and were made from the same input, weights, precision and reference."""
+    base = os.path.splitext(output_path)[0]
+    if not all(os.path.exists(base + ext) for ext in (".exr", ".png", ".json")):
+        return False
+    try:
+        with open(base + ".json") as f:
+            return json.load(f).get("madeFrom") == made_from
+    except (OSError, ValueError):
+        return False   # unreadable: denoise again (the new JSON replaces it atomically)
+
+
+def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference: str | None = None,
+                    tile_size: int | None = None, precision: str = "auto", overwrite: bool = False,
+                    progress: bool = True) -> dict:
+    """Denoise every frame of `inputs` into output_dir/<name>.exr (+ .png, .json) with one model.
+
+    reference: a folder of references, paired with each input as for training data
+    (utilities.reference_for). A frame whose outputs were made from the same input, weights,
+    precision and reference is skipped (unless overwrite), so an interrupted batch resumes. A frame
+    that cannot be read is reported and the others go on. Writes output_dir/summary.json after
+    every frame: each frame's status (denoised, skipped, failed), seconds and relMSE, and the
+    means over frames with a reference. Returns the summary."""
+    from tqdm import tqdm
+
+    utilities.make_folder(output_dir)
+    denoiser, config = load_model(weights, precision)
+    digest = file_digest(weights)
+    summary_path = os.path.join(output_dir, "summary.json")
+    frames = []
+    bar = tqdm(inputs, desc="frames", unit="frame", disable=not progress or len(inputs) < 2)
+    for noisy_path in bar:
+        output_path = output_for(noisy_path, output_dir)
+        entry = {"input": noisy_path, "output": output_path}
+        try:
+            reference_path = utilities.reference_for(noisy_path, reference) if reference else None
+            done = not overwrite and frame_is_done(output_path, _made_from(noisy_path, digest, denoiser.precision,
+                                                                           reference_path))
+            if done:
+                with open(os.path.splitext(output_path)[0] + ".json") as f:
+                    report = json.load(f)
+            else:
+                report = evaluate(noisy_path, output_path, weights, reference_path, tile_size, denoiser, config,
+                                  progress=progress, weights_digest=digest)
+            entry |= {"status": "skipped" if done else "denoised", "seconds": report["seconds"]["total"]}
+            if "metrics" in report:
+                entry["relMSE"] = {k: report["metrics"][k]["relMSE"] for k in ("denoised", "noisy")}
+        except KpcnError as e:
+            entry |= {"status": "failed", "error": str(e)}
+            tqdm.write(f"error: {e}", file=sys.stderr)
+        frames.append(entry)
+        write_text_atomic(summary_path, json.dumps(_summary(frames, weights, denoiser.precision), indent=2) + "\n")
+    return _summary(frames, weights, denoiser.precision)
+
+
+def _summary(frames: list[dict], weights: str, precision: str) -> dict:
+    counts = {status: sum(f["status"] == status for f in frames) for status in ("denoised", "skipped", "failed")}
+    summary = {"weights": weights, "precision": precision, "counts": counts,
+               "seconds": sum(f.get("seconds", 0.0) for f in frames if f["status"] == "denoised")}
+    measured = [f["relMSE"] for f in frames if "relMSE" in f]
+    if measured:
+        summary["meanRelMSE"] = {k: float(np.mean([m[k] for m in measured])) for k in ("denoised", "noisy")}
+    return summary | {"frames": frames}
 
 
 # ================================================================================================
@@ -556,16 +681,45 @@ def main(command, arguments) -> int:
         print(f"{config.checkpointDir}: {summary['steps']} steps, {summary['patches']} patches, "
               f"{summary['seconds'] / 3600:.2f} h" + (f"; weights {summary['weights']}" if "weights" in summary else ""))
     else:
-        if not command.input:
-            raise KpcnError("--mode=evaluate needs --input=NOISY.exr")
-        weights = command.weights or initialize.SHIPPED_WEIGHTS
-        report = evaluate(command.input, command.output, weights, command.reference, command.tileSize,
-                          precision=command.precision)
-        line = f"{command.output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
+        return _evaluate_command(command)
+    return 0
+
+
+def _evaluate_command(command) -> int:
+    """--mode=evaluate: one file to one output, or a folder / glob of frames to a folder."""
+    if not command.input:
+        raise initialize.UsageError("--mode=evaluate needs --input=NOISY.exr (or a folder, or a glob)")
+    weights = command.weights or initialize.SHIPPED_WEIGHTS
+    if not is_batch(command.input, command.output):
+        output = command.output or "out/denoised.exr"
+        if os.path.splitext(output)[1].lower() != ".exr":
+            raise initialize.UsageError(f"--output={output}: an .exr file (or a folder, ending in {os.sep})")
+        report = evaluate(command.input, output, weights, command.reference, command.tileSize,
+                          precision=command.precision, progress=True)
+        line = f"{output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
         if "metrics" in report:
             line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "
                      f"(noisy {report['metrics']['noisy']['relMSE']:.5f})")
         print(line)
+        return 0
+    output_dir = command.output or "out/denoised"
+    if os.path.splitext(output_dir)[1].lower() == ".exr":
+        raise initialize.UsageError(f"--input={command.input} names a folder or glob: --output must be a folder, "
+                                    f"not {output_dir}")
+    if command.reference and not os.path.isdir(command.reference):
+        raise initialize.UsageError(f"--reference={command.reference}: for several frames, a folder of references")
+    summary = evaluate_frames(resolve_inputs(command.input), output_dir, weights, command.reference,
+                              command.tileSize, command.precision, command.overwrite)
+    counts = summary["counts"]
+    line = (f"{output_dir}: {counts['denoised']} denoised, {counts['skipped']} already done, "
+            f"{counts['failed']} failed in {summary['seconds']:.1f} s")
+    if "meanRelMSE" in summary:
+        line += (f"; mean relMSE {summary['meanRelMSE']['denoised']:.5f} "
+                 f"(noisy {summary['meanRelMSE']['noisy']:.5f})")
+    print(line)
+    if counts["failed"]:
+        raise KpcnError(f"{counts['failed']} of {len(summary['frames'])} frames failed "
+                        f"(each named above; {os.path.join(output_dir, 'summary.json')})")
     return 0
 
 

@@ -140,8 +140,11 @@ DENOISER = Command("python denoiser.py", """
         python denoiser.py --mode=data --inputDir=NOISY_DIR --gtDir=REFERENCE_DIR --outputDir=RECORDS_DIR
         python denoiser.py --mode=train --outputDir=RECORDS_DIR [--validationDir=DIR] --checkpointDir=RUN_DIR
         python denoiser.py --input=NOISY.exr --output=OUT.exr [--reference=REF.exr] [--weights=W]
+        python denoiser.py --input=FOLDER_OR_GLOB --output=OUT_DIR [--reference=REFERENCE_DIR]
 
     --mode=evaluate is the default, and the shipped model (weights/kpcn.weights.h5) the default weights.
+    A folder or glob of frames is denoised in one process (the model is loaded once); frames whose
+    outputs exist for the same input, weights and precision are skipped, so a batch resumes.
     """)
 FLAGS = DENOISER.flags
 
@@ -206,10 +209,15 @@ _define("integer", "maxTrainSeconds", 0, "Stop (with a checkpoint) after this ma
 
 # --- Evaluation ------------------------------------------------------------------------------
 _define("enum", "mode", "evaluate", ["data", "train", "evaluate"],
-                  "data: buffer files -> TFRecords; train: TFRecords -> model; evaluate: denoise one image.")
-_define("string", "input", None, "Evaluate: the noisy buffer file.")
-_define("string", "reference", None, "Evaluate: the reference buffer file (for metrics).")
-_define("string", "output", "out/denoised.exr", "Evaluate: the denoised EXR; .png and .json go beside it.")
+                  "data: buffer files -> TFRecords; train: TFRecords -> model; evaluate: denoise images.")
+_define("string", "input", None, "Evaluate: a noisy buffer file, a folder of them (*.exr) or a glob "
+        "('renders/*_16spp.exr').")
+_define("string", "reference", None, "Evaluate: the reference buffer file (for metrics); for several "
+        "frames a folder, paired by name as --gtDir is.")
+_define("string", "output", None, "Evaluate: the denoised EXR (.png and .json go beside it); for several "
+        "frames, or when it is a folder, the folder of <input name>.exr outputs and summary.json "
+        "(default: out/denoised.exr, or out/denoised/ for several frames).")
+_define("boolean", "overwrite", False, "Evaluate: denoise frames again even when their outputs exist.")
 _define("string", "weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
         "(default: the shipped model, weights/kpcn.weights.h5 in the repository).")
 _define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation.")

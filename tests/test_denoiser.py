@@ -485,7 +485,7 @@ def test_weights_of_another_architecture_give_a_clear_error(tiny_model, tmp_path
 def test_cli_evaluate_without_input_gives_one_line():
     result = subprocess.run([sys.executable, "denoiser.py", "--mode=evaluate"], cwd=ROOT, capture_output=True,
                             text=True, timeout=120, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
-    assert result.returncode == 1 and "needs --input" in result.stderr and "Traceback" not in result.stderr
+    assert result.returncode == 2 and "needs --input" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_cli_evaluate_uses_the_shipped_model_by_default(tmp_path):
@@ -499,3 +499,107 @@ def test_cli_evaluate_uses_the_shipped_model_by_default(tmp_path):
     assert report["weights"] == os.path.join(ROOT, "weights", "kpcn.weights.h5")
     assert report["precision"] == initialize.resolve_precision("auto", gpu=False)   # auto, said in the JSON
     assert U.read_buffers(str(tmp_path / "out" / "den.exr"), required=("default",)).shape == (12, 14)
+
+
+# --- batch evaluation --------------------------------------------------------------------------
+
+def test_inputs_are_a_file_a_folder_or_a_glob(tmp_path):
+    write_frames(tmp_path, count=3)
+    names = [f"{tmp_path}/input/frame{i}_4spp.exr" for i in range(3)]
+    (tmp_path / "input" / "notes.txt").write_text("not a frame")
+    assert denoiser.resolve_inputs(names[1]) == [names[1]]
+    assert denoiser.resolve_inputs(f"{tmp_path}/input") == names
+    assert denoiser.resolve_inputs(f"{tmp_path}/input/frame[02]_*.exr") == [names[0], names[2]]
+    with pytest.raises(U.BufferFileError, match="missing.exr: no such file"):
+        denoiser.resolve_inputs(f"{tmp_path}/missing.exr")
+    with pytest.raises(U.BufferFileError, match=r"\*_64spp.exr: matches no file"):
+        denoiser.resolve_inputs(f"{tmp_path}/input/*_64spp.exr")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(U.BufferFileError, match="empty: no .exr file"):
+        denoiser.resolve_inputs(f"{tmp_path}/empty")
+    assert denoiser.is_batch(f"{tmp_path}/input", None) and denoiser.is_batch("a/*.exr", "o.exr")
+    assert denoiser.is_batch(names[0], f"{tmp_path}/out/") and not denoiser.is_batch(names[0], "o.exr")
+
+
+def test_a_batch_loads_the_model_once_and_resumes(tiny_model, tmp_path, monkeypatch):
+    _, config, weights = tiny_model
+    write_frames(tmp_path, count=3)
+    inputs = denoiser.resolve_inputs(f"{tmp_path}/input")
+    out = f"{tmp_path}/out"
+    loads, evaluated = [], []
+    real_load, real_evaluate = denoiser.load_model, denoiser.evaluate
+    monkeypatch.setattr(denoiser, "load_model", lambda *a, **k: loads.append(a) or real_load(*a, **k))
+    monkeypatch.setattr(denoiser, "evaluate", lambda path, *a, **k: evaluated.append(path) or real_evaluate(path, *a, **k))
+
+    summary = denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", tile_size=16, precision="float32", progress=False)
+    assert len(loads) == 1 and evaluated == inputs
+    assert summary["counts"] == {"denoised": 3, "skipped": 0, "failed": 0}
+    assert json.load(open(f"{out}/summary.json")) == summary
+    # each output is the one-frame evaluation's, with its metrics against the paired reference
+    model, _ = real_load(weights)
+    for i, frame in enumerate(summary["frames"]):
+        assert frame["output"] == f"{out}/frame{i}_4spp.exr"
+        noisy = U.read_buffers(inputs[i]).layers
+        expected = denoiser.denoise_image(model, config, noisy, tile_size=16)["default"]
+        got = U.read_buffers(frame["output"], required=("default",)).layers["default"]
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+        reference = U.read_buffers(f"{tmp_path}/gt/frame{i}.exr", U.REQUIRED_REFERENCE_LAYERS).layers["default"]
+        assert frame["relMSE"]["denoised"] == pytest.approx(metrics.relmse(got, reference), rel=1e-5)
+    assert summary["meanRelMSE"]["denoised"] == pytest.approx(np.mean([f["relMSE"]["denoised"] for f in summary["frames"]]))
+
+    # run again: nothing to do; a changed input, or --overwrite, is denoised again
+    evaluated.clear()
+    summary = denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", precision="float32", progress=False)
+    assert evaluated == [] and summary["counts"] == {"denoised": 0, "skipped": 3, "failed": 0}
+    assert summary["frames"][1]["relMSE"]  # a skipped frame still reports what its JSON holds
+    os.utime(inputs[1], ns=(time.time_ns(), time.time_ns() + 10**9))
+    denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", precision="float32", progress=False)
+    assert evaluated == [inputs[1]]
+    evaluated.clear()
+    denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", overwrite=True, precision="float32", progress=False)
+    assert evaluated == inputs
+    # other weights (same path, new contents) or no reference: everything again
+    evaluated.clear()
+    model.diffuseNetwork.weights[0].assign(model.diffuseNetwork.weights[0] * 0.5)
+    model.save_weights(weights)
+    denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", precision="float32", progress=False)
+    assert evaluated == inputs
+    evaluated.clear()
+    denoiser.evaluate_frames(inputs, out, weights, None, precision="float32", progress=False)
+    assert evaluated == inputs
+    # an interrupted frame (its JSON, written last, missing) is done again
+    evaluated.clear()
+    os.remove(f"{out}/frame2_4spp.json")
+    denoiser.evaluate_frames(inputs, out, weights, None, precision="float32", progress=False)
+    assert evaluated == [inputs[2]]
+
+
+def test_a_bad_frame_is_reported_and_the_others_are_denoised(tiny_model, tmp_path):
+    _, _, weights = tiny_model
+    write_frames(tmp_path, count=2)
+    (tmp_path / "input" / "frame1_4spp.exr").write_bytes(b"not an exr")
+    U.write_buffers(f"{tmp_path}/input/frame9_4spp.exr", random_layers(20, 20, seed=3))   # no reference
+    result = subprocess.run([sys.executable, "denoiser.py", f"--input={tmp_path}/input", f"--output={tmp_path}/out",
+                             f"--reference={tmp_path}/gt", f"--weights={weights}"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "frame1_4spp.exr" in result.stderr and "frame9_4spp.exr: no reference" in result.stderr
+    assert "2 of 3 frames failed" in result.stderr.splitlines()[-1]
+    assert "frames" in result.stderr   # the progress bar over frames
+    summary = json.load(open(tmp_path / "out" / "summary.json"))
+    assert [f["status"] for f in summary["frames"]] == ["denoised", "failed", "failed"]
+    assert os.path.exists(tmp_path / "out" / "frame0_4spp.exr") and not os.path.exists(tmp_path / "out" / "frame1_4spp.exr")
+
+
+def test_a_large_frame_shows_progress_over_tiles(tiny_model, capsys):
+    model, config, _ = tiny_model
+    denoiser.denoise_image(model, config, random_layers(20, 20, seed=1), tile_size=8, progress=True)
+    assert "tiles" in capsys.readouterr().err
+    denoiser.denoise_image(model, config, random_layers(20, 20, seed=1), tile_size=32, progress=True)
+    assert "tiles" not in capsys.readouterr().err   # one tile: no bar
+
+
+def test_cli_batch_output_must_be_a_folder(tmp_path):
+    result = subprocess.run([sys.executable, "denoiser.py", f"--input={tmp_path}/*.exr", "--output=x.exr"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 2 and "--output must be a folder" in result.stderr

@@ -28,10 +28,12 @@ def project_modules() -> dict[str, str]:
     return modules
 
 
-def imports_of(path: str, modules: dict[str, str]) -> set[str]:
-    """Project modules imported anywhere in a file, lazy imports inside functions included."""
+def imports_of(path: str, modules: dict[str, str], module_level_only: bool = False) -> set[str]:
+    """Project modules imported in a file: anywhere, lazy imports inside functions included, or only
+    by the statements at module level."""
+    tree = ast.parse(open(path).read())
     found = set()
-    for node in ast.walk(ast.parse(open(path).read())):
+    for node in tree.body if module_level_only else ast.walk(tree):
         if isinstance(node, ast.Import):
             names = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -130,3 +132,113 @@ def test_flags_of_one_command_are_not_anothers():
 
     assert initialize.FLAGS["outputDir"].default == "data/tfrecords"
     assert dataset.COMMAND.flags["outputDir"].default == "data/train"
+
+
+# --- requirements by role ----------------------------------------------------------------------
+
+ROLES = {   # requirements file -> the project files of that role
+    "denoiser.txt": sorted(RELEASE_MODULES | {"metrics"}),
+    "renderer.txt": ["renderer", "renderer.backend", "renderer.integrator", "renderer.scenes", "renderer.render",
+                     "renderer.dataset", "renderer.contact_sheet", "renderer.__main__"],
+    "comparison.txt": ["demo", "reports.compare", "reports.stability", "reports.plot_training",
+                       "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training"],
+}
+EXCLUDED = {"denoiser.txt": {"mitsuba", "drjit", "matplotlib", "pyoidn", "pytest"},
+            "renderer.txt": {"tensorflow", "keras", "pyoidn", "pytest"}}
+
+
+def requirement_names(path: str) -> set[str]:
+    """Distribution names a requirements file asks for, through its -r includes (normalised)."""
+    names = set()
+    for line in open(path):
+        line = line.split("#")[0].strip()
+        if line.startswith("-r"):
+            names |= requirement_names(os.path.join(os.path.dirname(path), line[2:].strip()))
+        elif line and not line.startswith("-"):
+            names.add(normalise(line.split("==")[0]))
+    return names
+
+
+def normalise(distribution: str) -> str:
+    return distribution.lower().replace("_", "-")
+
+
+def external_imports(path: str, module_level_only: bool = False) -> set[str]:
+    """Top-level names of the non-standard, non-project modules a file imports."""
+    import sys
+
+    tree = ast.parse(open(path).read())
+    nodes = tree.body if module_level_only else ast.walk(tree)
+    names = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            names |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    project = {name.split(".")[0] for name in project_modules()} | {"conftest", "helpers"}
+    return {n for n in names if n not in sys.stdlib_module_names and n not in project}
+
+
+def distributions_needed(role_modules: list[str], modules: dict[str, str]) -> dict[str, set[str]]:
+    """distribution -> the files that import it: every import of the role's own files, and the
+    module-level imports of the project modules they reach (their lazy imports serve other roles)."""
+    import importlib.metadata
+
+    by_import = importlib.metadata.packages_distributions()
+    needed: dict[str, set[str]] = {}
+    seen, queue = set(), [(m, False) for m in role_modules]
+    while queue:
+        name, reached = queue.pop()
+        if (name, reached) in seen:
+            continue
+        seen.add((name, reached))
+        path = modules[name]
+        for module in external_imports(path, module_level_only=reached):
+            for distribution in by_import.get(module, [module]):
+                needed.setdefault(normalise(distribution), set()).add(os.path.relpath(path, ROOT))
+        children = imports_of(path, modules, module_level_only=reached) - {name}
+        queue += [(child, child not in role_modules) for child in children]
+    return needed
+
+
+@pytest.mark.parametrize("role", sorted(ROLES))
+def test_each_role_imports_only_what_its_requirements_name(role):
+    modules = project_modules()
+    requirements = requirement_names(os.path.join(ROOT, "requirements", role))
+    needed = distributions_needed(ROLES[role], modules)
+    missing = {d: sorted(files) for d, files in needed.items() if d not in requirements}
+    assert not missing, f"requirements/{role} lacks {missing}"
+    assert not requirements & EXCLUDED.get(role, set()), requirements & EXCLUDED[role]
+
+
+def test_the_tests_role_has_everything_the_tests_import():
+    requirements = requirement_names(os.path.join(ROOT, "requirements", "tests.txt"))
+    import importlib.metadata
+
+    by_import = importlib.metadata.packages_distributions()
+    tests = os.path.join(ROOT, "tests")
+    for name in os.listdir(tests):
+        if name.endswith(".py"):
+            for module in external_imports(os.path.join(tests, name)):
+                assert {normalise(d) for d in by_import.get(module, [module])} & requirements, (name, module)
+    assert requirement_names(os.path.join(ROOT, "requirements.txt")) == requirements
+
+
+def test_every_requirement_is_pinned_and_the_role_check_can_fail(tmp_path):
+    pins = {}
+    for line in open(os.path.join(ROOT, "requirements", "constraints.txt")):
+        line = line.split("#")[0].strip()
+        if line:
+            name, _, version = line.partition("==")
+            pins[normalise(name)] = version
+    for role in ("denoiser.txt", "renderer.txt", "comparison.txt", "tests.txt"):
+        path = os.path.join(ROOT, "requirements", role)
+        assert "-c constraints.txt" in open(path).read(), role
+        unpinned = {n for n in requirement_names(path) if not pins.get(n)}
+        assert not unpinned, (role, unpinned)
+    # a denoiser module that imported matplotlib would be found, also in a lazy import
+    fake = tmp_path / "fake.py"
+    fake.write_text("import numpy\n\ndef plot():\n    import matplotlib.pyplot\n")
+    needed = distributions_needed(["fake"], {"fake": str(fake)})
+    assert {"matplotlib", "numpy"} <= set(needed)
+    assert "matplotlib" not in requirement_names(os.path.join(ROOT, "requirements", "denoiser.txt"))
