@@ -252,6 +252,8 @@ class Trainer:
                         tf.summary.scalar("loss/final", mean[2])
                         tf.summary.scalar("speed/patches_per_second", rate)
                         tf.summary.scalar("speed/data_wait_fraction", wait / max(wait + compute, 1e-9))
+                        # training seconds so far (across resumed calls): curves against time
+                        tf.summary.scalar("time/train_seconds", float(self.seconds.numpy()))
                     bar.set_postfix_str(f"phase {1 if step <= config.numIterations else 2} loss d={mean[0]:.4f} "
                                         f"s={mean[1]:.4f} f={mean[2]:.4f} {rate:.1f} patches/s "
                                         f"data wait {100 * wait / max(wait + compute, 1e-9):.1f}%")

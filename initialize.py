@@ -79,7 +79,9 @@ class Command:
 
     def parse(self, argv: list[str]) -> list[str]:
         """Parse argv (argv[0] is the program); returns the arguments that are not flags.
-        Raises UsageError with absl's one-line description of a bad flag."""
+        Raises UsageError with absl's one-line description of a bad flag. Every parse starts from
+        the defaults: a command run twice in one process does not keep the first run's flags."""
+        self.flags.unparse_flags()
         try:
             return self.flags(argv)[1:]
         except flags.Error as e:
@@ -179,6 +181,9 @@ _define("integer", "kernelSize", 5, "Side of every convolution kernel.")
 _define("enum", "precision", "auto", list(PRECISIONS),
         "Keras dtype policy of the convolutions (softmax and kernel application stay float32); auto: "
         "mixed_bfloat16 on a GPU or a CPU with AMX or AVX512-BF16, float32 elsewhere (resolve_precision).")
+_define("enum", "logitsPrecision", "compute", ["compute", "float32"],
+        "dtype of the last layer (the kernel logits or DPCN colour): the compute dtype of --precision, "
+        "or float32 also under mixed_bfloat16.")
 
 # --- Training ----------------------------------------------------------------------------------
 _define("enum", "errorFunc", "L1", ["L1", "L2", "relL2"], "Loss function.")
@@ -196,6 +201,8 @@ _define("string", "checkpointDir", "runs/kpcn", "Training run folder: checkpoint
 _define("integer", "numIterations", 20000, "Steps of the first phase (each network on its own loss).")
 _define("integer", "fineTuneIterations", 2000, "Steps of the second phase (both networks on the final loss).")
 _define("integer", "shuffleBuffer", 1000, "Patches in the tf.data shuffle buffer.")
+_define("integer", "interleaveShards", 0, "Shards read at once, record by record (0: all of them); "
+        "1 reads them one after another, the order of the first pipeline.", lower_bound=0)
 _define("integer", "summaryEvery", 50, "Steps between TensorBoard scalars.")
 _define("integer", "checkpointEvery", 500, "Steps between checkpoints.")
 _define("integer", "validationEvery", 1000, "Steps between validation passes (with --validationDir).")
@@ -250,6 +257,7 @@ class Config:
     numKernels: int
     kernelSize: int
     precision: str
+    logitsPrecision: str
     errorFunc: str
     learningRate: float
     fineTuneLearningRate: float
@@ -261,6 +269,7 @@ class Config:
     numIterations: int
     fineTuneIterations: int
     shuffleBuffer: int
+    interleaveShards: int
     summaryEvery: int
     checkpointEvery: int
     validationEvery: int

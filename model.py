@@ -34,7 +34,8 @@ def FeedForward(config: Config, name: str) -> keras.Model:
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
     reproducible) and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
-    compute dtype (bfloat16 under mixed_bfloat16, whose variables stay float32).
+    compute dtype (bfloat16 under mixed_bfloat16, whose variables stay float32), or float32 with
+    config.logitsPrecision = 'float32'.
     """
     policy = keras.mixed_precision.dtype_policy()
     inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
@@ -43,13 +44,16 @@ def FeedForward(config: Config, name: str) -> keras.Model:
     network_seed = zlib.crc32(f"{config.seed}/{name}".encode()) & 0x7FFFFFF
     for index, width in enumerate(widths):
         last = index == len(widths) - 1
+        # The last layer in float32 when asked (--logitsPrecision=float32): bfloat16 logits of
+        # |z| ~ 30-100 are rounded to steps of 0.25-0.5, a 13-28% error on each kernel weight.
+        dtype = "float32" if last and config.logitsPrecision == "float32" else policy
         x = keras.layers.Conv2D(width, config.kernelSize, padding="same",
                                 activation=None if last else "relu",
                                 kernel_initializer=keras.initializers.GlorotUniform(seed=network_seed + index),
                                 bias_initializer="zeros",
-                                dtype=policy, name=f"{name}_conv{index + 1}")(x)
-    # The logits stay in the compute dtype (bfloat16 under mixed precision): ApplyKernel widens
-    # them to float32 inside its softmax, which saves a float32 copy of 441 channels.
+                                dtype=dtype, name=f"{name}_conv{index + 1}")(x)
+    # Otherwise the logits stay in the compute dtype (bfloat16 under mixed precision): ApplyKernel
+    # widens them to float32 inside its softmax, which saves a float32 copy of 441 channels.
     return keras.Model(inputs, x, name=name)
 
 

@@ -548,7 +548,8 @@ def sample_patches(data: dict[str, np.ndarray], noisy_layers: dict[str, np.ndarr
     chosen = rng.choice(pdf.size, size=count, replace=False, p=pdf.ravel())
     margin = (k - 1) // 2
     patches, black = [], 0
-    for index in np.sort(chosen):
+    # In the generator's order, not raster order: neighbouring records are not neighbouring patches.
+    for index in chosen:
         y, x = divmod(int(index), pdf.shape[1])
         window = (slice(y, y + p), slice(x, x + p))
         inner = (slice(y + margin, y + p - margin), slice(x + margin, x + p - margin))
@@ -767,20 +768,34 @@ def check_record_files(files: list[str]) -> None:
 
 
 def InputExr(recordsDir: str, config, dataName: str | None = None, training: bool = True,
-             batchSize: int | None = None, shuffleBuffer: int = 1000):
+             batchSize: int | None = None, shuffleBuffer: int = 1000, interleaveShards: int | None = None):
     """tf.data pipeline of patch batches (the release's InputExr).
 
-    Order: read (GZIP shards) -> parse (AddDataExr) -> shuffle -> batch -> prefetch. Training
-    data repeats forever, reshuffled each epoch from config.seed, so the sequence of batches is
-    a function of the seed alone (a resumed run skips the batches it has seen). Returns
-    (dataset, sidecar).
+    Training: shard files in a new random order every epoch -> interleaved record by record over
+    `interleaveShards` shards at a time (0: all; default config.interleaveShards) -> parse
+    (AddDataExr) -> shuffle buffer -> batch -> prefetch, repeating forever. Shards hold whole
+    frames (framesPerShard), so reading them one after another gave batches from a handful of
+    frames that drifted through the data set once per epoch; interleaving all of them makes the
+    shuffle buffer hold patches of as many frames as there are shards. Every random choice is
+    seeded from config.seed, so the sequence of batches is a function of the seed alone (a
+    resumed run skips the batches it has seen). Validation: the shards in order, once.
+    Returns (dataset, sidecar).
     """
     tf = _tf()
     files, sidecar = record_files(recordsDir, dataName or config.dataName, config)
-    dataset = tf.data.TFRecordDataset(files, compression_type="GZIP", num_parallel_reads=1)
+    if training:
+        cycle = interleaveShards if interleaveShards is not None else config.interleaveShards
+        cycle = min(cycle or len(files), len(files))
+        order = tf.data.Dataset.from_tensor_slices(files)
+        order = order.shuffle(len(files), seed=config.seed, reshuffle_each_iteration=True).repeat()
+        dataset = order.interleave(lambda f: tf.data.TFRecordDataset(f, compression_type="GZIP"),
+                                   cycle_length=cycle, block_length=1, num_parallel_calls=tf.data.AUTOTUNE,
+                                   deterministic=True)
+    else:
+        dataset = tf.data.TFRecordDataset(files, compression_type="GZIP", num_parallel_reads=1)
     dataset = dataset.map(lambda r: AddDataExr(r, config), num_parallel_calls=tf.data.AUTOTUNE,
                           deterministic=True)
     if training:
-        dataset = dataset.shuffle(shuffleBuffer, seed=config.seed, reshuffle_each_iteration=True).repeat()
+        dataset = dataset.shuffle(shuffleBuffer, seed=config.seed + 1)
     dataset = dataset.batch(batchSize or config.trainBatchSize, drop_remainder=training)
     return dataset.prefetch(tf.data.AUTOTUNE), sidecar

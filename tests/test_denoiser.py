@@ -125,6 +125,32 @@ def test_records_round_trip_to_the_frame_features(records, tmp_path):
     assert seen == sidecar["counts"]["patches"] == sum(f["kept"] for f in frames.values())
 
 
+def frames_of_batches(dataset, batches):
+    return [sorted(set(int(f) for f in batch["frame"].numpy())) for batch in dataset.take(batches)]
+
+
+def test_training_batches_mix_frames_and_keep_their_seeded_order(tmp_path):
+    write_frames(tmp_path, count=6)
+    config = tiny_config(tmp_path, numPatchSamples=8, trainBatchSize=4)
+    U.GenerateTrainingData(config, framesPerShard=1, progress=False)   # a shard per frame, as frames are written
+    # positions of each frame are written in the generator's order, not sorted (raster) order
+    single, _ = U.InputExr(config.outputDir, config, training=False, batchSize=100)
+    batch = next(iter(single))
+    first = batch["position"].numpy()[batch["frame"].numpy() == int(batch["frame"][0])]
+    assert list(map(tuple, first)) != sorted(map(tuple, first))
+
+    mixed, _ = U.InputExr(config.outputDir, config, shuffleBuffer=4)
+    frames = frames_of_batches(mixed, 3)
+    assert len(set().union(*map(set, frames))) >= 5, frames   # 12 patches of 5 or 6 of the 6 frames
+    in_order, _ = U.InputExr(config.outputDir, config, shuffleBuffer=4, interleaveShards=1)
+    assert len(set().union(*map(set, frames_of_batches(in_order, 3)))) <= 3   # shard after shard: 2 or 3
+    # a new pipeline of the same seed gives the same batches (what a resumed run relies on), another seed others
+    def first_batches(seed):
+        dataset, _ = U.InputExr(config.outputDir, config.replace(seed=seed), shuffleBuffer=4)
+        return [(b["frame"].numpy().tolist(), b["position"].numpy().tolist()) for b in dataset.take(12)]
+    assert first_batches(0) == first_batches(0) != first_batches(7)
+
+
 def test_reader_refuses_records_of_other_settings(records):
     for change in (dict(patchSize=15), dict(specularVarianceMode="delta"), dict(reconPatchSize=3)):
         with pytest.raises(U.RecordsError, match=r"TrainData\.json: the records were made with other settings"):

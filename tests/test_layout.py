@@ -13,7 +13,7 @@ from utilities import KpcnError
 RELEASE_MODULES = {"initialize", "utilities", "model", "denoiser", "weighted_average"}
 PACKAGES = ("renderer", "reports", "benchmarks")
 COMMAND_MODULES = ["denoiser", "demo", "renderer.render", "renderer.dataset", "renderer.contact_sheet",
-                   "reports.compare", "reports.stability", "reports.plot_training",
+                   "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
                    "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training"]
 
 
@@ -126,6 +126,14 @@ def test_project_errors_are_one_line_and_status_1_and_bugs_keep_their_traceback(
         make_command().run(bug, ["prog"])
 
 
+def test_a_second_run_in_one_process_starts_from_the_defaults(capsys):
+    command, seen = make_command(), []
+    assert command.run(lambda c, a: 0, ["prog", "--help"]) == 0
+    assert command.run(lambda c, a: seen.append((c.size, c.kind)), ["prog", "--size=5", "--kind=b"]) == 0
+    assert command.run(lambda c, a: seen.append((c.size, c.kind)), ["prog"]) == 0
+    assert seen == [(5, "b"), (3, "a")]   # neither --help nor the earlier values stay
+
+
 def test_flags_of_one_command_are_not_anothers():
     # --outputDir means records for denoiser.py and a dataset folder for the renderer
     from renderer import dataset
@@ -140,7 +148,7 @@ ROLES = {   # requirements file -> the project files of that role
     "denoiser.txt": sorted(RELEASE_MODULES | {"metrics"}),
     "renderer.txt": ["renderer", "renderer.backend", "renderer.integrator", "renderer.scenes", "renderer.render",
                      "renderer.dataset", "renderer.contact_sheet", "renderer.__main__"],
-    "comparison.txt": ["demo", "reports.compare", "reports.stability", "reports.plot_training",
+    "comparison.txt": ["demo", "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
                        "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training"],
 }
 EXCLUDED = {"denoiser.txt": {"mitsuba", "drjit", "matplotlib", "pyoidn", "pytest"},
@@ -175,7 +183,8 @@ def external_imports(path: str, module_level_only: bool = False) -> set[str]:
             names |= {alias.name.split(".")[0] for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module.split(".")[0])
-    project = {name.split(".")[0] for name in project_modules()} | {"conftest", "helpers"}
+    tests = {n[:-3] for n in os.listdir(os.path.join(ROOT, "tests")) if n.endswith(".py")}
+    project = {name.split(".")[0] for name in project_modules()} | tests
     return {n for n in names if n not in sys.stdlib_module_names and n not in project}
 
 

@@ -122,6 +122,25 @@ def test_bfloat16_agrees_with_float32():
     assert np.abs(out16["final"].numpy() - out32["final"].numpy()).max() > 0
 
 
+def test_float32_logits_under_mixed_precision():
+    keras.utils.set_random_seed(0)
+    data = batch_from_layers([random_layers(21, 19, seed=4)], mode="delta")
+    mixed = M.Denoiser(Config.defaults(**{**TINY, "precision": "mixed_bfloat16"}))
+    wide = M.Denoiser(Config.defaults(**{**TINY, "precision": "mixed_bfloat16", "logitsPrecision": "float32"}))
+    mixed(data), wide(data)
+    wide.set_weights(mixed.get_weights())   # the same variables: weights load either way
+    for network in (wide.diffuseNetwork, wide.specularNetwork):
+        assert network.layers[-1].compute_dtype == "float32" and network.layers[-2].compute_dtype == "bfloat16"
+    assert mixed.diffuseNetwork.layers[-1].compute_dtype == "bfloat16"
+    logits = wide.diffuseNetwork(data["diffInput"])
+    assert logits.dtype == tf.float32
+    # float32 logits are not on the bfloat16 grid (8 significant bits)
+    values = logits.numpy().ravel()
+    assert np.any(values != values.astype(tf.bfloat16.as_numpy_dtype).astype(np.float32))
+    assert np.all(mixed.diffuseNetwork(data["diffInput"]).numpy().astype(np.float32)
+                  == mixed.diffuseNetwork(data["diffInput"]).numpy().astype(tf.bfloat16.as_numpy_dtype).astype(np.float32))
+
+
 def test_extreme_logits_and_colours_give_finite_output():
     k = 5
     logits = np.zeros((1, 9, 9, k * k), np.float32)

@@ -1,0 +1,274 @@
+"""Experiments: named configurations of the real training code, trained at an equal budget.
+
+    python -m reports.experiments [--configs=base,dpcn] [--steps=1000] [--maxSeconds=3600]
+    python -m reports.experiments --reportOnly        (tables and plots from the runs so far)
+
+Each configuration is the base (the denoiser's defaults) plus overrides of its flags. Every one is
+trained with phase 1 of the schedule only (each network on its own loss) for the same number of
+steps, from the same seeds, on records of the same frames, and validated on the same patches every
+`validationEvery` steps. A configuration that changes how records are made (the specular variance
+mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
+beside the others (data/records-<name>). Runs live in runsDir/<name> and resume like any training
+run; a complete one is not redone. Writes into --output:
+  runs.csv     config, network, step, seconds, train loss, validation L1 of the network and of its
+               noisy input, validation relMSE of the final image (one row per network and validation)
+  curves.png   the validation metrics against steps and against training seconds
+  results.md   the final figures of each configuration and the CPUs they ran on
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import platform
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+from initialize import Command, Config, cpu_flags  # noqa: E402
+from utilities import KpcnError, atomic_output, make_folder, write_text_atomic  # noqa: E402
+
+# name -> (question it answers, flag overrides). Suspects (a)-(f) and the paper's claims (issue 15).
+CONFIGURATIONS: dict[str, tuple[str, dict]] = {
+    "base": ("the defaults", {}),
+    "float32-logits": ("(a) do bfloat16 kernel logits hurt?", {"logitsPrecision": "float32"}),
+    "frame-order": ("(b) reading shards one after another (the first pipeline's order)", {"interleaveShards": 1}),
+    "lr-1e-5": ("(c) the paper's learning rate", {"learningRate": 1e-5}),
+    "lr-3e-4": ("(c) a larger learning rate", {"learningRate": 3e-4}),
+    "delta-variance": ("(d) first-order specular variance instead of the paper's", {"specularVarianceMode": "delta"}),
+    "dpcn": ("claim: kernel prediction converges faster and more stably than direct prediction", {"model": "DPCN"}),
+    "kernel-11": ("claim: the kernel size (k = 11)", {"reconPatchSize": 11}),
+    "kernel-5": ("claim: the kernel size (k = 5)", {"reconPatchSize": 5}),
+}
+DEFAULT_CONFIGS = "base,float32-logits,frame-order,lr-1e-5,delta-variance,dpcn"
+# Flags that change the records themselves (utilities.WRITER_CONFIG_KEYS less the sampling ones,
+# which experiments do not vary): a configuration changing one gets record sets of its own.
+RECORD_KEYS = ("patchSize", "reconPatchSize", "specularVarianceMode")
+NETWORKS = ("diffuse", "specular")
+CSV_COLUMNS = ("config", "network", "step", "seconds", "train_loss", "validation_L1", "noisy_input_L1",
+               "validation_relMSE")
+
+COMMAND = Command("python -m reports.experiments", __doc__)
+COMMAND.flag("list", "configs", DEFAULT_CONFIGS, f"Configurations to train, of: {', '.join(CONFIGURATIONS)}.")
+COMMAND.flag("integer", "steps", 1000, "Steps (batches of trainBatchSize patches) per configuration.", lower_bound=1)
+COMMAND.flag("integer", "validationEvery", 100, "Validate every this many steps.", lower_bound=1)
+COMMAND.flag("integer", "maxSeconds", 0, "Stop after this many seconds in all (0: no limit); the same command "
+             "resumes.", lower_bound=0)
+COMMAND.flag("string", "trainDir", "data/train", "Buffer files of training (input/, gt/), for new record sets.")
+COMMAND.flag("string", "testDir", "data/test", "Buffer files of validation (input/, gt/), for new record sets.")
+COMMAND.flag("string", "recordsDir", "data/records", "Training records of the base settings (make records).")
+COMMAND.flag("string", "validationDir", "data/val_records", "Validation records of the base settings.")
+COMMAND.flag("string", "runsDir", "runs/experiments", "Folder of the runs, one per configuration.")
+COMMAND.flag("string", "output", "docs/experiments", "Folder of runs.csv, curves.png and results.md.")
+COMMAND.flag("list", "base", [], "Overrides of the base for every configuration, as flag=value pairs "
+             "(e.g. numKernels=50 to screen with a narrower network on a CPU without AMX).")
+COMMAND.flag("boolean", "reportOnly", False, "Only write the report from the runs so far.")
+
+
+def cpu_description() -> str:
+    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed)."""
+    model = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    flags = cpu_flags()
+    extras = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX512-BF16", "avx512_bf16")) if flag in flags]
+    return f"{model}, {os.cpu_count()} cores" + (f", {' and '.join(extras)}" if extras else ", no AMX")
+
+
+def configuration(name: str, command) -> Config:
+    """The resolved config of one experiment: the defaults, the experiment's overrides, and the
+    budget and folders of this runner."""
+    if name not in CONFIGURATIONS:
+        raise KpcnError(f"--configs: unknown configuration '{name}' (known: {', '.join(CONFIGURATIONS)})")
+    overrides = base_overrides(command.base) | CONFIGURATIONS[name][1]
+    records, validation = record_dirs(name, command)
+    return Config.defaults(**overrides, numIterations=command.steps, fineTuneIterations=0,
+                           validationEvery=command.validationEvery, summaryEvery=min(25, command.validationEvery),
+                           checkpointEvery=command.validationEvery, outputDir=records, validationDir=validation,
+                           checkpointDir=os.path.join(command.runsDir, name))
+
+
+def base_overrides(pairs: list[str]) -> dict:
+    """--base's flag=value pairs, each value parsed as the type of the flag's default."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    defaults = Config.defaults()
+    overrides = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        if key not in fields or not value:
+            raise KpcnError(f"--base: '{pair}' is not flag=value of a denoiser flag")
+        kind = type(getattr(defaults, key))
+        overrides[key] = value.lower() in ("1", "true") if kind is bool else kind(value) if kind is not type(None) else value
+    return overrides
+
+
+def record_dirs(name: str, command) -> tuple[str, str]:
+    """Training and validation record folders of a configuration: the base ones, or its own when
+    it changes how records are made."""
+    if not set(CONFIGURATIONS[name][1]) & set(RECORD_KEYS):
+        return command.recordsDir, command.validationDir
+    return f"{command.recordsDir}-{name}", f"{command.validationDir}-{name}"
+
+
+def ensure_records(config: Config, command) -> None:
+    """Make the record sets of a configuration that needs its own (resumable, like --mode=data)."""
+    import utilities
+
+    for folder, source, samples in ((config.outputDir, command.trainDir, config.numPatchSamples),
+                                    (config.validationDir, command.testDir, 4)):   # as `make records`
+        data = config.replace(outputDir=folder, inputDir=os.path.join(source, "input"),
+                              gtDir=os.path.join(source, "gt"), numPatchSamples=samples)
+        # resumable and quick when complete: only frames not yet in a shard are read
+        utilities.GenerateTrainingData(data, framesPerShard=data.framesPerShard)
+
+
+def run(name: str, command, seconds_left: float | None) -> bool:
+    """Train one configuration to its budget (or until seconds_left). True when it is complete."""
+    import denoiser
+
+    config = configuration(name, command)
+    summary_path = os.path.join(config.checkpointDir, "training.json")
+    if os.path.exists(summary_path) and json.load(open(summary_path)).get("complete"):
+        return True
+    if seconds_left is not None:
+        config = config.replace(maxTrainSeconds=max(1, int(seconds_left)))
+    if config.outputDir != command.recordsDir:
+        ensure_records(config, command)
+    print(f"== {name}: {CONFIGURATIONS[name][0]}", flush=True)
+    summary = denoiser.train(config)
+    hardware = os.path.join(config.checkpointDir, "hardware.jsonl")
+    with open(hardware, "a") as f:   # one line per call: which CPU trained which steps
+        f.write(json.dumps({"cpu": cpu_description(), "steps": summary["steps"], "seconds": summary["seconds"]}) + "\n")
+    return bool(summary["complete"])
+
+
+# --- the report ---------------------------------------------------------------------------------
+
+def rows_of_run(name: str, run_dir: str) -> list[dict]:
+    """runs.csv rows of one run, from its TensorBoard logs (the last value of a step wins, as a
+    resumed run rewrites the steps after its checkpoint)."""
+    from reports.plot_training import read_scalars
+
+    log_dir = os.path.join(run_dir, "logs")
+    if not os.path.isdir(log_dir):
+        return []
+    scalars = {tag: dict(points) for tag, points in read_scalars(log_dir).items()}
+    seconds = sorted(scalars.get("time/train_seconds", {}).items())
+    rows = []
+    for step, relmse in sorted(scalars.get("validation/relMSE", {}).items()):
+        # seconds at the step: the time logged at the last summary at or before it
+        elapsed = max((s for t, s in seconds if t <= step), default=float("nan"))
+        for network in NETWORKS:
+            rows.append({"config": name, "network": network, "step": step, "seconds": round(elapsed, 1),
+                         "train_loss": scalars.get(f"loss/{network}", {}).get(step, float("nan")),
+                         "validation_L1": scalars[f"validation/{network}_L1"][step],
+                         "noisy_input_L1": scalars[f"validation/{network}_L1_noisy_input"][step],
+                         "validation_relMSE": relmse})
+    return rows
+
+
+def write_report(names: list[str], command) -> list[dict]:
+    make_folder(command.output)
+    rows = [row for name in names for row in rows_of_run(name, os.path.join(command.runsDir, name))]
+    text = io.StringIO()
+    writer = csv.DictWriter(text, CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(os.path.join(command.output, "runs.csv"), text.getvalue())
+    if rows:
+        plot(rows, os.path.join(command.output, "curves.png"))
+    write_text_atomic(os.path.join(command.output, "results.md"), results_table(rows, names, command))
+    return rows
+
+
+def plot(rows: list[dict], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(row["config"] for row in rows))
+    metrics = [("validation_L1", "diffuse", "diffuse network: validation L1"),
+               ("validation_L1", "specular", "specular network: validation L1"),
+               ("validation_relMSE", "diffuse", "final image: validation relMSE")]
+    figure, axes = plt.subplots(2, 3, figsize=(17, 8))
+    for column, (metric, network, title) in enumerate(metrics):
+        for row_index, x_key in enumerate(("step", "seconds")):
+            ax = axes[row_index][column]
+            for name in names:
+                points = [(r[x_key], r[metric]) for r in rows if r["config"] == name and r["network"] == network]
+                if points:
+                    ax.semilogy(*zip(*points), "o-", markersize=3, label=name)
+            if metric == "validation_L1":   # what an identity kernel scores: the noisy input
+                noisy = [(r[x_key], r["noisy_input_L1"]) for r in rows if r["network"] == network
+                         and r["config"] == names[0]]
+                ax.semilogy(*zip(*noisy), "k--", linewidth=0.8, label="noisy input")
+            ax.set_xlabel("step (batch of 5 patches)" if x_key == "step" else "training seconds")
+            ax.set_title(title)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=7)
+    figure.tight_layout()
+    with atomic_output(path, ".tmp.png") as tmp:
+        figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+
+
+def results_table(rows: list[dict], names: list[str], command) -> str:
+    lines = ["# Experiments at an equal budget", "",
+             f"Phase 1 only, {command.steps} steps of {Config.defaults().trainBatchSize} patches per configuration, "
+             "the same seeds and validation patches (`python -m reports.experiments`). Validation L1 of each "
+             "network in its own space (the noisy input's in brackets: what an identity kernel scores) and "
+             "relMSE of the final image, at the last validation; the best value of the run in the last column.", "",
+             "| config | question | steps | seconds | diffuse L1 (noisy) | specular L1 (noisy) | relMSE | best relMSE |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name in names:
+        mine = [r for r in rows if r["config"] == name]
+        if not mine:
+            lines.append(f"| {name} | {CONFIGURATIONS[name][0]} | not run | | | | | |")
+            continue
+        last = max(r["step"] for r in mine)
+        at = {r["network"]: r for r in mine if r["step"] == last}
+        best = min(r["validation_relMSE"] for r in mine)
+        lines.append(f"| {name} | {CONFIGURATIONS[name][0]} | {last} | {at['diffuse']['seconds']:.0f} | "
+                     f"{at['diffuse']['validation_L1']:.4f} ({at['diffuse']['noisy_input_L1']:.4f}) | "
+                     f"{at['specular']['validation_L1']:.4f} ({at['specular']['noisy_input_L1']:.4f}) | "
+                     f"{at['diffuse']['validation_relMSE']:.4f} | {best:.4f} |")
+    lines += ["", "Hardware (per training call):", ""]
+    for name in names:
+        path = os.path.join(command.runsDir, name, "hardware.jsonl")
+        if os.path.exists(path):
+            calls = [json.loads(line) for line in open(path) if line.strip()]
+            cpus = sorted({c["cpu"] for c in calls})
+            lines.append(f"- {name}: {'; '.join(cpus)} ({len(calls)} call(s))")
+    return "\n".join(lines) + "\n"
+
+
+def main(command: Command, arguments: list[str]) -> int:
+    if arguments:
+        raise KpcnError(f"unexpected arguments {arguments}")
+    names = [n.strip() for n in command.configs if n.strip()]
+    for name in names:
+        configuration(name, command)   # unknown names fail before anything runs
+    if not command.reportOnly:
+        import time
+
+        start = time.monotonic()
+        for name in names:
+            left = None if not command.maxSeconds else command.maxSeconds - (time.monotonic() - start)
+            if left is not None and left <= 0:
+                print("time limit reached; the same command resumes", flush=True)
+                break
+            run(name, command, left)
+    rows = write_report(names, command)
+    print(f"{command.output}: {len(rows)} rows of {len(names)} configurations")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(COMMAND.run(main, sys.argv))

@@ -1,0 +1,73 @@
+"""The experiment runner: configurations of the real training code at an equal budget, resumable."""
+
+import csv
+import json
+import os
+
+import pytest
+
+import denoiser
+import utilities as U
+from reports import experiments
+from test_denoiser import TINY, tiny_config, write_frames
+
+TINY_BASE = [f"{k}={v}" for k, v in TINY.items() if k not in ("validationEvery", "checkpointEvery", "summaryEvery")]
+
+
+@pytest.fixture
+def data(tmp_path):
+    for name in ("train", "test"):
+        write_frames(tmp_path / name, count=2, seed=0 if name == "train" else 10)
+    config = tiny_config(tmp_path)
+    U.GenerateTrainingData(config.replace(inputDir=f"{tmp_path}/train/input", gtDir=f"{tmp_path}/train/gt",
+                                          outputDir=f"{tmp_path}/records"), progress=False)
+    U.GenerateTrainingData(config.replace(inputDir=f"{tmp_path}/test/input", gtDir=f"{tmp_path}/test/gt",
+                                          outputDir=f"{tmp_path}/val", numPatchSamples=4), progress=False)
+    return tmp_path
+
+
+def run_experiments(tmp_path, *flags):
+    argv = ["experiments", "--configs=base,delta-variance", "--steps=4", "--validationEvery=2",
+            f"--base={','.join(TINY_BASE)}", f"--trainDir={tmp_path}/train", f"--testDir={tmp_path}/test",
+            f"--recordsDir={tmp_path}/records", f"--validationDir={tmp_path}/val", f"--runsDir={tmp_path}/runs",
+            f"--output={tmp_path}/report", *flags]
+    return experiments.COMMAND.run(experiments.main, argv)
+
+
+def test_configurations_train_alike_and_are_reported(data, monkeypatch):
+    assert run_experiments(data) == 0
+    rows = list(csv.DictReader(open(data / "report" / "runs.csv")))
+    assert tuple(rows[0]) == experiments.CSV_COLUMNS
+    assert {(r["config"], r["network"], int(r["step"])) for r in rows} == {
+        (c, n, s) for c in ("base", "delta-variance") for n in ("diffuse", "specular") for s in (2, 4)}
+    for row in rows:
+        assert float(row["validation_L1"]) > 0 and float(row["noisy_input_L1"]) > 0
+        assert float(row["seconds"]) > 0 and float(row["train_loss"]) > 0
+    # every configuration is the tiny base, trained for the budget, only what it names differs
+    for name, mode in (("base", "paper"), ("delta-variance", "delta")):
+        config = json.load(open(data / "runs" / name / "config.json"))["flags"]
+        assert config["numKernels"] == 8 and config["numIterations"] == 4 and config["fineTuneIterations"] == 0
+        assert config["specularVarianceMode"] == mode
+    # a configuration that changes the records gets its own, of the same frames, made with its settings
+    sidecar = json.load(open(data / "records-delta-variance" / "TrainData.json"))
+    assert sidecar["config"]["specularVarianceMode"] == "delta" and sidecar["counts"]["frames"] == 2
+    assert json.load(open(data / "val-delta-variance" / "TrainData.json"))["config"]["numPatchSamples"] == 4
+    # the validation inputs are the same patches: the noisy input's diffuse L1 is the same in both
+    noisy = {r["config"]: r["noisy_input_L1"] for r in rows if r["network"] == "diffuse"}
+    assert noisy["base"] == noisy["delta-variance"]
+    table = open(data / "report" / "results.md").read()
+    assert "| base | the defaults | 4 |" in table and "delta-variance" in table and "cores" in table
+    assert os.path.getsize(data / "report" / "curves.png") > 10_000
+
+    # complete runs are not trained again
+    monkeypatch.setattr(denoiser, "train", lambda *a, **k: pytest.fail("a complete run was trained again"))
+    assert run_experiments(data) == 0
+    assert list(csv.DictReader(open(data / "report" / "runs.csv"))) == rows
+
+
+def test_unknown_configuration_or_base_flag_is_one_line(data, capsys):
+    assert run_experiments(data, "--configs=base,nonsense") == 1
+    assert "unknown configuration 'nonsense'" in capsys.readouterr().err
+    assert run_experiments(data, "--base=numKernelz=3") == 1
+    assert "numKernelz=3" in capsys.readouterr().err
+    assert not os.path.exists(data / "runs")
