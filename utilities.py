@@ -167,6 +167,26 @@ def _channel_candidates(layer: str) -> list[tuple[str, ...]]:
     return candidates
 
 
+def read_exr_channels(path: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """(header, {full channel name: H x W array}) of an OpenEXR file, every part of a multi-part
+    file included (their channels by their full names). Raises BufferFileError naming the file
+    when it is missing or unreadable, or when channels differ in size (subsampled)."""
+    if not os.path.isfile(path):   # before OpenEXR, which also prints its own message for it
+        raise BufferFileError(f"{path}: no such file")
+    try:
+        exr = OpenEXR.File(path, separate_channels=True)
+        header, channels = dict(exr.header()), {}
+        for part in exr.parts:
+            channels.update({name: channel.pixels for name, channel in part.channels.items()})
+    except Exception as e:  # OpenEXR raises RuntimeError / OSError / others for bad files
+        raise BufferFileError(f"{path}: cannot be read as OpenEXR ({e})") from e
+    shapes = {np.shape(pixels) for pixels in channels.values()}
+    if len(shapes) > 1:
+        raise BufferFileError(f"{path}: channels have different sizes {sorted(shapes)} "
+                              "(subsampled channels are not supported)")
+    return header, channels
+
+
 def read_buffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) -> BufferFile:
     """Read a buffer file; every layer in `required` must be there, others are read when present.
 
@@ -175,19 +195,7 @@ def read_buffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) -
     Raises BufferFileError naming the file for an unreadable file, a missing layer or channels of
     different sizes.
     """
-    try:
-        exr = OpenEXR.File(path, separate_channels=True)
-        header = exr.header()
-        channels = {name: channel.pixels for name, channel in exr.channels().items()}
-    except Exception as e:  # OpenEXR raises RuntimeError / OSError / others for bad files
-        if not os.path.exists(path):
-            raise BufferFileError(f"{path}: no such buffer file") from e
-        raise BufferFileError(f"{path}: cannot be read as OpenEXR ({e})") from e
-
-    shapes = {name: np.shape(pixels) for name, pixels in channels.items()}
-    if len(set(shapes.values())) > 1:
-        raise BufferFileError(f"{path}: channels have different sizes {sorted(set(shapes.values()))} "
-                              "(subsampled channels are not supported)")
+    header, channels = read_exr_channels(path)
 
     layers: dict[str, np.ndarray] = {}
     nonfinite: dict[str, int] = {}

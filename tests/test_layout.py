@@ -11,9 +11,9 @@ from conftest import ROOT
 from utilities import KpcnError
 
 RELEASE_MODULES = {"initialize", "utilities", "model", "denoiser", "weighted_average"}
-PACKAGES = ("renderer", "reports", "benchmarks")
+PACKAGES = ("renderer", "converters", "reports", "benchmarks")
 COMMAND_MODULES = ["denoiser", "demo", "renderer.render", "renderer.dataset", "renderer.contact_sheet",
-                   "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
+                   "converters.convert", "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
                    "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training"]
 
 
@@ -145,7 +145,7 @@ def test_flags_of_one_command_are_not_anothers():
 # --- requirements by role ----------------------------------------------------------------------
 
 ROLES = {   # requirements file -> the project files of that role
-    "denoiser.txt": sorted(RELEASE_MODULES | {"metrics"}),
+    "denoiser.txt": sorted(RELEASE_MODULES | {"metrics", "converters", "converters.convert", "converters.sources"}),
     "renderer.txt": ["renderer", "renderer.backend", "renderer.integrator", "renderer.scenes", "renderer.render",
                      "renderer.dataset", "renderer.contact_sheet", "renderer.__main__"],
     "comparison.txt": ["demo", "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",

@@ -299,7 +299,7 @@ def test_make_network_inputs_zeroes_nonfinite_arrays(layers):
 
 
 def test_unreadable_files_name_the_file(tmp_path, layers):
-    with pytest.raises(U.BufferFileError, match="nothere.exr: no such buffer file"):
+    with pytest.raises(U.BufferFileError, match="nothere.exr: no such file"):
         U.read_buffers(str(tmp_path / "nothere.exr"))
     garbage = tmp_path / "garbage.exr"
     garbage.write_bytes(b"this is not an exr file" * 10)
