@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train train-continue results experiments clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train train-continue results experiments export clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -75,6 +75,10 @@ train: $(STAMP) native
 train-continue: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
 		--checkpointDir=runs/kpcn-continued --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS)
+
+# The shipped model as a TensorFlow SavedModel that loads without this repository (README).
+export: $(STAMP)
+	$(PY) denoiser.py --mode=export --precision=float32 --output=out/kpcn.savedmodel
 
 # Named configurations trained at an equal budget (issue 15): runs/experiments/, docs/experiments/.
 # Resumable (EXPERIMENT_FLAGS=--maxSeconds=N stops in time; the same command goes on).

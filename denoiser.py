@@ -6,6 +6,7 @@ r"""Training and whole-image evaluation (the release's denoiser.py).
     python denoiser.py --input=NOISY.exr --output=out/OUT.exr [--reference=REF.exr] \
         [--weights=runs/kpcn/model.weights.h5] [--tileSize=256]     (--mode=evaluate, the shipped model)
     python denoiser.py --input='renders/*.exr' --output=out/denoised/ [--reference=renders/gt/]
+    python denoiser.py --mode=export --output=out/kpcn.savedmodel [--weights=W] [--precision=float32]
 
 Training follows the paper: phase 1 trains the diffuse and specular networks each on its own loss
 (two Adam optimisers, `learningRate`), phase 2 fine-tunes both on the loss of the final image
@@ -388,7 +389,11 @@ def load_model(weights: str, precision: str | None = None) -> tuple[kpcn.Denoise
     """Rebuild the model from the config saved beside a weights file, then load the weights.
 
     precision: run in this dtype policy ('auto', 'float32', 'mixed_bfloat16') instead of the one
-    it was trained in (the variables are float32 either way)."""
+    it was trained in (the variables are float32 either way). `weights` may also be the folder of
+    a model exported with --mode=export (its precision is the one it was exported in)."""
+    if os.path.isdir(weights):
+        exported = ExportedDenoiser(weights)
+        return exported, exported.config
     config_path = config_path_for_weights(weights)
     if not os.path.exists(weights):
         raise WeightsError(f"{weights}: no such weights file")
@@ -438,8 +443,8 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
     tile_h, tile_w = min(tile, height), min(tile, width)
     rows, cols = math.ceil(height / tile_h), math.ceil(width / tile_w)
     scale = utilities.depth_scale(layers["depth"])
-    networks = {"diffuse": ("diffInput", denoiser.diffuseNetwork),
-                "specular": ("specInput", denoiser.specularNetwork)}
+    networks = {"diffuse": ("diffInput", _component_function(denoiser, "diffuse", config)),
+                "specular": ("specInput", _component_function(denoiser, "specular", config))}
     skipped = [name for name in networks if not np.any(np.nan_to_num(layers[name], nan=0, posinf=0, neginf=0))]
     out = {name: np.zeros((height, width, c), np.float32) for name in networks}
     albedo = np.zeros((height, width, c), np.float32)
@@ -457,10 +462,10 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
         albedo[y:y + h, x:x + w] = features["albedo"][1 + m:1 + m + h, 1 + m:1 + m + w]
         feature_seconds += time.perf_counter() - start
         start = time.perf_counter()
-        for name, (key, network) in networks.items():
+        for name, (key, component) in networks.items():
             if name in skipped:
                 continue
-            valid = _tile_function(network, config)(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
+            valid = component(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
             out[name][y:y + h, x:x + w] = valid[m - half:m - half + h, m - half:m - half + w]
         network_seconds += time.perf_counter() - start
     diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
@@ -491,6 +496,98 @@ def _tile_function(network, config: Config):
             return kpcn.reconstruct_component(network_ref()(window, training=False), colour, config)
         functions[settings] = run
     return functions[settings]
+
+
+def _component_function(denoiser, name: str, config: Config):
+    """One component of a denoiser on one tile: [1, h, w, 27] -> [1, h-k+1, w-k+1, 3] float32."""
+    if isinstance(denoiser, ExportedDenoiser):
+        return denoiser.component(name)
+    return _tile_function(getattr(denoiser, f"{name}Network"), config)
+
+
+# ================================================================================================
+# Export: a SavedModel that loads without this repository
+# ================================================================================================
+
+EXPORT_CONFIG = "kpcn.config.json"
+
+
+def export_saved_model(model: kpcn.Denoiser, config: Config, path: str) -> str:
+    """Write `model` as a TensorFlow SavedModel folder that TensorFlow alone can load and run
+    (tf.saved_model.load; no code of this repository, no native op: kernel application is traced
+    with the XLA implementation). Endpoints, all float32 NHWC, inputs as in docs/format.md §2:
+
+      serve(diffInput [B, H, W, 27], specInput [B, H, W, 27], albedo [B, H, W, 3])
+          -> {"diffuse", "specular" (transformed spaces), "final" (linear)}: [B, H-k+1, W-k+1, 3]
+          (model.EvaluateNetwork and eq. 4; the outputs cover the central region)
+      diffuse(window [B, H, W, 27]), specular(window [B, H, W, 27]) -> [B, H-k+1, W-k+1, 3]
+          (one component network and its reconstruction, what denoise_image runs per tile)
+
+    The folder also holds kpcn.config.json (the config, its precision resolved), which
+    `--weights=FOLDER` rebuilds the tiling from. Written to a temporary folder, then renamed."""
+    import shutil
+
+    import keras
+    from weighted_average import auto_implementation
+
+    config = config.replace(precision=model.precision)
+    # A fresh model with the weights, so the export does not depend on how the model was built
+    # (e.g. under a training run's distribution strategy).
+    weights = model.get_weights()
+    model = kpcn.Denoiser(config)
+    model.set_weights(weights)
+    c = config.outputChannels
+    features = lambda name, channels: tf.TensorSpec([None, None, None, channels], tf.float32, name=name)  # noqa: E731
+    archive = keras.export.ExportArchive()
+    archive.track(model)
+    tmp = f"{path.rstrip(os.sep)}.tmp-export"
+    shutil.rmtree(tmp, ignore_errors=True)
+    with auto_implementation("xla"):
+        archive.add_endpoint(
+            "serve", lambda diffInput, specInput, albedo: model(
+                {"diffInput": diffInput, "specInput": specInput, "albedo": albedo}, training=False),
+            input_signature=[features("diffInput", config.inputChannels), features("specInput", config.inputChannels),
+                             features("albedo", c)])
+        def component(network):   # a closure: the endpoint's only argument is the window
+            return lambda window: kpcn.reconstruct_component(network(window, training=False), window[..., :c], config)
+
+        for name in ("diffuse", "specular"):
+            archive.add_endpoint(name, component(getattr(model, f"{name}Network")),
+                                 input_signature=[features("window", config.inputChannels)])
+        try:
+            # forward only: the hand-written gradients of weighted_average are not saved
+            archive.write_out(tmp, options=tf.saved_model.SaveOptions(experimental_custom_gradients=False),
+                              verbose=False)
+        except OSError as e:
+            raise utilities.OutputError(f"{path}: cannot write the SavedModel ({e})") from e
+    config.save(os.path.join(tmp, EXPORT_CONFIG))
+    if os.path.exists(path):
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+    return path
+
+
+class ExportedDenoiser:
+    """A model exported by export_saved_model, loaded with tf.saved_model.load, for denoise_image."""
+
+    def __init__(self, path: str):
+        config_path = os.path.join(path, EXPORT_CONFIG)
+        if not os.path.exists(os.path.join(path, "saved_model.pb")):
+            raise WeightsError(f"{path}: a folder, but not an exported model (no saved_model.pb)")
+        if not os.path.exists(config_path):
+            raise WeightsError(f"{path}: no {EXPORT_CONFIG} in the exported model")
+        self.config = Config.load(config_path)
+        self.precision = self.config.precision
+        try:
+            self.module = tf.saved_model.load(path)
+        except Exception as e:  # TensorFlow raises several types for a damaged SavedModel
+            raise WeightsError(f"{path}: cannot be loaded as a SavedModel ({str(e).splitlines()[0]})") from e
+
+    def component(self, name: str):
+        return getattr(self.module, name)
+
+    def __call__(self, data: dict, training: bool = False) -> dict:
+        return self.module.serve(diffInput=data["diffInput"], specInput=data["specInput"], albedo=data["albedo"])
 
 
 def _write_png_atomic(path: str, image: np.ndarray) -> None:
@@ -556,11 +653,17 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
 # ================================================================================================
 
 def file_digest(path: str) -> str:
-    """SHA-256 of a file (the weights an output was made with)."""
+    """SHA-256 of a file, or of every file of a folder with its relative name (the weights, or the
+    exported model, an output was made with)."""
     digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
+    files = [path] if not os.path.isdir(path) else sorted(
+        os.path.join(folder, name) for folder, _, names in os.walk(path) for name in names)
+    for file in files:
+        if file != path:
+            digest.update(os.path.relpath(file, path).encode() + b"\0")
+        with open(file, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
     return digest.hexdigest()
 
 
@@ -682,6 +785,14 @@ def main(command, arguments) -> int:
         summary = train(config)
         print(f"{config.checkpointDir}: {summary['steps']} steps, {summary['patches']} patches, "
               f"{summary['seconds'] / 3600:.2f} h" + (f"; weights {summary['weights']}" if "weights" in summary else ""))
+    elif command.mode == "export":
+        weights = command.weights or initialize.SHIPPED_WEIGHTS
+        model, model_config = load_model(weights, command.precision)
+        if isinstance(model, ExportedDenoiser):
+            raise initialize.UsageError(f"--weights={weights} is already an exported model")
+        output = command.output or "out/kpcn.savedmodel"
+        export_saved_model(model, model_config, output)
+        print(f"{output}: {model_config.model} exported from {weights} ({model.precision})")
     else:
         return _evaluate_command(command)
     return 0

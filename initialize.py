@@ -143,10 +143,12 @@ DENOISER = Command("python denoiser.py", """
         python denoiser.py --mode=train --outputDir=RECORDS_DIR [--validationDir=DIR] --checkpointDir=RUN_DIR
         python denoiser.py --input=NOISY.exr --output=OUT.exr [--reference=REF.exr] [--weights=W]
         python denoiser.py --input=FOLDER_OR_GLOB --output=OUT_DIR [--reference=REFERENCE_DIR]
+        python denoiser.py --mode=export [--weights=W] --output=kpcn.savedmodel [--precision=float32]
 
     --mode=evaluate is the default, and the shipped model (weights/kpcn.weights.h5) the default weights.
     A folder or glob of frames is denoised in one process (the model is loaded once); frames whose
     outputs exist for the same input, weights and precision are skipped, so a batch resumes.
+    --weights also takes an exported SavedModel folder.
     """)
 FLAGS = DENOISER.flags
 
@@ -215,8 +217,9 @@ _define("enum", "initNetworks", "both", ["both", "diffuse", "specular"],
 _define("integer", "maxTrainSeconds", 0, "Stop (with a checkpoint) after this many seconds; 0: no limit.")
 
 # --- Evaluation ------------------------------------------------------------------------------
-_define("enum", "mode", "evaluate", ["data", "train", "evaluate"],
-                  "data: buffer files -> TFRecords; train: TFRecords -> model; evaluate: denoise images.")
+_define("enum", "mode", "evaluate", ["data", "train", "evaluate", "export"],
+                  "data: buffer files -> TFRecords; train: TFRecords -> model; evaluate: denoise images; "
+                  "export: --weights -> a TensorFlow SavedModel folder (--output) that loads without this code.")
 _define("string", "input", None, "Evaluate: a noisy buffer file, a folder of them (*.exr) or a glob "
         "('renders/*_16spp.exr').")
 _define("string", "reference", None, "Evaluate: the reference buffer file (for metrics); for several "

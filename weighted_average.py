@@ -31,6 +31,7 @@ Both use the same hand-written gradients.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -54,9 +55,28 @@ def _gpus() -> bool:
     return bool(tf.config.list_physical_devices("GPU"))
 
 
+# What 'auto' means inside `auto_implementation(...)` (None: choose as the docstring says).
+_AUTO_OVERRIDE: list[str] = []
+
+
+@contextlib.contextmanager
+def auto_implementation(implementation: str):
+    """Make 'auto' mean `implementation` while the block runs, e.g. 'xla' when tracing a model
+    for export (a SavedModel that uses the native op cannot be loaded without its library)."""
+    if implementation not in ("native", "xla"):
+        raise ValueError(f"auto_implementation: 'native' or 'xla', got '{implementation}'")
+    _AUTO_OVERRIDE.append(implementation)
+    try:
+        yield
+    finally:
+        _AUTO_OVERRIDE.pop()
+
+
 def _resolve(implementation: str) -> str:
     if implementation not in IMPLEMENTATIONS:
         raise ValueError(f"weighted_average: implementation must be one of {IMPLEMENTATIONS}, got '{implementation}'")
+    if implementation == "auto" and _AUTO_OVERRIDE:
+        implementation = _AUTO_OVERRIDE[-1]
     if implementation == "auto":
         # The native op is a CPU kernel: with a GPU, the XLA implementation runs on the GPU instead.
         return "native" if native_op() is not None and not _gpus() else "xla"

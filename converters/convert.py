@@ -1,4 +1,4 @@
-"""K renders of one frame from another renderer -> one buffer file (docs/format.md §1, §8).
+"""K renders of one frame from another renderer -> one buffer file (docs/format.md §1, §9).
 
     python -m converters.convert --from=cycles --output=frame.exr R1.exr R2.exr R3.exr R4.exr
     python -m converters.convert --from=mitsuba-aov --output=frame.exr r1.exr r2.exr r3.exr r4.exr
@@ -32,9 +32,10 @@ COMMAND.flag("string", "viewLayer", None, "Cycles: the view layer to read (defau
 COMMAND.flag("string", "aovs", "", "mitsuba-aov: the aov integrator's aovs string, e.g. "
              "'albedo:albedo,nn:sh_normal,dd.y:depth' (default: detected from the channel names).")
 COMMAND.flag("string", "channelMap", None, "exr: a JSON file naming the channels of each layer (sources.py).")
-COMMAND.flag("enum", "splitMissing", "diffuse", list(sources.SPLIT_MISSING),
+COMMAND.flag("enum", "splitMissing", "specular", list(sources.SPLIT_MISSING),
              "Without a diffuse/specular split (mitsuba-aov, or a channel map with neither), the component that "
-             "gets the whole beauty; the other is zero and its network is not run.")
+             "gets the whole beauty; the other is zero and its network is not run (specular: measured 90x "
+             "better than diffuse, sources.py).")
 COMMAND.flag("integer", "spp", 0, "Samples per pixel of each render, recorded as kpcn.spp = K x spp (0: unknown).",
              lower_bound=0)
 
@@ -64,7 +65,7 @@ def read_render(path: str, options: dict) -> dict[str, np.ndarray]:
 
 
 def convert(paths: list[str], output: str, source: str = "cycles", view_layer: str | None = None, aovs: str = "",
-            channel_map: str | None = None, split_missing: str = "diffuse", spp: int = 0) -> dict:
+            channel_map: str | None = None, split_missing: str = "specular", spp: int = 0) -> dict:
     """Read K renders, check they are one frame rendered with different seeds, write the buffer
     file. Returns its layers."""
     options = {"from": source, "viewLayer": view_layer, "aovs": aovs, "channelMap": channel_map,

@@ -1,4 +1,4 @@
-"""One render of another renderer as the six layers of a buffer file (docs/format.md §1, §8).
+"""One render of another renderer as the six layers of a buffer file (docs/format.md §1, §9).
 
 Each reader returns {"default", "diffuse", "specular", "albedo", "normal": H x W x 3,
 "depth": H x W x 1} float32 for one render; convert.combine_renders makes the buffer file of K of
@@ -13,7 +13,11 @@ them. What each renderer writes, and how it becomes these layers:
 - Mitsuba 3's `aov` integrator with a nested integrator for the beauty: the film's R, G, B and
   the AOVs by the names of its `aovs` string (`albedo:albedo`, `nn:sh_normal`, `dd.y:depth`;
   depth as `<name>.T`, or `<name>` in older versions). The aov integrator has no diffuse/specular
-  split: the whole beauty goes to one component (split_missing).
+  split: the whole beauty goes to one component (split_missing), by default the specular one.
+  Measured with the shipped model on the 13 test frames at 16 spp (geometric mean relMSE): the
+  true split 0.0016, all specular 0.0035, all diffuse 0.31, the noisy input 0.016. All-diffuse
+  divides emitters, the background and mirrors (albedo ~0) by the albedo offset, which the diffuse
+  network never saw; the log transform of the specular route takes any radiance.
 - Any renderer, through a channel map (JSON): for each layer the channels that hold it, or a list
   of channel lists that are added (a diffuse of two passes); see channel_map_layers.
 
@@ -75,7 +79,7 @@ def _depth(path: str, channels: dict, name: str) -> np.ndarray:
     return np.where(np.isfinite(depth) & (depth < DEPTH_MISS), np.maximum(depth, 0), np.float32(0))
 
 
-def _single_component(layers: dict, split_missing: str) -> dict:
+def single_component(layers: dict, split_missing: str) -> dict:
     """The whole beauty as one component (a render with no diffuse/specular split)."""
     if split_missing not in SPLIT_MISSING:
         raise ValueError(f"split_missing must be one of {SPLIT_MISSING}, not {split_missing!r}")
@@ -162,7 +166,7 @@ def detect_aovs(channels: dict) -> dict[str, str]:
     return {layer: names[0] for layer, names in found.items() if len(names) == 1}
 
 
-def read_mitsuba_aov(path: str, aovs: str = "", split_missing: str = "diffuse") -> dict[str, np.ndarray]:
+def read_mitsuba_aov(path: str, aovs: str = "", split_missing: str = "specular") -> dict[str, np.ndarray]:
     """One render of Mitsuba 3's aov integrator as the six layers (the beauty to split_missing)."""
     _, channels = read_exr_channels(path)
     names = parse_aovs(aovs) if aovs else detect_aovs(channels)
@@ -181,7 +185,7 @@ def read_mitsuba_aov(path: str, aovs: str = "", split_missing: str = "diffuse") 
                               "(or name yours with --aovs)")
     layers = {"default": _stack(path, channels, ("R", "G", "B")), "albedo": _stack(path, channels, lookup["albedo"]),
               "normal": _stack(path, channels, lookup["normal"]), "depth": _depth(path, channels, depth_channel)}
-    return _single_component(layers, split_missing)
+    return single_component(layers, split_missing)
 
 
 # --- any renderer, through a channel map ---------------------------------------------------------
@@ -205,7 +209,7 @@ def load_channel_map(path: str) -> dict:
     return mapping
 
 
-def channel_map_layers(path: str, mapping: dict, split_missing: str = "diffuse",
+def channel_map_layers(path: str, mapping: dict, split_missing: str = "specular",
                        map_path: str = "the channel map") -> dict[str, np.ndarray]:
     """One render read through a channel map. `default` may be left out when diffuse and specular
     are given (their sum), one of diffuse/specular when default is given (default minus the other);
@@ -232,6 +236,6 @@ def channel_map_layers(path: str, mapping: dict, split_missing: str = "diffuse",
     elif "specular" in read and "diffuse" not in read:
         read["diffuse"] = read["default"] - read["specular"]
     elif "diffuse" not in read:
-        read = _single_component(read, split_missing)
+        read = single_component(read, split_missing)
     return read
 

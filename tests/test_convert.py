@@ -183,15 +183,16 @@ def test_mitsuba_aov_renders_of_a_built_in_scene(tmp_path):
         np.testing.assert_allclose(layers["albedo"], np.mean([np.stack([c[f"albedo.{n}"] for n in "RGB"], -1)
                                                               for c in channels], 0), rtol=1e-5)
         np.testing.assert_allclose(layers["depth"][..., 0], np.mean([c["dd.y.T"] for c in channels], 0), rtol=1e-5)
-    # no split: the beauty is diffuse (the default), specular zero and skipped
-    np.testing.assert_array_equal(layers["diffuse"], layers["default"])
-    assert not layers["specular"].any()
+    # no split: the beauty is specular (the default), diffuse zero and skipped
+    np.testing.assert_array_equal(layers["specular"], layers["default"])
+    assert not layers["diffuse"].any()
     out = U.read_buffers(str(tmp_path / "frame.exr"))
     model, config = denoiser.load_model(initialize.SHIPPED_WEIGHTS, "float32")
     result = denoiser.denoise_image(model, config, out.layers)
-    assert np.isfinite(result["default"]).all() and result["skipped"] == ["specular"]
-    as_specular = convert.convert(paths, str(tmp_path / "s.exr"), "mitsuba-aov", split_missing="specular")
-    np.testing.assert_array_equal(as_specular["specular"], layers["default"])
+    assert np.isfinite(result["default"]).all() and result["skipped"] == ["diffuse"]
+    as_diffuse = convert.convert(paths, str(tmp_path / "d.exr"), "mitsuba-aov", split_missing="diffuse")
+    np.testing.assert_array_equal(as_diffuse["diffuse"], layers["default"])
+    assert not as_diffuse["specular"].any()
     # an aov render without a normal says what to add
     del channels[0]["nn.X"]
     write_exr(tmp_path / "no_normal.exr", channels[0])

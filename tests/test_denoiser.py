@@ -629,3 +629,47 @@ def test_cli_batch_output_must_be_a_folder(tmp_path):
     result = subprocess.run([sys.executable, "denoiser.py", f"--input={tmp_path}/*.exr", "--output=x.exr"], cwd=ROOT,
                             capture_output=True, text=True, timeout=120, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
     assert result.returncode == 2 and "--output must be a folder" in result.stderr
+
+
+# --- export ------------------------------------------------------------------------------------
+
+def test_an_exported_model_runs_in_a_fresh_process_with_tensorflow_alone(tiny_model, tmp_path):
+    model, config, weights = tiny_model
+    path = denoiser.export_saved_model(model, config, str(tmp_path / "kpcn.savedmodel"))
+    layers = random_layers(20, 26, seed=5)
+    U.write_buffers(f"{tmp_path}/noisy.exr", layers)
+    expected = denoiser.denoise_image(model, config, layers)
+    # the whole frame's network inputs, padded as denoise_image pads it (its features, eq. 6)
+    m, h = config.receptiveRadius, config.reconPatchSize // 2
+    padded = {k: np.pad(v, ((m + 1, m), (m + 1, m), (0, 0)), mode="symmetric") for k, v in layers.items()}
+    data = U.make_network_inputs(padded)
+    np.savez(tmp_path / "inputs.npz", **{k: data[k][None, 1:, 1:] for k in ("diffInput", "specInput", "albedo")})
+    script = (
+        "import sys, numpy as np, tensorflow as tf\n"
+        f"model = tf.saved_model.load({path!r})\n"
+        f"d = np.load({str(tmp_path / 'inputs.npz')!r})\n"
+        "out = model.serve(diffInput=d['diffInput'], specInput=d['specInput'], albedo=d['albedo'])\n"
+        f"np.save({str(tmp_path / 'final.npy')!r}, out['final'].numpy()[0])\n"
+        "print('project code loaded:', any(m in sys.modules for m in ('denoiser', 'model', 'weighted_average')))\n")
+    # -I: isolated, so neither the repository nor the test's folder is on the path
+    result = subprocess.run([sys.executable, "-I", "-c", script], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "project code loaded: False" in result.stdout
+    final = np.load(tmp_path / "final.npy")[m - h:m - h + 20, m - h:m - h + 26]
+    np.testing.assert_allclose(final, expected["default"], rtol=1e-5, atol=1e-5)
+
+    # denoiser.py --weights takes the folder and gives the output of the weights it was made from
+    result = subprocess.run([sys.executable, "denoiser.py", f"--input={tmp_path}/noisy.exr", f"--weights={path}",
+                             f"--output={tmp_path}/out/den.exr", "--tileSize=8"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 0, result.stderr[-3000:]
+    out = U.read_buffers(f"{tmp_path}/out/den.exr", required=("default",)).layers["default"]
+    np.testing.assert_allclose(out, expected["default"], rtol=1e-5, atol=1e-5)
+    report = json.load(open(f"{tmp_path}/out/den.json"))
+    assert report["precision"] == "float32" and report["tiling"]["tiles"] == 12
+
+
+def test_a_folder_that_is_not_an_exported_model_is_refused(tmp_path):
+    with pytest.raises(denoiser.WeightsError, match="not an exported model"):
+        denoiser.load_model(str(tmp_path))
