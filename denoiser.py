@@ -419,8 +419,19 @@ def reflect_index(index: np.ndarray, size: int) -> np.ndarray:
     return np.where(index >= size, period - 1 - index, index)
 
 
+def converged_pixels(layers: dict[str, np.ndarray]) -> np.ndarray:
+    """H x W bool: pixels whose colour, diffuse and specular variances are all exactly zero while
+    the colour is not (a directly seen constant emitter or background: every sample agreed). A
+    black pixel with zero variance is not converged: at a few spp it is often a pixel that no path
+    reached yet."""
+    zero = lambda name: layers[name][..., 0] == 0  # noqa: E731
+    lit = np.any(layers["default"] != 0, axis=-1) & np.all(np.isfinite(layers["default"]), axis=-1)
+    return zero("defaultVariance") & zero("diffuseVariance") & zero("specularVariance") & lit
+
+
 def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.ndarray],
-                 tile_size: int | None = None, progress: bool = False) -> dict:
+                 tile_size: int | None = None, progress: bool = False, skip_empty: bool = True,
+                 converged_passthrough: bool = False) -> dict:
     """Denoise a whole image of any size, tile by tile.
 
     layers: the noisy buffer file's layers (read_buffers). The image is extended on every side by
@@ -431,12 +442,22 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
     (for the gradients, then dropped) with the whole image's depth scale: the same function and
     the same values as for training patches, and no whole-image feature arrays (27 channels x 2
     per pixel), so memory beyond the buffers is bounded by the tile size. All windows have one
-    shape, so the network is traced once. A component whose noisy buffer is zero everywhere is not
-    run; its output is zero. progress: a tqdm bar over the tiles (frames of more than one tile).
+    shape, so the network is traced once.
+
+    skip_empty (KPCN): a component whose transformed noisy colour is zero over the tile grown by
+    the kernel radius k // 2 is not run on that tile: its output there is a kernel average of
+    zeros, which is exactly zero. DPCN predicts the colour, so nothing proves its output zero, and
+    it runs on every tile.
+    converged_passthrough: pixels of converged_pixels keep their noisy value (both components and
+    the final colour); a tile made only of them, or of them and skipped components, is not run.
+    progress: a tqdm bar over the tiles (frames of more than one tile).
     Returns {"diffuse", "specular" (transformed spaces), "diffuseLinear", "specularLinear",
-             "default" (linear), each H x W x 3 float32; "skipped": [components], "tiles",
+             "default" (linear), each H x W x 3 float32; "skipped": components run on no tile,
+             "tilesRun" / "tilesSkipped": per component, "convergedPixels", "tiles",
              "tileShape" (window h, w), "featureSeconds", "networkSeconds"}.
     """
+    from tqdm import tqdm
+
     height, width = layers["diffuse"].shape[:2]
     m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
     tile = tile_size or config.tileSize
@@ -445,12 +466,12 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
     scale = utilities.depth_scale(layers["depth"])
     networks = {"diffuse": ("diffInput", _component_function(denoiser, "diffuse", config)),
                 "specular": ("specInput", _component_function(denoiser, "specular", config))}
-    skipped = [name for name in networks if not np.any(np.nan_to_num(layers[name], nan=0, posinf=0, neginf=0))]
+    skip_empty = skip_empty and config.model == "KPCN"
+    converged = converged_pixels(layers) if converged_passthrough else np.zeros((height, width), bool)
     out = {name: np.zeros((height, width, c), np.float32) for name in networks}
     albedo = np.zeros((height, width, c), np.float32)
+    tiles_run = dict.fromkeys(networks, 0)
     feature_seconds = network_seconds = 0.0
-    from tqdm import tqdm
-
     origins = [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]
     for y, x in tqdm(origins, desc="tiles", unit="tile", leave=False, disable=not progress or len(origins) < 2):
         start = time.perf_counter()
@@ -459,22 +480,33 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.
         window = {name: layers[name][np.ix_(row_index, col_index)] for name in utilities.REQUIRED_NOISY_LAYERS}
         features = utilities.make_network_inputs(window, config.specularVarianceMode, depth_scale=scale)
         h, w = min(tile_h, height - y), min(tile_w, width - x)
-        albedo[y:y + h, x:x + w] = features["albedo"][1 + m:1 + m + h, 1 + m:1 + m + w]
+        inner = (slice(1 + m, 1 + m + h), slice(1 + m, 1 + m + w))   # the tile's output pixels in the window
+        albedo[y:y + h, x:x + w] = features["albedo"][inner]
+        tile_converged = converged[y:y + h, x:x + w]
         feature_seconds += time.perf_counter() - start
         start = time.perf_counter()
         for name, (key, component) in networks.items():
-            if name in skipped:
-                continue
-            valid = component(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
-            out[name][y:y + h, x:x + w] = valid[m - half:m - half + h, m - half:m - half + w]
+            colour = features[key][..., :c]
+            # the colour every output pixel's kernel reads: the tile grown by k // 2
+            support = colour[1 + m - half:1 + m + h + half, 1 + m - half:1 + m + w + half]
+            if (skip_empty and not np.any(support)) or tile_converged.all():
+                result = np.zeros((h, w, c), np.float32)
+            else:
+                valid = component(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
+                result = valid[m - half:m - half + h, m - half:m - half + w]
+                tiles_run[name] += 1
+            out[name][y:y + h, x:x + w] = np.where(tile_converged[..., None], colour[inner], result)
         network_seconds += time.perf_counter() - start
     diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
     specular_linear = utilities.exp_transform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
+    final = np.where(converged[..., None], layers["default"], diffuse_linear + specular_linear)
     f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
+    tiles = rows * cols
     return {"diffuse": out["diffuse"], "specular": out["specular"],
             "diffuseLinear": f32(diffuse_linear), "specularLinear": f32(specular_linear),
-            "default": f32(diffuse_linear + specular_linear), "skipped": skipped,
-            "tiles": rows * cols, "tileShape": (tile_h + 2 * m, tile_w + 2 * m),
+            "default": f32(final), "skipped": [name for name in networks if not tiles_run[name]],
+            "tilesRun": tiles_run, "tilesSkipped": {name: tiles - n for name, n in tiles_run.items()},
+            "convergedPixels": int(converged.sum()), "tiles": tiles, "tileShape": (tile_h + 2 * m, tile_w + 2 * m),
             "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
 
 
@@ -600,7 +632,8 @@ def _write_png_atomic(path: str, image: np.ndarray) -> None:
 
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
              tile_size: int | None = None, denoiser=None, config: Config | None = None,
-             precision: str = "auto", progress: bool = False, weights_digest: str | None = None) -> dict:
+             precision: str = "auto", progress: bool = False, weights_digest: str | None = None,
+             converged_passthrough: bool = False) -> dict:
     """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON.
     precision: of a model loaded here (load_model); the JSON says which ran. The JSON also records
     what the output was made from (input, its size and time, the weights' SHA-256), which
@@ -611,7 +644,8 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     start = time.perf_counter()
     noisy = utilities.read_buffers(input_path)
     read_seconds = time.perf_counter() - start
-    result = denoise_image(denoiser, config, noisy.layers, tile_size, progress)
+    result = denoise_image(denoiser, config, noisy.layers, tile_size, progress,
+                           converged_passthrough=converged_passthrough)
     base = os.path.splitext(output_path)[0]
     utilities.write_buffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
                                          "specular": result["specularLinear"]},
@@ -623,12 +657,14 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
         "precision": denoiser.precision,
         "madeFrom": _made_from(input_path, weights_digest or (file_digest(weights) if weights else None),
-                               denoiser.precision,
+                               denoiser.precision, converged_passthrough,
                                reference_path),
         "size": [width, height],
         "tiling": {"tileSize": tile_size or config.tileSize, "overlap": config.receptiveRadius,
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
         "skippedComponents": result["skipped"],
+        "tilesRun": result["tilesRun"], "tilesSkipped": result["tilesSkipped"],
+        "convergedPassthrough": converged_passthrough, "convergedPixels": result["convergedPixels"],
         "nonFiniteInputValues": noisy.nonfinite,
         "seconds": {"read": read_seconds, "features": result["featureSeconds"],
                     "network": result["networkSeconds"]},
@@ -667,11 +703,12 @@ def file_digest(path: str) -> str:
     return digest.hexdigest()
 
 
-def _made_from(input_path: str, weights_digest: str | None, precision: str, reference_path: str | None) -> dict:
+def _made_from(input_path: str, weights_digest: str | None, precision: str, converged_passthrough: bool,
+               reference_path: str | None) -> dict:
     """What an output depends on: a frame whose recorded madeFrom equals this is already done."""
     status = os.stat(input_path)
     return {"input": os.path.abspath(input_path), "inputBytes": status.st_size, "inputMtimeNs": status.st_mtime_ns,
-            "weightsSha256": weights_digest, "precision": precision,
+            "weightsSha256": weights_digest, "precision": precision, "convergedPassthrough": converged_passthrough,
             "reference": os.path.abspath(reference_path) if reference_path else None}
 
 
@@ -715,7 +752,7 @@ def frame_is_done(output_path: str, made_from: dict) -> bool:
 
 def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference: str | None = None,
                     tile_size: int | None = None, precision: str = "auto", overwrite: bool = False,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, converged_passthrough: bool = False) -> dict:
     """Denoise every frame of `inputs` into output_dir/<name>.exr (+ .png, .json) with one model.
 
     reference: a folder of references, paired with each input as for training data
@@ -737,14 +774,15 @@ def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference:
         entry = {"input": noisy_path, "output": output_path}
         try:
             reference_path = utilities.reference_for(noisy_path, reference) if reference else None
-            done = not overwrite and frame_is_done(output_path, _made_from(noisy_path, digest, denoiser.precision,
-                                                                           reference_path))
+            done = not overwrite and frame_is_done(output_path, _made_from(
+                noisy_path, digest, denoiser.precision, converged_passthrough, reference_path))
             if done:
                 with open(os.path.splitext(output_path)[0] + ".json") as f:
                     report = json.load(f)
             else:
                 report = evaluate(noisy_path, output_path, weights, reference_path, tile_size, denoiser, config,
-                                  progress=progress, weights_digest=digest)
+                                  progress=progress, weights_digest=digest,
+                                  converged_passthrough=converged_passthrough)
             entry |= {"status": "skipped" if done else "denoised", "seconds": report["seconds"]["total"]}
             if "metrics" in report:
                 entry["relMSE"] = {k: report["metrics"][k]["relMSE"] for k in ("denoised", "noisy")}
@@ -808,7 +846,8 @@ def _evaluate_command(command) -> int:
         if os.path.splitext(output)[1].lower() != ".exr":
             raise initialize.UsageError(f"--output={output}: an .exr file (or a folder, ending in {os.sep})")
         report = evaluate(command.input, output, weights, command.reference, command.tileSize,
-                          precision=command.precision, progress=True)
+                          precision=command.precision, progress=True,
+                          converged_passthrough=command.convergedPassthrough)
         line = f"{output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
         if "metrics" in report:
             line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "
@@ -822,7 +861,8 @@ def _evaluate_command(command) -> int:
     if command.reference and not os.path.isdir(command.reference):
         raise initialize.UsageError(f"--reference={command.reference}: for several frames, a folder of references")
     summary = evaluate_frames(resolve_inputs(command.input), output_dir, weights, command.reference,
-                              command.tileSize, command.precision, command.overwrite)
+                              command.tileSize, command.precision, command.overwrite,
+                              converged_passthrough=command.convergedPassthrough)
     counts = summary["counts"]
     line = (f"{output_dir}: {counts['denoised']} denoised, {counts['skipped']} already done, "
             f"{counts['failed']} failed in {summary['seconds']:.1f} s")

@@ -673,3 +673,68 @@ def test_an_exported_model_runs_in_a_fresh_process_with_tensorflow_alone(tiny_mo
 def test_a_folder_that_is_not_an_exported_model_is_refused(tmp_path):
     with pytest.raises(denoiser.WeightsError, match="not an exported model"):
         denoiser.load_model(str(tmp_path))
+
+
+# --- what a frame does not need ------------------------------------------------------------------
+
+def frame_with_empty_regions(height=40, width=52):
+    layers = random_layers(height, width, seed=11)
+    layers["diffuse"][:, :24] = 0                         # no diffuse light on the left
+    layers["specular"][:] = 0
+    layers["specular"][30:, 44:] = 1.5                    # specular only in a corner
+    layers["default"] = layers["diffuse"] + layers["specular"]
+    return layers
+
+
+def test_empty_tiles_are_skipped_exactly(tiny_model):
+    model, config, _ = tiny_model
+    layers = frame_with_empty_regions()
+    skipped = denoiser.denoise_image(model, config, layers, tile_size=8)
+    every_tile = denoiser.denoise_image(model, config, layers, tile_size=8, skip_empty=False)
+    whole = denoiser.denoise_image(model, config, layers, tile_size=1000, skip_empty=False)
+    for key in ("diffuse", "specular", "default"):
+        np.testing.assert_array_equal(skipped[key], every_tile[key])   # a kernel average of zeros is 0
+        np.testing.assert_allclose(skipped[key], whole[key], rtol=1e-5, atol=1e-6)
+    assert every_tile["tilesRun"] == {"diffuse": 35, "specular": 35} and every_tile["tiles"] == 35
+    # naive count: a tile is skipped when its transformed colour is zero over the tile grown by k // 2
+    half = config.reconPatchSize // 2
+    for name in ("diffuse", "specular"):
+        padded = np.pad(layers[name], ((half, half), (half, half), (0, 0)), mode="symmetric")
+        empty = sum(not np.any(padded[y:y + 8 + 2 * half, x:x + 8 + 2 * half])
+                    for y in range(0, 40, 8) for x in range(0, 52, 8))
+        assert skipped["tilesSkipped"][name] == empty > 0, name
+    assert skipped["tilesSkipped"]["specular"] > skipped["tilesSkipped"]["diffuse"]
+
+
+def test_dpcn_runs_every_tile(tmp_path):
+    config = tiny_config(tmp_path, model="DPCN", checkpointDir=str(tmp_path / "dpcn"))
+    model = denoiser.Trainer(config).model
+    result = denoiser.denoise_image(model, config, frame_with_empty_regions(), tile_size=8)
+    assert result["tilesSkipped"] == {"diffuse": 0, "specular": 0} and result["skipped"] == []
+
+
+def test_converged_pixels_pass_through_and_cost_nothing(tiny_model):
+    model, config, _ = tiny_model
+    layers = random_layers(40, 52, seed=12)
+    # a constant emitter seen directly over the top 16 rows: every sample agreed
+    for name, value in (("default", 3.0), ("specular", 3.0), ("diffuse", 0.0)):
+        layers[name][:16] = value
+        layers[f"{name}Variance"][:16] = 0
+    layers["default"][16:] = layers["diffuse"][16:] + layers["specular"][16:]
+    layers["defaultVariance"][20, 5] = layers["diffuseVariance"][20, 5] = layers["specularVariance"][20, 5] = 0
+    layers["default"][21, 5] = layers["diffuse"][21, 5] = layers["specular"][21, 5] = 0   # black, not converged
+    layers["defaultVariance"][21, 5] = layers["diffuseVariance"][21, 5] = layers["specularVariance"][21, 5] = 0
+    mask = denoiser.converged_pixels(layers)
+    assert mask[:16].all() and mask[20, 5] and not mask[21, 5] and mask.sum() == 16 * 52 + 1
+    on = denoiser.denoise_image(model, config, layers, tile_size=8, converged_passthrough=True)
+    off = denoiser.denoise_image(model, config, layers, tile_size=8)
+    np.testing.assert_allclose(on["default"][mask], layers["default"][mask], rtol=1e-6)
+    np.testing.assert_array_equal(on["default"][~mask], off["default"][~mask])
+    assert not np.allclose(off["default"][:16], layers["default"][:16])   # the network would change them
+    assert on["convergedPixels"] == mask.sum()
+    assert on["tilesRun"]["specular"] == off["tilesRun"]["specular"] - 14   # the two rows of tiles above row 16
+    # a frame with no noise at all runs no network
+    quiet = {k: (np.zeros_like(v) if k.endswith("Variance") else v) for k, v in layers.items()}
+    quiet["default"][21, 5] = 1
+    assert denoiser.denoise_image(model, config, quiet, tile_size=8, converged_passthrough=True)["tilesRun"] == {
+        "diffuse": 0, "specular": 0}
