@@ -633,7 +633,7 @@ def _write_png_atomic(path: str, image: np.ndarray) -> None:
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
              tile_size: int | None = None, denoiser=None, config: Config | None = None,
              precision: str = "auto", progress: bool = False, weights_digest: str | None = None,
-             converged_passthrough: bool = False) -> dict:
+             converged_passthrough: bool = True) -> dict:
     """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON.
     precision: of a model loaded here (load_model); the JSON says which ran. The JSON also records
     what the output was made from (input, its size and time, the weights' SHA-256), which
@@ -644,8 +644,9 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     start = time.perf_counter()
     noisy = utilities.read_buffers(input_path)
     read_seconds = time.perf_counter() - start
-    result = denoise_image(denoiser, config, noisy.layers, tile_size, progress,
-                           converged_passthrough=converged_passthrough)
+    # at 1 spp a variance from second moments is 0 everywhere: nothing is known to be converged
+    passthrough = converged_passthrough and noisy.attributes.get("kpcn.spp", 2) > 1
+    result = denoise_image(denoiser, config, noisy.layers, tile_size, progress, converged_passthrough=passthrough)
     base = os.path.splitext(output_path)[0]
     utilities.write_buffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
                                          "specular": result["specularLinear"]},
@@ -664,7 +665,7 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
         "skippedComponents": result["skipped"],
         "tilesRun": result["tilesRun"], "tilesSkipped": result["tilesSkipped"],
-        "convergedPassthrough": converged_passthrough, "convergedPixels": result["convergedPixels"],
+        "convergedPassthrough": passthrough, "convergedPixels": result["convergedPixels"],
         "nonFiniteInputValues": noisy.nonfinite,
         "seconds": {"read": read_seconds, "features": result["featureSeconds"],
                     "network": result["networkSeconds"]},
@@ -752,7 +753,7 @@ def frame_is_done(output_path: str, made_from: dict) -> bool:
 
 def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference: str | None = None,
                     tile_size: int | None = None, precision: str = "auto", overwrite: bool = False,
-                    progress: bool = True, converged_passthrough: bool = False) -> dict:
+                    progress: bool = True, converged_passthrough: bool = True) -> dict:
     """Denoise every frame of `inputs` into output_dir/<name>.exr (+ .png, .json) with one model.
 
     reference: a folder of references, paired with each input as for training data

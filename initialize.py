@@ -228,9 +228,10 @@ _define("string", "output", None, "Evaluate: the denoised EXR (.png and .json go
         "frames, or when it is a folder, the folder of <input name>.exr outputs and summary.json "
         "(default: out/denoised.exr, or out/denoised/ for several frames).")
 _define("boolean", "overwrite", False, "Evaluate: denoise frames again even when their outputs exist.")
-_define("boolean", "convergedPassthrough", False, "Evaluate: pixels whose colour, diffuse and specular "
-        "variances are all zero (a noise-free emitter or background) keep their noisy value; tiles of "
-        "only such pixels are not run (denoiser.converged_pixels).")
+_define("boolean", "convergedPassthrough", True, "Evaluate: pixels whose colour, diffuse and specular "
+        "variances are all zero while the colour is not (a noise-free emitter or background) keep their "
+        "noisy value, and tiles of only such pixels are not run (denoiser.converged_pixels); off for a "
+        "file of kpcn.spp 1, whose variance is 0 everywhere. Measured: README.")
 _define("string", "weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
         "(default: the shipped model, weights/kpcn.weights.h5 in the repository).")
 _define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation.")

@@ -693,8 +693,11 @@ def test_empty_tiles_are_skipped_exactly(tiny_model):
     every_tile = denoiser.denoise_image(model, config, layers, tile_size=8, skip_empty=False)
     whole = denoiser.denoise_image(model, config, layers, tile_size=1000, skip_empty=False)
     for key in ("diffuse", "specular", "default"):
-        np.testing.assert_array_equal(skipped[key], every_tile[key])   # a kernel average of zeros is 0
+        # equal up to float32 rounding: two runs of the same convolutions may differ in the last bit
+        # (oneDNN picks its algorithm per call), while a skipped tile is exactly 0 = a kernel average of zeros
+        np.testing.assert_allclose(skipped[key], every_tile[key], rtol=1e-6, atol=0)
         np.testing.assert_allclose(skipped[key], whole[key], rtol=1e-5, atol=1e-6)
+    assert not every_tile["specular"][:28].any() and not every_tile["diffuse"][:, :14].any()
     assert every_tile["tilesRun"] == {"diffuse": 35, "specular": 35} and every_tile["tiles"] == 35
     # naive count: a tile is skipped when its transformed colour is zero over the tile grown by k // 2
     half = config.reconPatchSize // 2
