@@ -54,7 +54,7 @@ def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weigh
     print(f"rendered the reference at {reference_spp} spp in {reference['seconds']:.1f} s", flush=True)
 
     report = denoiser.evaluate(paths["noisy"], paths["kpcn"], weights, paths["reference"])
-    seconds["KPCN"] = report["seconds"]["features"] + report["seconds"]["network"]
+    seconds["KPCN"] = report["seconds"]["featuresAndIO"] + report["seconds"]["network"]
     buffers = utilities.read_buffers(paths["noisy"]).layers
     oidn_image, seconds["OIDN"] = compare.oidn_denoise(buffers)
     utilities.write_buffers(paths["oidn"], {"default": oidn_image})

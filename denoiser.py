@@ -424,90 +424,139 @@ def converged_pixels(layers: dict[str, np.ndarray]) -> np.ndarray:
     the colour is not (a directly seen constant emitter or background: every sample agreed). A
     black pixel with zero variance is not converged: at a few spp it is often a pixel that no path
     reached yet."""
-    zero = lambda name: layers[name][..., 0] == 0  # noqa: E731
+    zero = lambda name: layers[name][..., 0] == 0 if name in layers else True  # noqa: E731
     lit = np.any(layers["default"] != 0, axis=-1) & np.all(np.isfinite(layers["default"]), axis=-1)
     return zero("defaultVariance") & zero("diffuseVariance") & zero("specularVariance") & lit
 
 
-def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers: dict[str, np.ndarray],
-                 tile_size: int | None = None, progress: bool = False, skip_empty: bool = True,
-                 converged_passthrough: bool = False) -> dict:
-    """Denoise a whole image of any size, tile by tile.
+class ArraySource:
+    """Whole-image layers (read_buffers) in the band interface of utilities.BufferBands."""
 
-    layers: the noisy buffer file's layers (read_buffers). The image is extended on every side by
+    def __init__(self, layers: dict[str, np.ndarray]):
+        self.layers = layers
+        self.shape = layers["diffuse"].shape[:2]
+
+    def rows(self, y0: int, y1: int) -> dict[str, np.ndarray]:
+        return {name: array[y0:y1] for name, array in self.layers.items()}
+
+    def depth_scale(self) -> float:
+        return utilities.depth_scale(self.layers["depth"])
+
+
+class ArraySink:
+    """Collects the bands of denoise_image's outputs into whole-image arrays."""
+
+    KEYS = ("diffuse", "specular", "diffuseLinear", "specularLinear", "default")
+
+    def __init__(self, height: int, width: int, channels: int):
+        self.arrays = {key: np.zeros((height, width, channels), np.float32) for key in self.KEYS}
+
+    def write(self, y: int, band: dict[str, np.ndarray]) -> None:
+        for key in self.KEYS:
+            self.arrays[key][y:y + band[key].shape[0]] = band[key]
+
+
+def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers, tile_size: int | None = None,
+                  progress: bool = False, skip_empty: bool = True, converged_passthrough: bool = False,
+                  sink=None) -> dict:
+    """Denoise a whole image of any size, tile by tile, a row of tiles at a time.
+
+    layers: the noisy buffer file's layers (read_buffers), or a source of bands of them
+    (utilities.BufferBands: read from the file as needed). The image is extended on every side by
     m = config.receptiveRadius pixels (28 by default) of symmetric reflection. Each output tile
     is computed from its input window grown by m, which holds every pixel the output depends on,
     so the tiled result equals the untiled one. The features of each window come from
     utilities.make_network_inputs on the window's buffers cut one pixel larger at the top and left
     (for the gradients, then dropped) with the whole image's depth scale: the same function and
-    the same values as for training patches, and no whole-image feature arrays (27 channels x 2
-    per pixel), so memory beyond the buffers is bounded by the tile size. All windows have one
-    shape, so the network is traced once.
+    the same values as for training patches, and no whole-image feature arrays. All windows have
+    one shape, so the network is traced once. Each row of tiles reads one band of tile + 2m + 1
+    input lines and hands one band of `tile` output lines to `sink` (default: an ArraySink, whose
+    arrays are returned), so with a band source and a file sink memory depends on the tile size
+    and the width, not on the height.
 
     skip_empty (KPCN): a component whose transformed noisy colour is zero over the tile grown by
     the kernel radius k // 2 is not run on that tile: its output there is a kernel average of
     zeros, which is exactly zero. DPCN predicts the colour, so nothing proves its output zero, and
     it runs on every tile.
     converged_passthrough: pixels of converged_pixels keep their noisy value (both components and
-    the final colour); a tile made only of them, or of them and skipped components, is not run.
+    the final colour); a tile made only of them is not run.
     progress: a tqdm bar over the tiles (frames of more than one tile).
     Returns {"diffuse", "specular" (transformed spaces), "diffuseLinear", "specularLinear",
-             "default" (linear), each H x W x 3 float32; "skipped": components run on no tile,
-             "tilesRun" / "tilesSkipped": per component, "convergedPixels", "tiles",
-             "tileShape" (window h, w), "featureSeconds", "networkSeconds"}.
+             "default" (linear), each H x W x 3 float32 (with the default sink); "skipped":
+             components run on no tile, "tilesRun" / "tilesSkipped": per component,
+             "convergedPixels", "tiles", "tileShape" (window h, w), "featureSeconds", "networkSeconds"}.
     """
     from tqdm import tqdm
 
-    height, width = layers["diffuse"].shape[:2]
+    source = ArraySource(layers) if isinstance(layers, dict) else layers
+    height, width = source.shape
     m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
     tile = tile_size or config.tileSize
     tile_h, tile_w = min(tile, height), min(tile, width)
     rows, cols = math.ceil(height / tile_h), math.ceil(width / tile_w)
-    scale = utilities.depth_scale(layers["depth"])
+    own_sink = sink is None
+    sink = ArraySink(height, width, c) if own_sink else sink
+    scale = source.depth_scale()
     networks = {"diffuse": ("diffInput", _component_function(denoiser, "diffuse", config)),
                 "specular": ("specInput", _component_function(denoiser, "specular", config))}
     skip_empty = skip_empty and config.model == "KPCN"
-    converged = converged_pixels(layers) if converged_passthrough else np.zeros((height, width), bool)
-    out = {name: np.zeros((height, width, c), np.float32) for name in networks}
-    albedo = np.zeros((height, width, c), np.float32)
     tiles_run = dict.fromkeys(networks, 0)
+    converged_count = 0
     feature_seconds = network_seconds = 0.0
-    origins = [(ty * tile_h, tx * tile_w) for ty in range(rows) for tx in range(cols)]
-    for y, x in tqdm(origins, desc="tiles", unit="tile", leave=False, disable=not progress or len(origins) < 2):
+    bar = tqdm(total=rows * cols, desc="tiles", unit="tile", leave=False, disable=not progress or rows * cols < 2)
+    for y in range(0, height, tile_h):
         start = time.perf_counter()
+        h = min(tile_h, height - y)
         row_index = reflect_index(np.arange(y - m - 1, y + tile_h + m), height)
-        col_index = reflect_index(np.arange(x - m - 1, x + tile_w + m), width)
-        window = {name: layers[name][np.ix_(row_index, col_index)] for name in utilities.REQUIRED_NOISY_LAYERS}
-        features = utilities.make_network_inputs(window, config.specularVarianceMode, depth_scale=scale)
-        h, w = min(tile_h, height - y), min(tile_w, width - x)
-        inner = (slice(1 + m, 1 + m + h), slice(1 + m, 1 + m + w))   # the tile's output pixels in the window
-        albedo[y:y + h, x:x + w] = features["albedo"][inner]
-        tile_converged = converged[y:y + h, x:x + w]
+        top = int(row_index.min())
+        band = source.rows(top, int(row_index.max()) + 1)
+        local_rows = row_index - top
+        output_rows = slice(y - top, y - top + h)
+        converged = (converged_pixels({k: v[output_rows] for k, v in band.items()}) if converged_passthrough
+                     else np.zeros((h, width), bool))
+        converged_count += int(converged.sum())
+        out = {name: np.zeros((h, width, c), np.float32) for name in networks}
+        albedo = np.zeros((h, width, c), np.float32)
         feature_seconds += time.perf_counter() - start
+        for x in range(0, width, tile_w):
+            start = time.perf_counter()
+            col_index = reflect_index(np.arange(x - m - 1, x + tile_w + m), width)
+            window = {name: band[name][np.ix_(local_rows, col_index)] for name in utilities.REQUIRED_NOISY_LAYERS}
+            features = utilities.make_network_inputs(window, config.specularVarianceMode, depth_scale=scale)
+            w = min(tile_w, width - x)
+            inner = (slice(1 + m, 1 + m + h), slice(1 + m, 1 + m + w))   # the tile's output pixels in the window
+            albedo[:, x:x + w] = features["albedo"][inner]
+            tile_converged = converged[:, x:x + w]
+            feature_seconds += time.perf_counter() - start
+            start = time.perf_counter()
+            for name, (key, component) in networks.items():
+                colour = features[key][..., :c]
+                # the colour every output pixel's kernel reads: the tile grown by k // 2
+                support = colour[1 + m - half:1 + m + h + half, 1 + m - half:1 + m + w + half]
+                if (skip_empty and not np.any(support)) or tile_converged.all():
+                    result = np.zeros((h, w, c), np.float32)
+                else:
+                    valid = component(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
+                    result = valid[m - half:m - half + h, m - half:m - half + w]
+                    tiles_run[name] += 1
+                out[name][:, x:x + w] = np.where(tile_converged[..., None], colour[inner], result)
+            network_seconds += time.perf_counter() - start
+            bar.update(1)
         start = time.perf_counter()
-        for name, (key, component) in networks.items():
-            colour = features[key][..., :c]
-            # the colour every output pixel's kernel reads: the tile grown by k // 2
-            support = colour[1 + m - half:1 + m + h + half, 1 + m - half:1 + m + w + half]
-            if (skip_empty and not np.any(support)) or tile_converged.all():
-                result = np.zeros((h, w, c), np.float32)
-            else:
-                valid = component(tf.constant(features[key][None, 1:, 1:])).numpy()[0]
-                result = valid[m - half:m - half + h, m - half:m - half + w]
-                tiles_run[name] += 1
-            out[name][y:y + h, x:x + w] = np.where(tile_converged[..., None], colour[inner], result)
-        network_seconds += time.perf_counter() - start
-    diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
-    specular_linear = utilities.exp_transform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
-    final = np.where(converged[..., None], layers["default"], diffuse_linear + specular_linear)
-    f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
+        diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
+        specular_linear = utilities.exp_transform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
+        final = np.where(converged[..., None], band["default"][output_rows], diffuse_linear + specular_linear)
+        f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
+        sink.write(y, {"diffuse": out["diffuse"], "specular": out["specular"], "diffuseLinear": f32(diffuse_linear),
+                       "specularLinear": f32(specular_linear), "default": f32(final)})
+        feature_seconds += time.perf_counter() - start
+    bar.close()
     tiles = rows * cols
-    return {"diffuse": out["diffuse"], "specular": out["specular"],
-            "diffuseLinear": f32(diffuse_linear), "specularLinear": f32(specular_linear),
-            "default": f32(final), "skipped": [name for name in networks if not tiles_run[name]],
-            "tilesRun": tiles_run, "tilesSkipped": {name: tiles - n for name, n in tiles_run.items()},
-            "convergedPixels": int(converged.sum()), "tiles": tiles, "tileShape": (tile_h + 2 * m, tile_w + 2 * m),
-            "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
+    result = {"skipped": [name for name in networks if not tiles_run[name]],
+              "tilesRun": tiles_run, "tilesSkipped": {name: tiles - n for name, n in tiles_run.items()},
+              "convergedPixels": converged_count, "tiles": tiles, "tileShape": (tile_h + 2 * m, tile_w + 2 * m),
+              "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
+    return (sink.arrays | result) if own_sink else result
 
 
 # network -> {settings: traced tile function}. Weak keys, and the functions hold the network only
@@ -630,30 +679,54 @@ def _write_png_atomic(path: str, image: np.ndarray) -> None:
         iio.imwrite(tmp, np.round(metrics.ldr(image[..., :3]) * 255).astype(np.uint8), extension=".png")
 
 
+PREVIEW_PIXELS = 4_000_000   # OUT.png holds every f-th pixel of larger frames, f = ceil(sqrt(H W / this))
+
+
+class FileSink:
+    """denoise_image's output bands written to OUT.exr as they come (utilities.band_writer: layers
+    default, diffuse, specular, linear), with a preview for OUT.png of at most PREVIEW_PIXELS."""
+
+    def __init__(self, write, height: int, width: int):
+        self._write = write
+        self.step = max(1, math.ceil(math.sqrt(height * width / PREVIEW_PIXELS)))
+        self.preview = np.zeros((math.ceil(height / self.step), math.ceil(width / self.step), 3), np.float32)
+
+    def write(self, y: int, band: dict[str, np.ndarray]) -> None:
+        self._write({"default": band["default"], "diffuse": band["diffuseLinear"], "specular": band["specularLinear"]})
+        first = (-y) % self.step   # the first line of this band on the preview's grid
+        rows = band["default"][first::self.step, ::self.step]
+        self.preview[(y + first) // self.step:(y + first) // self.step + rows.shape[0]] = rows
+
+
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
              tile_size: int | None = None, denoiser=None, config: Config | None = None,
              precision: str = "auto", progress: bool = False, weights_digest: str | None = None,
              converged_passthrough: bool = True) -> dict:
     """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON.
-    precision: of a model loaded here (load_model); the JSON says which ran. The JSON also records
-    what the output was made from (input, its size and time, the weights' SHA-256), which
-    evaluate_frames compares to skip a frame already done."""
+
+    The noisy file is read a band of lines at a time (utilities.BufferBands) and OUT.exr written
+    band by band, so memory depends on the tile size and the width, not on the height; OUT.png is
+    a preview (every f-th pixel beyond PREVIEW_PIXELS). With a reference, the metrics need the
+    denoised, noisy and reference colours whole (36 bytes per pixel). precision: of a model loaded
+    here (load_model); the JSON says which ran. The JSON also records what the output was made from
+    (input, its size and time, the weights' SHA-256), which evaluate_frames compares to skip a frame
+    already done."""
     total_start = time.perf_counter()
     if denoiser is None:
         denoiser, config = load_model(weights, precision)
-    start = time.perf_counter()
-    noisy = utilities.read_buffers(input_path)
-    read_seconds = time.perf_counter() - start
+    noisy = utilities.BufferBands(input_path)
+    height, width = noisy.shape
     # at 1 spp a variance from second moments is 0 everywhere: nothing is known to be converged
     passthrough = converged_passthrough and noisy.attributes.get("kpcn.spp", 2) > 1
-    result = denoise_image(denoiser, config, noisy.layers, tile_size, progress, converged_passthrough=passthrough)
     base = os.path.splitext(output_path)[0]
-    utilities.write_buffers(output_path, {"default": result["default"], "diffuse": result["diffuseLinear"],
-                                         "specular": result["specularLinear"]},
-                           {"kpcn.denoiser": f"{config.model} {os.path.basename(weights or '')}",
-                            "kpcn.source": os.path.basename(input_path)})
-    _write_png_atomic(base + ".png", result["default"])
-    height, width = noisy.shape
+    attributes = {"kpcn.denoiser": f"{config.model} {os.path.basename(weights or '')}",
+                  "kpcn.source": os.path.basename(input_path)}
+    with utilities.band_writer(output_path, width, height, {"default": 3, "diffuse": 3, "specular": 3},
+                               attributes) as write:
+        sink = FileSink(write, height, width)
+        result = denoise_image(denoiser, config, noisy, tile_size, progress, converged_passthrough=passthrough,
+                               sink=sink)
+    _write_png_atomic(base + ".png", sink.preview)
     report = {
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
         "precision": denoiser.precision,
@@ -666,18 +739,20 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
         "skippedComponents": result["skipped"],
         "tilesRun": result["tilesRun"], "tilesSkipped": result["tilesSkipped"],
         "convergedPassthrough": passthrough, "convergedPixels": result["convergedPixels"],
+        "previewStep": sink.step,
         "nonFiniteInputValues": noisy.nonfinite,
-        "seconds": {"read": read_seconds, "features": result["featureSeconds"],
-                    "network": result["networkSeconds"]},
+        "seconds": {"featuresAndIO": result["featureSeconds"], "network": result["networkSeconds"]},
     }
     if reference_path:
-        reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS)
+        reference = utilities.read_buffers(reference_path, ("default",))
         if reference.shape != noisy.shape:
             raise utilities.BufferFileError(f"{reference_path}: {reference.shape[1]}x{reference.shape[0]}, "
                                             f"but {input_path} is {width}x{height}")
         ref = reference.layers["default"]
-        report["metrics"] = {"denoised": metrics.all_metrics(result["default"], ref),
-                             "noisy": metrics.all_metrics(noisy.layers["default"], ref)}
+        denoised = utilities.read_buffers(output_path, ("default",)).layers["default"]
+        noisy_colour = utilities.read_buffers(input_path, ("default",)).layers["default"]
+        report["metrics"] = {"denoised": metrics.all_metrics(denoised, ref),
+                             "noisy": metrics.all_metrics(noisy_colour, ref)}
         report["reference"] = reference_path
     report["seconds"]["total"] = time.perf_counter() - total_start
     # Written last: a JSON beside the EXR and PNG means the frame is complete (each write is atomic).

@@ -187,40 +187,144 @@ def read_exr_channels(path: str) -> tuple[dict, dict[str, np.ndarray]]:
     return header, channels
 
 
+def _layer_channels(path: str, available, required: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """layer -> the channel names that hold it (format §1 candidates), for every layer present;
+    BufferFileError naming the file and the layer when a required one is missing."""
+    found = {}
+    for layer in ALL_LAYERS:
+        names = next((c for c in _channel_candidates(layer) if all(n in available for n in c)), None)
+        if names is None:
+            if layer in required:
+                raise BufferFileError(f"{path}: missing layer '{layer}' (looked for channels "
+                                      f"{' or '.join('/'.join(c) for c in _channel_candidates(layer))})")
+            continue
+        found[layer] = names
+    return found
+
+
+def _assemble_layer(layer: str, planes: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """One layer from its channel planes: H x W x C float32 (a 3-channel variance averaged to one),
+    non-finite values set to 0; returns (array, mask of the values that were not finite)."""
+    array = np.stack([np.asarray(plane, dtype=np.float32) for plane in planes], axis=-1)
+    if layer.endswith("Variance") and array.shape[-1] == 3:
+        array = array.mean(axis=-1, keepdims=True)
+    bad = ~np.isfinite(array)
+    return (np.where(bad, np.float32(0), array) if bad.any() else array), bad
+
+
+def _warn_nonfinite(path: str, layer: str, bad: np.ndarray, row_offset: int = 0, more: str = "") -> None:
+    y, x = np.argwhere(bad)[0][:2]
+    warnings.warn(f"{path}: layer '{layer}' has {int(bad.sum())} non-finite values (first at "
+                  f"y={y + row_offset}, x={x}){more}; they were set to 0", NonFiniteInputWarning, stacklevel=3)
+
+
 def read_buffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) -> BufferFile:
     """Read a buffer file; every layer in `required` must be there, others are read when present.
 
     Half-float channels are converted to float32, 3-channel variances are averaged to one channel,
     and non-finite values become 0 (counted in `nonfinite`, with a NonFiniteInputWarning).
     Raises BufferFileError naming the file for an unreadable file, a missing layer or channels of
-    different sizes.
+    different sizes. BufferBands reads the same layers a band of scanlines at a time.
     """
     header, channels = read_exr_channels(path)
-
     layers: dict[str, np.ndarray] = {}
     nonfinite: dict[str, int] = {}
-    for layer in ALL_LAYERS:
-        names = next((c for c in _channel_candidates(layer) if all(n in channels for n in c)), None)
-        if names is None:
-            if layer in required:
-                raise BufferFileError(f"{path}: missing layer '{layer}' (looked for channels "
-                                      f"{' or '.join('/'.join(c) for c in _channel_candidates(layer))})")
-            continue
-        array = np.stack([np.asarray(channels[n], dtype=np.float32) for n in names], axis=-1)
-        if layer.endswith("Variance") and array.shape[-1] == 3:
-            array = array.mean(axis=-1, keepdims=True)
-        bad = ~np.isfinite(array)
-        count = int(bad.sum())
-        if count:
-            y, x = np.argwhere(bad)[0][:2]
-            warnings.warn(f"{path}: layer '{layer}' has {count} non-finite values (first at "
-                          f"y={y}, x={x}); they were set to 0", NonFiniteInputWarning, stacklevel=2)
-            array = np.where(bad, np.float32(0), array)
-            nonfinite[layer] = count
-        layers[layer] = array
-
+    for layer, names in _layer_channels(path, channels, required).items():
+        layers[layer], bad = _assemble_layer(layer, [channels[n] for n in names])
+        if bad.any():
+            _warn_nonfinite(path, layer, bad)
+            nonfinite[layer] = int(bad.sum())
     attributes = {k: v for k, v in header.items() if k.startswith("kpcn.")}
     return BufferFile(path=path, layers=layers, attributes=attributes, nonfinite=nonfinite)
+
+
+class BufferBands:
+    """A buffer file read a band of scanlines at a time (OpenEXR reads only the lines asked for), so
+    that memory depends on the band and the width, not on the height.
+
+    shape (H, W); attributes (kpcn.*); rows(y0, y1) -> {layer: (y1 - y0) x W x C float32}, the
+    layers of read_buffers for those lines; nonfinite: layer -> values set to 0 so far (one
+    NonFiniteInputWarning per layer, at its first band with any)."""
+
+    def __init__(self, path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS):
+        if not os.path.isfile(path):
+            raise BufferFileError(f"{path}: no such file")
+        try:
+            # the scanline-range reader of OpenEXR's Python binding (its legacy API)
+            self._file = OpenEXR.InputFile(path)
+            header = self._file.header()
+        except Exception as e:  # OpenEXR raises several types for bad files
+            raise BufferFileError(f"{path}: cannot be read as OpenEXR ({e})") from e
+        window = header["dataWindow"]
+        self.path, self._y0 = path, window.min.y
+        self.shape = (window.max.y - window.min.y + 1, window.max.x - window.min.x + 1)
+        self._layers = _layer_channels(path, header["channels"], required)
+        sampling = {(c.xSampling, c.ySampling) for c in header["channels"].values()}
+        if sampling - {(1, 1)}:
+            raise BufferFileError(f"{path}: subsampled channels are not supported")
+        self.attributes = {k: v.decode() if isinstance(v, bytes) else v for k, v in header.items()
+                           if k.startswith("kpcn.")}
+        self.layers = tuple(self._layers)
+        self.nonfinite: dict[str, int] = {}
+
+    def rows(self, y0: int, y1: int, layers: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        import Imath
+
+        height, width = y1 - y0, self.shape[1]
+        out = {}
+        for layer in layers or self.layers:
+            try:
+                planes = [np.frombuffer(self._file.channel(name, Imath.PixelType(Imath.PixelType.FLOAT),
+                                                           self._y0 + y0, self._y0 + y1 - 1),
+                                        np.float32).reshape(height, width) for name in self._layers[layer]]
+            except Exception as e:  # a truncated or damaged file fails here, band by band
+                raise BufferFileError(f"{self.path}: cannot read lines {y0}-{y1 - 1} of '{layer}' ({e})") from e
+            out[layer], bad = _assemble_layer(layer, planes)
+            if bad.any():
+                if layer not in self.nonfinite:
+                    _warn_nonfinite(self.path, layer, bad, y0, " in this band, maybe more below")
+                self.nonfinite[layer] = self.nonfinite.get(layer, 0) + int(bad.sum())
+        return out
+
+    def depth_scale(self, band: int = 256) -> float:
+        """depth_scale of the whole image's depth, read band by band."""
+        return max(depth_scale(self.rows(y, min(y + band, self.shape[0]), ("depth",))["depth"])
+                   for y in range(0, self.shape[0], band))
+
+
+@contextlib.contextmanager
+def band_writer(path: str, width: int, height: int, layers: dict[str, int], attributes: dict | None = None):
+    """Write a buffer file band by band: yields write(rows), rows = {layer: h x W x C}, called with
+    consecutive bands from the top. layers: name -> channels (3 or 1). The file appears under its
+    name only when every line was written (atomic_output); an incomplete one is removed."""
+    import Imath
+
+    unknown = set(layers) - set(ALL_LAYERS)
+    if unknown:
+        raise ValueError(f"{path}: unknown layers {sorted(unknown)}")
+    names = {layer: ("R", "G", "B") if n == 3 else ("Y",) for layer, n in layers.items()}
+    header = OpenEXR.Header(width, height)
+    header["channels"] = {f"{layer}.{c}": Imath.Channel(Imath.PixelType(Imath.PixelType.FLOAT))
+                          for layer, cs in names.items() for c in cs}
+    header["compression"] = Imath.Compression(Imath.Compression.ZIP_COMPRESSION)
+    for key, value in (attributes or {}).items():
+        header[key] = value.encode() if isinstance(value, str) else value
+    written = [0]
+    with atomic_output(path, ".tmp.exr") as tmp:
+        out = OpenEXR.OutputFile(tmp, header)
+
+        def write(rows: dict[str, np.ndarray]) -> None:
+            lines = next(iter(rows.values())).shape[0]
+            out.writePixels({f"{layer}.{c}": np.ascontiguousarray(rows[layer][..., i], np.float32).tobytes()
+                             for layer, cs in names.items() for i, c in enumerate(cs)}, lines)
+            written[0] += lines
+
+        try:
+            yield write
+        finally:
+            out.close()
+        if written[0] != height:
+            raise OutputError(f"{path}: {written[0]} of {height} lines written")
 
 
 def write_buffers(path: str, layers: dict[str, np.ndarray], attributes: dict[str, object] | None = None,

@@ -485,7 +485,7 @@ def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, t
                                tile_size=16)
     saved = json.load(open(f"{tmp_path}/out/den.json"))
     assert saved["skippedComponents"] == ["specular"] == report["skippedComponents"]
-    assert set(saved["seconds"]) == {"read", "features", "network", "total"}
+    assert set(saved["seconds"]) == {"featuresAndIO", "network", "total"}
     assert saved["tiling"] == {"tileSize": 16, "overlap": 5, "tiles": 4, "tileInputShape": [26, 26]}
     out = U.read_buffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
     assert out.shape == (24, 30) and not np.any(out.layers["specular"])
@@ -741,3 +741,31 @@ def test_converged_pixels_pass_through_and_cost_nothing(tiny_model):
     quiet["default"][21, 5] = 1
     assert denoiser.denoise_image(model, config, quiet, tile_size=8, converged_passthrough=True)["tilesRun"] == {
         "diffuse": 0, "specular": 0}
+
+
+def test_evaluation_reads_and_writes_by_bands(tiny_model, tmp_path, monkeypatch):
+    model, config, weights = tiny_model
+    layers = random_layers(70, 33, seed=13)
+    U.write_buffers(f"{tmp_path}/noisy.exr", layers)
+    heights, real_rows = [], U.BufferBands.rows
+
+    def rows(self, y0, y1, names=None):
+        heights.append((y1 - y0, names))
+        return real_rows(self, y0, y1, names)
+
+    monkeypatch.setattr(U.BufferBands, "rows", rows)
+    monkeypatch.setattr(denoiser, "PREVIEW_PIXELS", 600)   # 70 x 33 = 2310 px: every 2nd pixel
+    report = denoiser.evaluate(f"{tmp_path}/noisy.exr", f"{tmp_path}/den.exr", weights, tile_size=16,
+                               precision="float32")
+    m = config.receptiveRadius
+    # never the whole image: a tile row and its margins (the depth scale: a pass over depth alone)
+    assert max(h for h, names in heights if names is None) <= 16 + 2 * m + 1 < 70
+    assert {names for _, names in heights} == {None, ("depth",)}
+    expected = denoiser.denoise_image(model, config, layers, tile_size=16)["default"]
+    np.testing.assert_allclose(U.read_buffers(f"{tmp_path}/den.exr", ("default",)).layers["default"], expected,
+                               rtol=1e-5, atol=1e-6)
+    import imageio.v3 as iio
+
+    assert report["previewStep"] == 2
+    preview = iio.imread(f"{tmp_path}/den.png")
+    np.testing.assert_allclose(preview / 255, metrics.ldr(expected[::2, ::2]), atol=1 / 255 + 1e-6)

@@ -1,5 +1,6 @@
 """Buffer files and the 27-channel input, against NumPy references written from docs/format.md."""
 
+import os
 import warnings
 
 import numpy as np
@@ -326,3 +327,50 @@ def test_write_refuses_bad_layers_and_keeps_the_old_file(tmp_path, layers):
         U.write_buffers(path, {**layers, "visibility": layers["depth"]})
     assert open(path, "rb").read() == before
     assert [p.name for p in tmp_path.iterdir()] == ["frame.exr"]
+
+
+# --- band-wise reading and writing ---------------------------------------------------------------
+
+def test_bands_of_a_buffer_file_are_the_slices_of_the_whole(tmp_path):
+    layers = random_layers(37, 23, seed=4)
+    layers["depth"][5, 3] = np.nan
+    layers["specularVariance"] = np.repeat(layers["specularVariance"], 3, axis=-1)   # a 3-channel variance
+    U.write_buffers(str(tmp_path / "a.exr"), {k: v for k, v in layers.items() if k != "specularVariance"})
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    channels = {name: ch.pixels for name, ch in OpenEXR.File(str(tmp_path / "a.exr"), separate_channels=True)
+                .channels().items()}
+    channels.update({f"specularVariance.{c}": layers["specularVariance"][..., i] for i, c in enumerate("RGB")})
+    channels = {k: np.asarray(v, np.float16 if k.startswith("albedo") else np.float32) for k, v in channels.items()}
+    OpenEXR.File(header, channels).write(str(tmp_path / "a.exr"))   # half albedo, 3-channel variance
+    with pytest.warns(U.NonFiniteInputWarning):
+        whole = U.read_buffers(str(tmp_path / "a.exr"))
+    bands = U.BufferBands(str(tmp_path / "a.exr"))
+    assert bands.shape == (37, 23)
+    with pytest.warns(U.NonFiniteInputWarning, match="y=5, x=3"):
+        parts = [bands.rows(y, min(y + 10, 37)) for y in range(0, 37, 10)]
+    for layer, array in whole.layers.items():
+        np.testing.assert_array_equal(np.concatenate([p[layer] for p in parts]), array, err_msg=layer)
+    assert bands.nonfinite == whole.nonfinite == {"depth": 1}
+    assert bands.depth_scale() == U.depth_scale(whole.layers["depth"])
+    del channels["normal.R"]
+    OpenEXR.File(header, channels).write(str(tmp_path / "b.exr"))
+    with pytest.raises(U.BufferFileError, match="b.exr: missing layer 'normal'"):
+        U.BufferBands(str(tmp_path / "b.exr"))
+    with pytest.raises(U.BufferFileError, match="c.exr: no such file"):
+        U.BufferBands(str(tmp_path / "c.exr"))
+
+
+def test_band_writer_writes_what_write_buffers_writes_or_nothing(tmp_path):
+    layers = {k: v for k, v in random_layers(30, 17, seed=5).items() if k in ("default", "depth")}
+    with U.band_writer(str(tmp_path / "a.exr"), 17, 30, {"default": 3, "depth": 1}, {"kpcn.source": "x.exr",
+                                                                                    "kpcn.spp": 4}) as write:
+        for y in range(0, 30, 8):
+            write({k: v[y:y + 8] for k, v in layers.items()})
+    back = U.read_buffers(str(tmp_path / "a.exr"), ("default", "depth"))
+    for k in layers:
+        np.testing.assert_array_equal(back.layers[k], layers[k])
+    assert back.attributes == {"kpcn.source": "x.exr", "kpcn.spp": 4}
+    with pytest.raises(U.OutputError, match="b.exr: 16 of 30 lines written"):
+        with U.band_writer(str(tmp_path / "b.exr"), 17, 30, {"default": 3, "depth": 1}) as write:
+            write({k: v[:16] for k, v in layers.items()})
+    assert not os.path.exists(tmp_path / "b.exr") and os.listdir(tmp_path) == ["a.exr"]
