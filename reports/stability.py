@@ -140,7 +140,8 @@ BEHAVIOUR = {
                                     "the diffuse ones are divided by albedo + eps in float64",
     "zero albedo": "diffuse divided by eps = 0.00316 (colour up to ~300x larger), remodulated by eps",
     "albedo of 1": "no special case",
-    "black image": "both components are zero everywhere: neither network runs, output 0",
+    "black image": "both components are zero everywhere: KPCN runs neither network (a kernel average of "
+                   "zeros is 0), output 0; DPCN runs both and returns what they predict, finite",
     "constant image": "KPCN weights sum to 1, so the constant comes back (up to float rounding)",
     "NaN in every layer": "set to 0 with a NonFiniteInputWarning (file reads) or silently in "
                           "make_network_inputs (arrays), counted per layer",
@@ -148,7 +149,7 @@ BEHAVIOUR = {
     "-Inf in every layer": "as NaN",
     "negative values in every layer": "negative albedo clamped to 0; negative specular clamped to 0 "
                                       "before the log; other layers used as they are",
-    "specular zero everywhere": "the specular network does not run (output 0); in 'paper' mode the "
+    "specular zero everywhere": "KPCN's specular network does not run (output 0; DPCN's does); in 'paper' mode the "
                                 "variance division by (0 + 1e-5)^2 gives up to ~1e10, which stays finite",
     "huge variances (3e38)": "features clamped to the float32 range, network inputs to +-1e10 "
                              "(model.MAX_NETWORK_INPUT); without that clamp the convolutions overflow to NaN",

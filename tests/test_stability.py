@@ -41,17 +41,20 @@ def test_kpcn_returns_a_constant_image_unchanged(models):
         np.testing.assert_allclose(out, 0.5, rtol=1e-5, err_msg=label)   # diffuse 0.3 + specular 0.2
 
 
-def test_black_image_stays_black_and_skips_both_networks(models):
+def test_black_image_stays_black_and_kpcn_skips_both_networks(models):
     row = stability.run_case("black image", models)
-    for label in models:
-        assert row[f"{label} skipped"] == ["diffuse", "specular"]
-        assert not np.any(row[f"{label} output"])
+    for label, (_, config) in models.items():
+        if config.model == "KPCN":   # exact: a kernel average of zeros
+            assert row[f"{label} skipped"] == ["diffuse", "specular"]
+            assert not np.any(row[f"{label} output"])
+        else:                        # DPCN's output is the network's: nothing proves it zero
+            assert row[f"{label} skipped"] == [] and np.isfinite(row[f"{label} output"]).all()
 
 
-def test_specular_zero_everywhere_skips_the_specular_network(models):
+def test_specular_zero_everywhere_skips_the_kpcn_specular_network(models):
     row = stability.run_case("specular zero everywhere", models)
-    for label in models:
-        assert row[f"{label} skipped"] == ["specular"]
+    for label, (_, config) in models.items():
+        assert row[f"{label} skipped"] == (["specular"] if config.model == "KPCN" else [])
 
 
 def test_non_finite_input_is_counted_and_warned_about(tmp_path):
