@@ -14,7 +14,7 @@ RELEASE_MODULES = {"initialize", "utilities", "model", "denoiser", "weighted_ave
 PACKAGES = ("renderer", "converters", "reports", "benchmarks")
 COMMAND_MODULES = ["denoiser", "demo", "renderer.render", "renderer.dataset", "renderer.contact_sheet",
                    "converters.convert", "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
-                   "reports.unsplit", "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training",
+                   "reports.unsplit", "reports.kernels", "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training",
                    "benchmarks.benchmark_evaluation"]
 
 
@@ -150,7 +150,7 @@ ROLES = {   # requirements file -> the project files of that role
     "renderer.txt": ["renderer", "renderer.backend", "renderer.integrator", "renderer.scenes", "renderer.render",
                      "renderer.dataset", "renderer.contact_sheet", "renderer.__main__"],
     "comparison.txt": ["demo", "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
-                       "reports.unsplit", "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training",
+                       "reports.unsplit", "reports.kernels", "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training",
                        "benchmarks.benchmark_evaluation"],
 }
 EXCLUDED = {"denoiser.txt": {"mitsuba", "drjit", "matplotlib", "pyoidn", "pytest"},
