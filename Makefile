@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train train-continue results experiments export clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train train-continue results experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -75,6 +75,11 @@ train: $(STAMP) native
 train-continue: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
 		--checkpointDir=runs/kpcn-continued --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS)
+
+# The teaching notebook, executed, as HTML (out/notebook/kpcn_walkthrough.html).
+notebook: $(STAMP) llvm native
+	$(PY) -m nbconvert --to html --execute --ExecutePreprocessor.timeout=1200 \
+		--output-dir out/notebook notebooks/kpcn_walkthrough.ipynb
 
 # The shipped model as a TensorFlow SavedModel that loads without this repository (README).
 export: $(STAMP)

@@ -22,3 +22,8 @@ renderer.mitsuba()
 @pytest.fixture
 def layers():
     return random_layers(7, 9, seed=1)
+
+
+def pytest_configure(config):
+    # run by default; `-m "not slow"` leaves them out (each says how long it takes)
+    config.addinivalue_line("markers", "slow: a test of 30 s or more on the 2-core CPU")
