@@ -23,7 +23,9 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
+import tempfile
 import time
 import weakref
 
@@ -74,6 +76,22 @@ def make_strategy() -> tf.distribute.Strategy:
     if len(cpus) > 1:
         return tf.distribute.MirroredStrategy([d.name for d in cpus])
     return tf.distribute.get_strategy()
+
+
+def is_chief(strategy: tf.distribute.Strategy) -> bool:
+    """Whether this process writes the run folder: every process but the non-chief workers of a
+    multi-worker cluster (the chief, or worker 0 when the cluster names no chief)."""
+    resolver = getattr(strategy, "cluster_resolver", None)
+    if resolver is None or not resolver.task_type:
+        return True
+    if resolver.task_type == "chief":
+        return True
+    return resolver.task_type == "worker" and resolver.task_id == 0 and "chief" not in resolver.cluster_spec().as_dict()
+
+
+# Errors of a collective op whose peer is gone (a worker killed, its machine lost).
+LOST_WORKER_ERRORS = (tf.errors.UnavailableError, tf.errors.DeadlineExceededError, tf.errors.CancelledError,
+                      tf.errors.AbortedError)
 
 
 # ================================================================================================
@@ -133,7 +151,13 @@ class Trainer:
         self.checkpoint = tf.train.Checkpoint(
             model=self.model, diffuse_optimizer=self.diffuse_optimizer, specular_optimizer=self.specular_optimizer,
             fine_tune_optimizer=self.fine_tune_optimizer, step=self.step, seconds=self.seconds)
-        self.manager = tf.train.CheckpointManager(self.checkpoint, os.path.join(config.checkpointDir, "checkpoints"),
+        # Only the chief writes the run folder. A multi-worker save is collective, so the other
+        # workers save too, each into a folder of its own that is removed at the end; all of them
+        # restore from the chief's checkpoints (the run folder is on storage they share).
+        self.chief = is_chief(self.strategy)
+        self.checkpoint_dir = os.path.join(config.checkpointDir, "checkpoints")
+        self._worker_dir = None if self.chief else tempfile.mkdtemp(prefix="kpcn-worker-checkpoints-")
+        self.manager = tf.train.CheckpointManager(self.checkpoint, self._worker_dir or self.checkpoint_dir,
                                                   max_to_keep=3)
         self._component_step = tf.function(self._component_replica_step_distributed)
         self._fine_tune_step = tf.function(self._fine_tune_replica_step_distributed)
@@ -178,7 +202,7 @@ class Trainer:
     # --- the loop -----------------------------------------------------------------------------
     def restore(self) -> str | None:
         """Restore the latest checkpoint (None when there is none)."""
-        latest = self.manager.latest_checkpoint
+        latest = tf.train.latest_checkpoint(self.checkpoint_dir)   # the chief's, for every worker
         if latest:
             self.checkpoint.restore(latest).assert_existing_objects_matched()
         return latest
@@ -203,8 +227,16 @@ class Trainer:
         start_step = int(self.step.numpy())
         total = self.total_steps()
         remaining = dataset.skip(start_step)
+        if self.distributed:
+            # Every worker reads the same stream and keeps its part of each global batch (DATA, not
+            # FILE, sharding): the batches, and so the weights, are those of one process.
+            options = tf.data.Options()
+            options.experimental_distribute.auto_shard_policy = tf.data.experimental.AutoShardPolicy.DATA
+            remaining = remaining.with_options(options)
         iterator = iter(self.strategy.experimental_distribute_dataset(remaining) if self.distributed else remaining)
-        writer = tf.summary.create_file_writer(os.path.join(config.checkpointDir, "logs"))
+        writer = (tf.summary.create_file_writer(os.path.join(config.checkpointDir, "logs")) if self.chief
+                  else tf.summary.create_noop_writer())
+        progress = progress and self.chief
         bar = tqdm(total=total, initial=start_step, desc="training", unit="step", disable=not progress,
                    dynamic_ncols=True)
         wait = compute = start_wait = 0.0
@@ -236,7 +268,7 @@ class Trainer:
                     raise TrainingError(
                         f"non-finite loss at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
                         f"{losses[2]}); stopped without saving, the last good checkpoint is "
-                        f"{self.manager.latest_checkpoint or 'none (no checkpoint yet)'}")
+                        f"{tf.train.latest_checkpoint(self.checkpoint_dir) or 'none (no checkpoint yet)'}")
                 self.step.assign_add(1)
                 self.seconds.assign(seconds_before + time.perf_counter() - session_start)
                 steps_this_call += 1
@@ -268,11 +300,20 @@ class Trainer:
                 if step % config.checkpointEvery == 0 or step == total:
                     self.save()
                 bar.update(1)
+        except LOST_WORKER_ERRORS as e:
+            if self.replicas == 1 or not getattr(self.strategy, "cluster_resolver", None):
+                raise
+            raise TrainingError(
+                f"a worker of the cluster stopped at step {int(self.step.numpy())} ({e.message.splitlines()[0]}); "
+                f"restart every worker with the same command to resume from "
+                f"{tf.train.latest_checkpoint(self.checkpoint_dir) or 'the start (no checkpoint yet)'}") from None
         finally:
             bar.close()
             writer.flush()
         if int(self.step.numpy()) > start_step and int(self.step.numpy()) % config.checkpointEvery:
             self.save()   # a time-limited or interrupted call keeps what it did
+        if self._worker_dir:   # a non-chief worker's own checkpoints, needed only for the collective save
+            shutil.rmtree(self._worker_dir, ignore_errors=True)
         return {"steps": int(self.step.numpy()), "patches": int(self.step.numpy()) * config.trainBatchSize,
                 "seconds": float(self.seconds.numpy()), "losses": losses,
                 "dataWaitSeconds": wait, "dataStartSeconds": start_wait, "computeSeconds": compute}
@@ -339,13 +380,16 @@ def prepare_run_folder(config: Config) -> None:
 
 def train(config: Config, progress: bool = True, strategy=None, stop_after_steps: int | None = None) -> dict:
     """--mode=train: records in config.outputDir (and config.validationDir) -> run folder."""
+    # The strategy first: a multi-worker one must configure TensorFlow before any op runs.
+    strategy = strategy or make_strategy()
     # Open the records first: a run that cannot start must not touch the run folder.
     dataset, sidecar = utilities.InputExr(config.outputDir, config, training=True,
                                           shuffleBuffer=config.shuffleBuffer)
     validation = None
     if config.validationDir:
         validation, _ = utilities.InputExr(config.validationDir, config, training=False)
-    prepare_run_folder(config)
+    if is_chief(strategy):   # before the Trainer: a run folder of another architecture is refused untouched
+        prepare_run_folder(config)
     trainer = Trainer(config, strategy)
     resumed = trainer.restore()
     if not resumed and config.initWeights:
@@ -357,7 +401,7 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
         for name in ("diffuse", "specular") if config.initNetworks == "both" else (config.initNetworks,):
             network = f"{name}Network"
             getattr(trainer.model, network).set_weights(getattr(source, network).get_weights())
-    if progress:
+    if progress and trainer.chief:
         start = (f"resumed from {resumed}" if resumed
                  else f"from {config.initWeights} ({config.initNetworks})" if config.initWeights
                  else "from scratch")
@@ -373,6 +417,8 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     # training.json says whether the schedule is complete.
     summary["complete"] = summary["steps"] >= trainer.total_steps()
     summary["phase"] = 1 if summary["steps"] <= config.numIterations else 2
+    if not trainer.chief:
+        return summary
     summary["weights"] = trainer.export()
     write_text_atomic(os.path.join(config.checkpointDir, "training.json"),
                       json.dumps({k: v for k, v in summary.items() if k != "losses"}
