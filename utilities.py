@@ -238,6 +238,112 @@ def read_buffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS) -
     return BufferFile(path=path, layers=layers, attributes=attributes, nonfinite=nonfinite)
 
 
+# Lines per chunk of a scanline file, by OpenEXR compression id (NO, RLE, ZIPS, ZIP, PIZ, PXR24,
+# B44, B44A, DWAA, DWAB), and the ids whose data check_scanline_chunks can decompress (zlib).
+_LINES_PER_CHUNK = {0: 1, 1: 1, 2: 1, 3: 16, 4: 32, 5: 16, 6: 32, 7: 32, 8: 32, 9: 256}
+_ZLIB_COMPRESSIONS = {2, 3}
+
+
+def check_scanline_chunks(path: str) -> None:
+    """Check the structure of a single-part scanline OpenEXR file chunk by chunk, reading one chunk
+    at a time: the header, the offset table, each chunk's line number and size and, for
+    uncompressed and ZIP/ZIPS files (the project writes ZIP), the chunk's data, which zlib's
+    checksum proves intact and whose size must be what the channels need.
+
+    OpenEXR's scanline-range reader (BufferBands) can crash the process on a damaged chunk (a
+    segmentation fault, measured on a file with flipped bytes), so BufferBands runs this first.
+    Other compressions are checked for structure only. Raises BufferFileError naming the file."""
+    import struct
+    import zlib
+
+    def fail(reason):
+        raise BufferFileError(f"{path}: damaged OpenEXR file ({reason})")
+
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(min(size, 1 << 20))
+        if len(head) < 8 or head[:4] != b"\x76\x2f\x31\x01":
+            fail("not an OpenEXR file")
+        version = struct.unpack("<I", head[4:8])[0]
+        if version & 0xff != 2 or version & (0x200 | 0x800 | 0x1000):
+            fail("not a single-part scanline file") if version & 0xff == 2 else fail(f"unknown version {version & 0xff}")
+        pos, attributes = 8, {}
+        try:
+            while True:
+                end = head.index(b"\0", pos)
+                name = head[pos:end].decode("utf-8")   # the scanline reader crashes on names that are not text
+                pos = end + 1
+                if not name:
+                    break
+                end = head.index(b"\0", pos)
+                kind = head[pos:end].decode("utf-8")
+                length = struct.unpack("<i", head[end + 1:end + 5])[0]
+                pos = end + 5
+                if length < 0 or pos + length > len(head):
+                    fail(f"attribute '{name}' runs past the header")
+                attributes[name] = (kind, head[pos:pos + length])
+                if kind == "string":
+                    head[pos:pos + length].decode("utf-8")
+                pos += length
+        except UnicodeDecodeError:
+            fail("an attribute whose name or text is not UTF-8")
+        except (ValueError, struct.error):
+            fail("the header does not end")
+        for required in ("channels", "compression", "dataWindow"):
+            if required not in attributes:
+                fail(f"no '{required}' in the header")
+        compression = attributes["compression"][1][0] if attributes["compression"][1] else -1
+        if compression not in _LINES_PER_CHUNK:
+            fail(f"unknown compression {compression}")
+        x0, y0, x1, y1 = struct.unpack("<iiii", attributes["dataWindow"][1][:16])
+        width, height = x1 - x0 + 1, y1 - y0 + 1
+        if width < 1 or height < 1:
+            fail(f"data window of {width}x{height}")
+        channel_list, bytes_per_pixel, at, names = attributes["channels"][1], 0, 0, []
+        while at < len(channel_list) and channel_list[at:at + 1] != b"\0":
+            end = channel_list.index(b"\0", at)
+            try:
+                names.append(channel_list[at:end].decode("utf-8"))
+            except UnicodeDecodeError:
+                fail("a channel name that is not text")
+            pixel_type = struct.unpack("<i", channel_list[end + 1:end + 5])[0]
+            sampling = struct.unpack("<ii", channel_list[end + 9:end + 17])
+            if pixel_type not in (0, 1, 2):
+                fail("a channel of unknown pixel type")
+            if sampling != (1, 1):
+                fail(f"a channel sampled {sampling} (subsampled channels are not supported)")
+            bytes_per_pixel += 2 if pixel_type == 1 else 4
+            at = end + 17
+        if names != sorted(set(names), key=lambda n: n.encode()):   # the format keeps them sorted and unique
+            fail("the channel list is not sorted or has a name twice")
+        lines = _LINES_PER_CHUNK[compression]
+        chunks = -(-height // lines)
+        f.seek(pos)
+        table = f.read(8 * chunks)
+        if len(table) != 8 * chunks:
+            fail("the offset table is cut short")
+        for index, offset in enumerate(struct.unpack(f"<{chunks}Q", table)):
+            if not pos + 8 * chunks <= offset <= size - 8:
+                fail(f"chunk {index} lies outside the file (truncated?)")
+            f.seek(offset)
+            line, length = struct.unpack("<ii", f.read(8))
+            expected_line = y0 + index * lines
+            chunk_lines = min(lines, y1 + 1 - expected_line)
+            if line != expected_line or length <= 0 or offset + 8 + length > size:
+                fail(f"chunk {index} (lines {expected_line - y0}-{expected_line - y0 + chunk_lines - 1}) is damaged")
+            if compression in _ZLIB_COMPRESSIONS or compression == 0:
+                raw = bytes_per_pixel * width * chunk_lines
+                data = f.read(length)
+                if compression and length < raw:
+                    try:
+                        data = zlib.decompress(data)
+                    except zlib.error:
+                        fail(f"chunk {index} (lines {expected_line - y0}-{expected_line - y0 + chunk_lines - 1}) "
+                             "does not decompress")
+                if len(data) != raw:
+                    fail(f"chunk {index} holds {len(data)} bytes, its lines need {raw}")
+
+
 class BufferBands:
     """A buffer file read a band of scanlines at a time (OpenEXR reads only the lines asked for), so
     that memory depends on the band and the width, not on the height.
@@ -249,6 +355,7 @@ class BufferBands:
     def __init__(self, path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS):
         if not os.path.isfile(path):
             raise BufferFileError(f"{path}: no such file")
+        check_scanline_chunks(path)   # before the scanline reader, which a damaged chunk can crash
         try:
             # the scanline-range reader of OpenEXR's Python binding (its legacy API)
             self._file = OpenEXR.InputFile(path)

@@ -1,0 +1,202 @@
+"""Hostile input: buffer files and records damaged in many ways end in one line naming the file, or
+in a finite result; never a traceback, a signal or a hang."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import OpenEXR
+import pytest
+
+import denoiser
+import utilities as U
+from conftest import ROOT
+from helpers import random_layers
+from test_denoiser import records, tiny_config, tiny_model, write_frames  # noqa: F401  (fixtures)
+
+RNG_SEED = 20261213
+
+
+def hostile_buffer_files(folder) -> dict[str, str]:
+    """name -> path of damaged variants of one valid buffer file (and the valid one)."""
+    rng = np.random.default_rng(RNG_SEED)
+    valid = os.path.join(folder, "valid.exr")
+    U.write_buffers(valid, random_layers(24, 20, seed=1))
+    data = open(valid, "rb").read()
+    files = {"valid": valid}
+
+    def put(name, content):
+        path = os.path.join(folder, f"{name}.exr")
+        with open(path, "wb") as f:
+            f.write(content)
+        files[name] = path
+
+    put("empty", b"")
+    put("png", b"\x89PNG\r\n\x1a\n" + bytes(200))
+    put("text", b"not an image at all\n" * 20)
+    for i, offset in enumerate(sorted(rng.integers(1, len(data), 6))):
+        put(f"truncated_{offset}", data[:offset])
+    header_end = data.index(b"\x00\x00", 300) if len(data) > 400 else 300
+    for region, (low, high) in (("header", (8, min(header_end, 600))), ("pixels", (header_end, len(data)))):
+        for i in range(5):
+            damaged = bytearray(data)
+            for at in rng.integers(low, high, 8 if region == "header" else 32):
+                damaged[at] ^= int(rng.integers(1, 256))
+            put(f"flipped_{region}_{i}", bytes(damaged))
+    layers = random_layers(24, 20, seed=2)
+    channels = {f"{layer}.{c}": np.ascontiguousarray(v[..., i]) for layer, v in layers.items()
+                for i, c in enumerate("RGB" if v.shape[-1] == 3 else "Y")}
+    del channels["albedo.B"]   # a layer with two channels
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels).write(
+        os.path.join(folder, "two_channels.exr"))
+    files["two_channels"] = os.path.join(folder, "two_channels.exr")
+    huge = random_layers(24, 20, seed=3)
+    for name in ("default", "diffuse", "specular"):
+        huge[name][:] = 3.4e38
+    U.write_buffers(os.path.join(folder, "float32_max.exr"), huge)
+    files["float32_max"] = os.path.join(folder, "float32_max.exr")
+    return files
+
+
+def test_every_damaged_buffer_file_is_one_error_or_a_finite_result(tiny_model, tmp_path):
+    model, config, _ = tiny_model
+    files = hostile_buffer_files(str(tmp_path))
+    outcomes = {}
+    for name, path in files.items():
+        for reader in (U.read_buffers, lambda p: U.BufferBands(p).rows(0, 24)):
+            try:
+                with np.errstate(all="ignore"), pytest.warns(None) if False else _quiet():
+                    result = reader(path)
+            except U.BufferFileError as e:
+                message = str(e)
+                assert message.startswith(path) and "\n" not in message, message
+                outcomes[name] = "error"
+                continue
+            layers = result.layers if hasattr(result, "layers") else result
+            assert all(np.isfinite(v).all() for v in layers.values()), name
+            out = denoiser.denoise_image(model, config, layers, tile_size=16)["default"]
+            assert np.isfinite(out).all(), name
+            outcomes.setdefault(name, "finite")
+    assert outcomes["valid"] == outcomes["float32_max"] == "finite"
+    for name in ("empty", "png", "text", "two_channels"):
+        assert outcomes[name] == "error", name
+    assert sum(o == "error" for o in outcomes.values()) >= 12   # most damage is detected
+
+
+class _quiet:
+    def __enter__(self):
+        import warnings
+        self._catch = warnings.catch_warnings()
+        self._catch.__enter__()
+        warnings.simplefilter("ignore")
+
+    def __exit__(self, *exc):
+        self._catch.__exit__(*exc)
+
+
+@pytest.mark.slow
+def test_the_evaluate_command_survives_a_folder_of_damaged_files(tiny_model, tmp_path):
+    # ~20 s: one process over every damaged file (a batch goes on after a bad frame)
+    _, _, weights = tiny_model
+    os.makedirs(tmp_path / "in")
+    files = hostile_buffer_files(str(tmp_path / "in"))
+    result = subprocess.run([sys.executable, "denoiser.py", f"--input={tmp_path}/in", f"--output={tmp_path}/out",
+                             f"--weights={weights}", "--precision=float32"], cwd=ROOT, capture_output=True, text=True,
+                            timeout=600, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    summary = json.load(open(tmp_path / "out" / "summary.json"))
+    assert len(summary["frames"]) == len(files)
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    for frame in summary["frames"]:
+        if frame["status"] == "failed":
+            assert frame["error"].startswith(frame["input"]) and any(frame["input"] in e for e in errors)
+        else:
+            out = U.read_buffers(frame["output"], ("default",)).layers["default"]
+            assert np.isfinite(out).all(), frame
+    statuses = {os.path.basename(f["input"]): f["status"] for f in summary["frames"]}
+    assert statuses["valid.exr"] == statuses["float32_max.exr"] == "denoised"
+    assert statuses["empty.exr"] == statuses["png.exr"] == statuses["two_channels.exr"] == "failed"
+
+
+def test_damaged_records_and_sidecars_name_the_file(records, tmp_path):  # noqa: F811
+    config = records
+    files, sidecar = U.record_files(config.outputDir, config.dataName, config)
+    rng = np.random.default_rng(RNG_SEED)
+    original = open(files[0], "rb").read()
+    for i in range(4):
+        damaged = bytearray(original)
+        for at in rng.integers(20, len(original), 16):
+            damaged[at] ^= 0xFF
+        open(files[0], "wb").write(bytes(damaged))   # same size: the sidecar's byte count still holds
+        with pytest.raises(U.RecordsError, match=os.path.basename(files[0])):
+            U.check_record_files(files)
+    open(files[0], "wb").write(original)
+    sidecar_file = U.sidecar_path(config.outputDir, config.dataName)
+    text = open(sidecar_file).read()
+    open(sidecar_file, "w").write(text[: len(text) // 2])   # a truncated sidecar
+    with pytest.raises(U.RecordsError, match="TrainData.json"):
+        U.InputExr(config.outputDir, config)
+    open(sidecar_file, "w").write(text.replace('"patchSize": 13', '"patchSize": 15'))   # other settings
+    with pytest.raises(U.RecordsError, match="other settings"):
+        U.InputExr(config.outputDir, config)
+
+
+FUZZ_SCRIPT = r"""
+import sys, warnings
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+import utilities as U
+warnings.simplefilter("ignore")
+data = open(sys.argv[2], "rb").read()
+rng = np.random.default_rng(int(sys.argv[3]))
+for i in range(int(sys.argv[4])):
+    damaged = bytearray(data)
+    kind = i % 3
+    if kind == 0:      # a few bytes of the header and offset table
+        for at in rng.integers(8, 950, int(rng.integers(1, 6))):
+            damaged[at] ^= int(rng.integers(1, 256))
+    elif kind == 1:    # pixel data and chunk headers
+        for at in rng.integers(900, len(damaged), 16):
+            damaged[at] ^= int(rng.integers(1, 256))
+    else:              # cut short
+        damaged = damaged[:int(rng.integers(1, len(damaged)))]
+    path = sys.argv[5]
+    open(path, "wb").write(bytes(damaged))
+    print(i, kind, flush=True)   # the last line printed names the case that crashed, if one does
+    for read in (lambda: U.read_buffers(path), lambda: U.BufferBands(path).rows(0, 24)):
+        try:
+            layers = read()
+        except U.BufferFileError:
+            continue
+        layers = getattr(layers, "layers", layers)
+        assert all(np.isfinite(v).all() for v in layers.values()), i
+print("done")
+"""
+
+
+def test_random_damage_never_crashes_the_readers(tmp_path):
+    # 150 seeded variants in one process (OpenEXR's scanline reader segfaulted on some of them
+    # before utilities.check_scanline_chunks); ~5 s
+    U.write_buffers(str(tmp_path / "valid.exr"), random_layers(24, 20, seed=1))
+    script = tmp_path / "fuzz.py"
+    script.write_text(FUZZ_SCRIPT)
+    result = subprocess.run([sys.executable, str(script), ROOT, str(tmp_path / "valid.exr"), str(RNG_SEED), "150",
+                             str(tmp_path / "damaged.exr")], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip().endswith("done"), (
+        f"crashed (status {result.returncode}) on case {result.stdout.strip().splitlines()[-1:]}: {result.stderr[-2000:]}")
+
+
+def test_the_chunk_check_finds_what_crashed_the_scanline_reader(tmp_path):
+    path = str(tmp_path / "a.exr")
+    U.write_buffers(path, random_layers(24, 20, seed=1))
+    data = open(path, "rb").read()
+    for old, new, reason in ((b"diffuse.R", b"diffus\x94.R", "channel name that is not text"),
+                             (b"pixelAspectRatio", b"pixe\x91AspectRatio", "not UTF-8"),
+                             (b"albedo.R", b"albedo.0", "not sorted")):
+        open(path, "wb").write(data.replace(old, new, 1))
+        with pytest.raises(U.BufferFileError, match=reason):
+            U.check_scanline_chunks(path)
+    open(path, "wb").write(data)
+    U.check_scanline_chunks(path)   # the intact file passes
