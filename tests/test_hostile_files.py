@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import OpenEXR
@@ -67,7 +68,8 @@ def test_every_damaged_buffer_file_is_one_error_or_a_finite_result(tiny_model, t
     for name, path in files.items():
         for reader in (U.read_buffers, lambda p: U.BufferBands(p).rows(0, 24)):
             try:
-                with np.errstate(all="ignore"), pytest.warns(None) if False else _quiet():
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")   # NonFiniteInputWarning for damaged pixel data
                     result = reader(path)
             except U.BufferFileError as e:
                 message = str(e)
@@ -83,17 +85,6 @@ def test_every_damaged_buffer_file_is_one_error_or_a_finite_result(tiny_model, t
     for name in ("empty", "png", "text", "two_channels"):
         assert outcomes[name] == "error", name
     assert sum(o == "error" for o in outcomes.values()) >= 12   # most damage is detected
-
-
-class _quiet:
-    def __enter__(self):
-        import warnings
-        self._catch = warnings.catch_warnings()
-        self._catch.__enter__()
-        warnings.simplefilter("ignore")
-
-    def __exit__(self, *exc):
-        self._catch.__exit__(*exc)
 
 
 @pytest.mark.slow
