@@ -210,8 +210,21 @@ class Trainer:
     def total_steps(self) -> int:
         return self.config.numIterations + self.config.fineTuneIterations
 
+    def last_good_checkpoint(self) -> str:
+        return tf.train.latest_checkpoint(self.checkpoint_dir) or "none (no checkpoint yet)"
+
     def save(self) -> str:
-        return self.manager.save(checkpoint_number=int(self.step.numpy()))
+        """A checkpoint of the current step. A failed write (a full disk, a folder that went away)
+        stops training with one line: TensorFlow names the checkpoint state only after a complete
+        save, so the last good checkpoint is untouched and the same command resumes from it."""
+        try:
+            return self.manager.save(checkpoint_number=int(self.step.numpy()))
+        except (tf.errors.ResourceExhaustedError, tf.errors.UnknownError, tf.errors.InternalError,
+                tf.errors.NotFoundError, tf.errors.PermissionDeniedError, OSError) as e:
+            message = getattr(e, "message", str(e)).splitlines()[0]
+            raise TrainingError(f"{self.checkpoint_dir}: cannot write the checkpoint of step {int(self.step.numpy())} "
+                                f"({message}); stopped, the last good checkpoint is {self.last_good_checkpoint()}; "
+                                "free space (or restore the folder) and run the same command to resume") from None
 
     def train(self, dataset: tf.data.Dataset, validation: tf.data.Dataset | None = None,
               progress: bool = True, stop_after_steps: int | None = None) -> dict:
@@ -254,7 +267,14 @@ class Trainer:
                 if config.maxTrainSeconds and time.perf_counter() - session_start > config.maxTrainSeconds:
                     break
                 t0 = time.perf_counter()
-                batch = next(iterator)
+                try:
+                    batch = next(iterator)
+                except (tf.errors.NotFoundError, tf.errors.PermissionDeniedError) as e:
+                    # the records went away mid-run (a shard is opened again at every epoch)
+                    raise TrainingError(
+                        f"{config.outputDir}: the records cannot be read any more at step {step} "
+                        f"({e.message.splitlines()[0]}); stopped, the last good checkpoint is "
+                        f"{self.last_good_checkpoint()}; run the same command to resume once they are back") from None
                 t1 = time.perf_counter()
                 step_fn = self._component_step if step < config.numIterations else self._fine_tune_step
                 losses = tuple(float(x) for x in step_fn(batch))
@@ -268,7 +288,7 @@ class Trainer:
                     raise TrainingError(
                         f"non-finite loss at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
                         f"{losses[2]}); stopped without saving, the last good checkpoint is "
-                        f"{tf.train.latest_checkpoint(self.checkpoint_dir) or 'none (no checkpoint yet)'}")
+                        f"{self.last_good_checkpoint()}")
                 self.step.assign_add(1)
                 self.seconds.assign(seconds_before + time.perf_counter() - session_start)
                 steps_this_call += 1

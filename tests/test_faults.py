@@ -182,3 +182,98 @@ def test_mitsuba_after_tensorflow_is_a_clear_error():
                              "except renderer.RenderError as e:\n    print(e)"], cwd=ROOT, capture_output=True,
                             text=True, env=ENV, timeout=120)
     assert "Mitsuba must be initialised before TensorFlow" in result.stdout
+
+
+# --- long jobs: the records or the disk fail mid-run ---------------------------------------------
+
+def _tiny_run(tmp_path, name, **overrides):
+    import test_denoiser as T
+
+    return T.tiny_config(tmp_path, checkpointDir=str(tmp_path / name), validationEvery=1000, summaryEvery=5,
+                         **overrides)
+
+
+@pytest.fixture
+def tiny_records(tmp_path):
+    import test_denoiser as T
+    import utilities as U
+
+    T.write_frames(tmp_path, count=3)
+    U.GenerateTrainingData(_tiny_run(tmp_path, "unused"), framesPerShard=1, progress=False)
+    return tmp_path
+
+
+def _weights(path):
+    import denoiser
+
+    model, _ = denoiser.load_model(path, "float32")
+    return model.get_weights()
+
+
+def test_a_full_disk_stops_training_with_the_last_good_checkpoint_and_it_resumes(tiny_records, monkeypatch):
+    import numpy as np
+    import tensorflow as tf
+
+    import denoiser
+
+    config = _tiny_run(tiny_records, "run", numIterations=30, fineTuneIterations=0, checkpointEvery=5)
+    real_save, saves = tf.train.CheckpointManager.save, []
+
+    def save(self, *args, **kwargs):
+        saves.append(1)
+        if len(saves) == 3:   # the disk fills before the third checkpoint
+            raise tf.errors.ResourceExhaustedError(None, None, "No space left on device")
+        return real_save(self, *args, **kwargs)
+
+    monkeypatch.setattr(tf.train.CheckpointManager, "save", save)
+    with pytest.raises(denoiser.TrainingError, match=r"cannot write the checkpoint of step 15 \(No space left on "
+                                                     r"device\); stopped, the last good checkpoint is .*ckpt-10"):
+        denoiser.train(config, progress=False)
+    monkeypatch.setattr(tf.train.CheckpointManager, "save", real_save)
+    assert denoiser.train(config, progress=False)["complete"]          # the same command, space freed
+    uninterrupted = _tiny_run(tiny_records, "uninterrupted", numIterations=30, fineTuneIterations=0, checkpointEvery=5)
+    denoiser.train(uninterrupted, progress=False)
+    for a, b in zip(_weights(f"{config.checkpointDir}/model.weights.h5"),
+                    _weights(f"{uninterrupted.checkpointDir}/model.weights.h5")):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_records_that_disappear_mid_run_stop_training_and_it_resumes(tiny_records):
+    # ~30 s: a training process whose records folder is moved away after its first checkpoint
+    import json as json_
+    import time
+
+    import numpy as np
+
+    import denoiser
+    import test_denoiser as T
+
+    steps = 200
+    config = _tiny_run(tiny_records, "run", numIterations=steps, fineTuneIterations=0, checkpointEvery=10)
+    arguments = [sys.executable, "denoiser.py", "--mode=train"] + [
+        f"--{k}={getattr(config, k)}" for k in sorted(set(T.TINY) | {"outputDir", "checkpointDir", "numIterations",
+                                                                   "fineTuneIterations", "checkpointEvery",
+                                                                   "validationEvery", "summaryEvery"})]
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    process = subprocess.Popen(arguments, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    checkpoints = tiny_records / "run" / "checkpoints"
+    while not (checkpoints.exists() and any(f.endswith(".index") for f in os.listdir(checkpoints))):
+        assert process.poll() is None, process.communicate()[1][-2000:]
+        time.sleep(0.02)
+    os.rename(config.outputDir, config.outputDir + ".away")
+    out, err = process.communicate(timeout=120)
+    last = err.strip().splitlines()[-1]
+    assert process.returncode == 1 and "Traceback" not in err, err[-3000:]
+    assert "the records cannot be read any more" in last and "the last good checkpoint is" in last, last
+    assert not os.path.exists(tiny_records / "run" / "training.json")
+    os.rename(config.outputDir + ".away", config.outputDir)
+    again = subprocess.run(arguments, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "resumed from" in again.stdout, again.stderr[-3000:]
+    assert json_.load(open(tiny_records / "run" / "training.json"))["steps"] == steps
+    uninterrupted = _tiny_run(tiny_records, "uninterrupted", numIterations=steps, fineTuneIterations=0,
+                              checkpointEvery=10)
+    denoiser.train(uninterrupted, progress=False)
+    for a, b in zip(_weights(f"{config.checkpointDir}/model.weights.h5"),
+                    _weights(f"{uninterrupted.checkpointDir}/model.weights.h5")):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

@@ -15,7 +15,7 @@ import denoiser
 import utilities as U
 from conftest import ROOT
 from helpers import random_layers
-from test_denoiser import records, tiny_config, tiny_model, write_frames  # noqa: F401  (fixtures)
+from test_denoiser import records, tiny_model  # noqa: F401  (fixtures)
 
 RNG_SEED = 20261213
 
