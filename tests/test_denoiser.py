@@ -256,6 +256,7 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     assert config == records
 
 
+@pytest.mark.slow
 def test_killed_training_process_resumes_to_the_same_weights(records):
     """A real SIGKILL in the middle of a run (no chance to save), then the same command again."""
     flags_ = [f"--{k}={v}" for k, v in dict(TINY, outputDir=records.outputDir, numIterations=30,
@@ -396,6 +397,7 @@ print("OK")
 """
 
 
+@pytest.mark.slow
 def test_mirrored_training_on_two_cpu_devices_equals_one_device(records, tmp_path):
     config_path = str(tmp_path / "config.json")
     records.save(config_path)
