@@ -35,14 +35,15 @@ CONFIGURATIONS: dict[str, tuple[str, dict]] = {
     "base": ("the defaults", {}),
     "float32-logits": ("(a) do bfloat16 kernel logits hurt?", {"logitsPrecision": "float32"}),
     "frame-order": ("(b) reading shards one after another (the first pipeline's order)", {"interleaveShards": 1}),
-    "lr-1e-5": ("(c) the paper's learning rate", {"learningRate": 1e-5}),
+    # the base's learning rate is the paper's 1e-5; the shipped model was trained at 1e-4
+    "lr-1e-4": ("(c) the shipped model's learning rate, 10x the paper's", {"learningRate": 1e-4}),
     "lr-3e-4": ("(c) a larger learning rate", {"learningRate": 3e-4}),
     "delta-variance": ("(d) first-order specular variance instead of the paper's", {"specularVarianceMode": "delta"}),
     "dpcn": ("claim: kernel prediction converges faster and more stably than direct prediction", {"model": "DPCN"}),
     "kernel-11": ("claim: the kernel size (k = 11)", {"reconPatchSize": 11}),
     "kernel-5": ("claim: the kernel size (k = 5)", {"reconPatchSize": 5}),
 }
-DEFAULT_CONFIGS = "base,float32-logits,frame-order,lr-1e-5,delta-variance,dpcn"
+DEFAULT_CONFIGS = "base,float32-logits,frame-order,lr-1e-4,delta-variance,dpcn"
 # Flags that change the records themselves (utilities.WRITER_CONFIG_KEYS less the sampling ones,
 # which experiments do not vary): a configuration changing one gets record sets of its own.
 RECORD_KEYS = ("patchSize", "reconPatchSize", "specularVarianceMode")
