@@ -569,6 +569,7 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers, tile_size: in
     tiles_run = dict.fromkeys(networks, 0)
     converged_count = 0
     feature_seconds = network_seconds = 0.0
+    f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
     bar = tqdm(total=rows * cols, desc="tiles", unit="tile", leave=False, disable=not progress or rows * cols < 2)
     for y in range(0, height, tile_h):
         start = time.perf_counter()
@@ -612,7 +613,6 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers, tile_size: in
         diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
         specular_linear = utilities.exp_transform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
         final = np.where(converged[..., None], band["default"][output_rows], diffuse_linear + specular_linear)
-        f32 = lambda a: np.clip(a, -3.4e38, 3.4e38).astype(np.float32)  # noqa: E731
         sink.write(y, {"diffuse": out["diffuse"], "specular": out["specular"], "diffuseLinear": f32(diffuse_linear),
                        "specularLinear": f32(specular_linear), "default": f32(final)})
         feature_seconds += time.perf_counter() - start
@@ -672,8 +672,6 @@ def export_saved_model(model: kpcn.Denoiser, config: Config, path: str) -> str:
 
     The folder also holds kpcn.config.json (the config, its precision resolved), which
     `--weights=FOLDER` rebuilds the tiling from. Written to a temporary folder, then renamed."""
-    import shutil
-
     import keras
     from weighted_average import auto_implementation
 

@@ -113,7 +113,7 @@ def draw(layers: dict, kernels: dict, path: str) -> None:
     grid = figure.add_gridspec(len(names), 7, width_ratios=[2.2, 1, 1, 1, 1, 1, 1])
     image = figure.add_subplot(grid[:, 0])
     image.imshow(metrics.ldr(layers["default"]))
-    for name, (y, x) in names_and_positions(kernels):
+    for name, (y, x) in ((name, entry["pixel"]) for name, entry in kernels.items()):
         image.plot(x, y, "o", markersize=9, markerfacecolor="none", markeredgewidth=2)
         image.annotate(name, (x, y), xytext=(6, -6), textcoords="offset points", color="yellow", fontsize=9)
     image.set_title("noisy input")
@@ -137,10 +137,6 @@ def draw(layers: dict, kernels: dict, path: str) -> None:
     with atomic_output(path, ".tmp.png") as tmp:
         figure.savefig(tmp, dpi=90)
     plt.close(figure)
-
-
-def names_and_positions(kernels: dict):
-    return [(name, entry["pixel"]) for name, entry in kernels.items()]
 
 
 def parse_pixels(text: str) -> dict[str, tuple[int, int]]:

@@ -30,7 +30,7 @@ def cycles_passes(seed):
     rng = np.random.default_rng(seed)
     p = {name: rng.random((H, W, 3)).astype(np.float32) for name in
          ("DiffDir", "DiffInd", "GlossDir", "GlossInd", "TransDir", "TransInd", "Emit", "Env")}
-    p["DiffCol"] = np.full((H, W, 3), [0.8, 0.5, 0.2], np.float32) * (1 + 0.0 * seed)   # the colour is noise-free
+    p["DiffCol"] = np.full((H, W, 3), [0.8, 0.5, 0.2], np.float32)   # the colour is noise-free
     p["GlossCol"] = p["TransCol"] = np.full((H, W, 3), 0.3, np.float32)
     p["Combined"] = ((p["DiffDir"] + p["DiffInd"]) * p["DiffCol"] + (p["GlossDir"] + p["GlossInd"]) * p["GlossCol"]
                      + (p["TransDir"] + p["TransInd"]) * p["TransCol"] + p["Emit"] + p["Env"])
