@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 test-data-2 records-2 train train-continue results experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train train-continue results experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -82,10 +82,17 @@ test-data-2: $(STAMP) llvm
 	$(PY) -m renderer dataset --outputDir=data/test2 --families=$(XML_SCENES) --variants=1 --firstVariant=0 \
 		--spp=4,16,64 --referenceSpp=$(REFERENCE_SPP_2) --width=256 --height=256
 
-records-2: $(STAMP) train-data-2 test-data-2
+# The validation set that decides whether new weights are committed: one more held-out variant of
+# each training family (variant 200), apart from the test set, so the test table is not the
+# frames that chose the weights.
+val-data-2: $(STAMP) llvm
+	$(PY) -m renderer dataset --outputDir=data/val2 --families=$(TRAIN_FAMILIES_2) --variants=1 --firstVariant=200 \
+		--spp=4,16,64 --referenceSpp=$(REFERENCE_SPP_2) --width=256 --height=256
+
+records-2: $(STAMP) train-data-2 val-data-2 test-data-2
 	$(PY) denoiser.py --mode=data --inputDir=data/train2/input --gtDir=data/train2/gt --outputDir=data/records2
-	$(PY) denoiser.py --mode=data --inputDir=data/test2/input --gtDir=data/test2/gt --outputDir=data/val_records2 \
-		--numPatchSamples=4
+	$(PY) denoiser.py --mode=data --inputDir=data/val2/input --gtDir=data/val2/gt --outputDir=data/val_records2 \
+		--numPatchSamples=8
 
 # Resumable: the same command continues from its run folder's checkpoints. The learning rates are
 # the defaults (the paper's 1e-5, fine-tuning 1e-6): the shipped weights' 1e-4 collapses the

@@ -315,7 +315,8 @@ class Trainer:
                 if validation is not None and (step % config.validationEvery == 0 or step == total):
                     v = self.validate(validation, writer, step)
                     if progress:
-                        bar.write(f"step {step} validation: relMSE {v['relMSE']:.4f}; L1 diffuse "
+                        bar.write(f"step {step} validation: relMSE {v['relMSE']:.4f} (ratio to noisy "
+                                  f"{v['relMSERatio']:.4f}); L1 diffuse "
                                   f"{v['diffuse']:.4f} (noisy {v['diffuseNoisy']:.4f}), specular "
                                   f"{v['specular']:.4f} (noisy {v['specularNoisy']:.4f})")
                 if step % config.checkpointEvery == 0 or step == total:
@@ -340,40 +341,8 @@ class Trainer:
                 "dataWaitSeconds": wait, "dataStartSeconds": start_wait, "computeSeconds": compute}
 
     def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> dict:
-        """Metrics over a validation set; logs them and images of its first batch.
-
-        Returns {"relMSE": of the final image (format §5), "diffuse", "specular": each network's
-        L1 in its own space, "diffuseNoisy", "specularNoisy": the same L1 of the noisy input, which
-        is what an identity kernel gets. A network that does no better than its noisy input has
-        stopped denoising (the first shipped specular network did, with a one-hot kernel)."""
-        config, c = self.config, self.config.outputChannels
-        sums = dict.fromkeys(("relMSE", "diffuse", "specular", "diffuseNoisy", "specularNoisy"), 0.0)
-        count, first = 0, True
-        for batch in validation:
-            out = self.model(batch, training=False)
-            reference = tf.cast(batch["finalGt"], tf.float32)
-            error = tf.square(out["final"] - reference) / (tf.square(reference) + metrics.RELMSE_EPSILON)
-            sums["relMSE"] += float(tf.reduce_sum(error))
-            for name, key in (("diffuse", "diff"), ("specular", "spec")):
-                target = tf.cast(batch[f"{key}Gt"], tf.float32)
-                sums[name] += float(tf.reduce_sum(tf.abs(tf.cast(out[name], tf.float32) - target)))
-                noisy = crop_to_output(batch[f"{key}Input"][..., :c], config)
-                sums[f"{name}Noisy"] += float(tf.reduce_sum(tf.abs(noisy - target)))
-            count += int(tf.size(error))
-            if first and writer is not None:
-                with writer.as_default(step=step):
-                    tf.summary.image("validation/noisy", _ldr_batch(noisy_final(batch, config)), max_outputs=3)
-                    tf.summary.image("validation/denoised", _ldr_batch(out["final"]), max_outputs=3)
-                    tf.summary.image("validation/reference", _ldr_batch(reference), max_outputs=3)
-                first = False
-        values = {name: total / max(count, 1) for name, total in sums.items()}
-        if writer is not None:
-            with writer.as_default(step=step):
-                tf.summary.scalar("validation/relMSE", values["relMSE"])
-                for name in ("diffuse", "specular"):
-                    tf.summary.scalar(f"validation/{name}_L1", values[name])
-                    tf.summary.scalar(f"validation/{name}_L1_noisy_input", values[f"{name}Noisy"])
-        return values
+        """validate(self.model, ...): the metrics of module function `validate`, logged."""
+        return validate(self.model, self.config, validation, writer, step)
 
     def export(self, path: str | None = None) -> str:
         """Write the weights (Keras .weights.h5) and the config beside them, atomically."""
@@ -383,6 +352,89 @@ class Trainer:
             self.model.save_weights(tmp)
         self.config.save(config_path_for_weights(path))
         return path
+
+
+# ================================================================================================
+# Validation: per patch, then reduced (training logs it, reports.ship decides on it)
+# ================================================================================================
+
+# A patch's relMSE below this counts as this (a noise-free patch would make its ratio 0/0).
+RATIO_FLOOR = 1e-6
+
+
+def patch_errors(model, config: Config, batch: dict) -> tuple[dict[str, np.ndarray], dict]:
+    """The errors of one batch of validation patches, one value per patch (arrays [B]), and the
+    model's output (for images).
+
+    "relMSE", "relMSENoisy": relMSE (format §5) of the final image (eq. 4) and of the noisy one, on
+    the output region [B, P-k+1, P-k+1, 3]; "diffuse", "specular": each network's mean L1 in its own
+    space (albedo-divided diffuse, log specular), "diffuseNoisy", "specularNoisy": the same of the
+    noisy input, which is what an identity kernel gets."""
+    c = config.outputChannels
+    out = model(batch, training=False)
+    reference = tf.cast(batch["finalGt"], tf.float32)
+    errors = {}
+    for key, image in (("relMSE", out["final"]), ("relMSENoisy", noisy_final(batch, config))):
+        error = tf.square(tf.cast(image, tf.float32) - reference) / (tf.square(reference) + metrics.RELMSE_EPSILON)
+        errors[key] = tf.reduce_mean(error, axis=[1, 2, 3]).numpy()
+    for name, key in (("diffuse", "diff"), ("specular", "spec")):
+        target = tf.cast(batch[f"{key}Gt"], tf.float32)
+        errors[name] = tf.reduce_mean(tf.abs(tf.cast(out[name], tf.float32) - target), axis=[1, 2, 3]).numpy()
+        noisy = crop_to_output(batch[f"{key}Input"][..., :c], config)
+        errors[f"{name}Noisy"] = tf.reduce_mean(tf.abs(noisy - target), axis=[1, 2, 3]).numpy()
+    return errors, out
+
+
+def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
+    """Means over the patches (equal sizes, so the mean over every pixel) of `patch_errors`' values,
+    and "relMSERatio": the geometric mean over the patches of relMSE / relMSENoisy (each floored at
+    RATIO_FLOOR), which no few bright or dark patches decide: the figure new weights must lower."""
+    values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()}
+    ratio = np.maximum(per_patch["relMSE"], RATIO_FLOOR) / np.maximum(per_patch["relMSENoisy"], RATIO_FLOOR)
+    values["relMSERatio"] = float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
+    values["patches"] = int(len(ratio))
+    return values
+
+
+def validate(model, config: Config, validation: tf.data.Dataset, writer=None, step: int = 0,
+             per_patch: bool = False) -> dict:
+    """Metrics over a validation set (reduce_patch_errors); with a writer, logs them and images of
+    its first batch. per_patch: also return the per-patch arrays, under "perPatch".
+
+    A network that does no better than its noisy input has stopped denoising (the first shipped
+    specular network did, with a one-hot kernel): compare "diffuse" with "diffuseNoisy"."""
+    collected: dict[str, list] = {}
+    first = True
+    for batch in validation:
+        errors, out = patch_errors(model, config, batch)
+        for name, v in errors.items():
+            collected.setdefault(name, []).append(v)
+        if first and writer is not None:
+            with writer.as_default(step=step):
+                tf.summary.image("validation/noisy", _ldr_batch(noisy_final(batch, config)), max_outputs=3)
+                tf.summary.image("validation/denoised", _ldr_batch(out["final"]), max_outputs=3)
+                tf.summary.image("validation/reference", _ldr_batch(tf.cast(batch["finalGt"], tf.float32)),
+                                 max_outputs=3)
+        first = False
+    arrays = {name: np.concatenate(v) for name, v in collected.items()}
+    if not arrays:
+        raise TrainingError("the validation set has no patches")
+    values = reduce_patch_errors(arrays)
+    if writer is not None:
+        with writer.as_default(step=step):
+            tf.summary.scalar("validation/relMSE", values["relMSE"])
+            tf.summary.scalar("validation/relMSE_ratio_to_noisy", values["relMSERatio"])
+            for name in ("diffuse", "specular"):
+                tf.summary.scalar(f"validation/{name}_L1", values[name])
+                tf.summary.scalar(f"validation/{name}_L1_noisy_input", values[f"{name}Noisy"])
+    return values | ({"perPatch": arrays} if per_patch else {})
+
+
+def validate_weights(weights: str, validation_dir: str, per_patch: bool = False) -> dict:
+    """validate() of a weights file (its config beside it) on a folder of validation records."""
+    model, config = load_model(weights)
+    dataset, _ = utilities.InputExr(validation_dir, config, training=False)
+    return validate(model, config, dataset, per_patch=per_patch)
 
 
 def prepare_run_folder(config: Config) -> None:

@@ -424,11 +424,8 @@ def absolute_errors(name: str, command) -> dict | None:
     """A configuration's final weights on every validation patch: {"family", "diffuse", "specular",
     "diffuseNoisy", "specularNoisy", "final", "finalNoisy"}, lists of the patch's family, the mean
     absolute errors of each network and of its noisy input, and the relMSE of the final image and
-    of the noisy one; None when the run has no weights yet."""
-    import tensorflow as tf
-
+    of the noisy one (denoiser.patch_errors); None when the run has no weights yet."""
     import denoiser
-    import metrics
     import utilities
 
     weights = os.path.join(command.runsDir, name, denoiser.WEIGHTS_NAME)
@@ -439,22 +436,14 @@ def absolute_errors(name: str, command) -> dict | None:
     sidecar = utilities.load_sidecar(validation, config.dataName, config)
     frames = {f["id"]: f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]}
     dataset, _ = utilities.InputExr(validation, config, training=False)
-    out = {"family": [], "diffuse": [], "specular": [], "diffuseNoisy": [], "specularNoisy": [],
-           "final": [], "finalNoisy": []}
-    c = config.outputChannels
+    keys = {"diffuse": "diffuse", "specular": "specular", "diffuseNoisy": "diffuseNoisy",
+            "specularNoisy": "specularNoisy", "final": "relMSE", "finalNoisy": "relMSENoisy"}
+    out = {"family": []} | {key: [] for key in keys}
     for batch in dataset:
-        result = model(batch, training=False)
-        reference = tf.cast(batch["finalGt"], tf.float32)
-        for key, image in (("final", result["final"]), ("finalNoisy", denoiser.noisy_final(batch, config))):
-            error = tf.square(tf.cast(image, tf.float32) - reference) / (tf.square(reference) + metrics.RELMSE_EPSILON)
-            out[key] += list(tf.reduce_mean(error, axis=[1, 2, 3]).numpy())
+        errors, _ = denoiser.patch_errors(model, config, batch)
+        for key, name_ in keys.items():
+            out[key] += list(errors[name_])
         out["family"] += [frames[int(i)].split("_")[0] for i in batch["frame"].numpy()]
-        for network, key in (("diffuse", "diff"), ("specular", "spec")):
-            target = tf.cast(batch[f"{key}Gt"], tf.float32)
-            out[network] += list(tf.reduce_mean(tf.abs(tf.cast(result[network], tf.float32) - target),
-                                                axis=[1, 2, 3]).numpy())
-            noisy = denoiser.crop_to_output(batch[f"{key}Input"][..., :c], config)
-            out[network + "Noisy"] += list(tf.reduce_mean(tf.abs(noisy - target), axis=[1, 2, 3]).numpy())
     return out
 
 

@@ -406,6 +406,36 @@ def test_validation_measures_each_network_against_its_noisy_input(records):
     assert values["relMSE"] > 0
 
 
+def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_numpy(records):
+    """Both networks as identity kernels return the noisy image: every patch's relMSE equals the noisy
+    one's (a NumPy relMSE of eq. 4 on the noisy components), and the geometric-mean ratio is 1."""
+    trainer = denoiser.Trainer(records)
+    validation, _ = U.InputExr(records.outputDir, records, training=False)
+    centre = records.reconPatchSize ** 2 // 2
+    for network in (trainer.model.diffuseNetwork, trainer.model.specularNetwork):
+        last = network.layers[-1]
+        kernel, bias = last.get_weights()
+        last.set_weights([np.zeros_like(kernel),
+                          np.where(np.arange(bias.size) == centre, 0.0, -1e4).astype(bias.dtype)])
+    values = denoiser.validate(trainer.model, records, validation, per_patch=True)
+    half = (records.patchSize - records.cropSize) // 2
+    expected = []
+    for batch in validation:
+        crop = lambda t: batch[t].numpy()[:, half:-half, half:-half, :3].astype(np.float64)  # noqa: E731
+        noisy = (crop("albedo") + 0.00316) * crop("diffInput") + np.exp(crop("specInput")) - 1
+        reference = batch["finalGt"].numpy().astype(np.float64)
+        expected += list(np.mean((noisy - reference) ** 2 / (reference ** 2 + 0.01), axis=(1, 2, 3)))
+    np.testing.assert_allclose(values["perPatch"]["relMSENoisy"], expected, rtol=1e-3)
+    np.testing.assert_allclose(values["perPatch"]["relMSE"], expected, rtol=2e-2)
+    assert values["patches"] == len(expected)
+    assert values["relMSERatio"] == pytest.approx(1.0, abs=2e-2)
+    # and a ratio is a geometric mean: one patch ten times worse moves it by 10 ** (1 / patches)
+    worse = dict(values["perPatch"], relMSE=values["perPatch"]["relMSE"].copy())
+    worse["relMSE"][0] *= 10
+    assert denoiser.reduce_patch_errors(worse)["relMSERatio"] == pytest.approx(
+        values["relMSERatio"] * 10 ** (1 / len(expected)), rel=1e-6)
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     trainer = denoiser.Trainer(records)
     dataset, _ = U.InputExr(records.outputDir, records)

@@ -1,0 +1,151 @@
+r"""Ship a training run's weights only when they validate better than the shipped ones.
+
+    python -m reports.ship --run=runs/kpcn3 --validationDir=data/val_records2 --name=kpcn \
+        [--note="what this run was"] [--dryRun]
+
+Both the run's exported weights (RUN/model.weights.h5, written whenever a training call stops) and
+the shipped ones (weights/NAME.weights.h5, when there are any) are validated on the same records
+(denoiser.validate). The figure that decides is "relMSERatio": the geometric mean over the
+validation patches of the denoised relMSE over the noisy relMSE, which neither a few bright patches
+(they decide an L1 or a mean relMSE) nor a few dark ones (a tenfold swing of the mean relMSE between
+passes) decide. The run's weights replace the shipped ones when that figure is lower; either way
+the run is recorded in weights/NAME.training.json under "runs" (one entry per run folder and step
+count): its steps, seconds, records, both validations, the relative improvement and whether it was
+shipped. The top level of that file describes the shipped weights: the run's training.json, its
+validation, and "perNetwork", the steps and seconds each network has been trained in all.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shutil
+import sys
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+from initialize import Command, Config  # noqa: E402
+from utilities import KpcnError, atomic_output, write_text_atomic  # noqa: E402
+
+WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
+VALIDATION_KEYS = ("relMSERatio", "relMSE", "diffuse", "diffuseNoisy", "specular", "specularNoisy", "patches")
+
+
+class ShipError(KpcnError, ValueError):
+    """A run that cannot be shipped (no weights yet, no training record)."""
+
+
+def _load_json(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise ShipError(f"{path}: missing (has the run stopped once?)") from None
+    except json.JSONDecodeError as e:
+        raise ShipError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+
+
+def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_run: bool = False,
+         weights_dir: str = WEIGHTS_DIR, cpu: str = "") -> dict:
+    """Validate RUN's weights against weights_dir/NAME's, copy them there when better; returns the
+    run's entry of NAME.training.json (with "shipped": True or False)."""
+    import denoiser
+
+    candidate = os.path.join(run, denoiser.WEIGHTS_NAME)
+    if not os.path.exists(candidate):
+        raise ShipError(f"{candidate}: no weights yet (a training call writes them when it stops)")
+    summary = _load_json(os.path.join(run, "training.json"))
+    run_config = Config.load(os.path.join(run, "config.json"))
+    shipped = os.path.join(weights_dir, f"{name}.weights.h5")
+    record_path = os.path.join(weights_dir, f"{name}.training.json")
+    record = _load_json(record_path) if os.path.exists(record_path) else {"runs": []}
+
+    digest = denoiser.file_digest(candidate)
+    for entry in record["runs"]:
+        if entry.get("sha256") == digest and entry.get("shipped") and os.path.exists(shipped) \
+                and denoiser.file_digest(shipped) == digest:
+            return entry | {"alreadyShipped": True}   # these very weights are the shipped ones
+
+    validation = {"run": _figures(denoiser.validate_weights(candidate, validation_dir))}
+    if os.path.exists(shipped):
+        validation["shipped"] = _figures(denoiser.validate_weights(shipped, validation_dir))
+    before = validation.get("shipped", {}).get("relMSERatio")
+    better = before is None or validation["run"]["relMSERatio"] < before
+
+    # Steps of each network before this run: those of the weights it started from (the shipped
+    # ones, when it was started from them; --initNetworks names which), kept from the run's first entry.
+    earlier = [r for r in record["runs"] if r.get("folder") == run]
+    if earlier and "perNetworkBefore" in earlier[0]:
+        per_network_before = earlier[0]["perNetworkBefore"]
+    elif run_config.initWeights and os.path.abspath(run_config.initWeights) == os.path.abspath(shipped):
+        inherited = ("diffuse", "specular") if run_config.initNetworks == "both" else (run_config.initNetworks,)
+        per_network_before = {k: v for k, v in record.get("perNetwork", {}).items() if k in inherited}
+    else:
+        per_network_before = {}
+    entry = {
+        "folder": run, "steps": summary["steps"], "patches": summary["patches"], "seconds": summary["seconds"],
+        "complete": summary.get("complete", False), "phase": summary.get("phase"),
+        "records": run_config.outputDir, "validationDir": validation_dir,
+        "initWeights": run_config.initWeights, "learningRate": run_config.learningRate,
+        "fineTuneLearningRate": run_config.fineTuneLearningRate, "model": run_config.model,
+        "validation": validation,
+        "improvement": None if before is None else 1 - validation["run"]["relMSERatio"] / before,
+        "shipped": bool(better and not dry_run), "sha256": digest, "date": datetime.date.today().isoformat(),
+        "cpu": cpu, "note": note, "perNetworkBefore": per_network_before,
+    }
+    if dry_run:
+        return entry
+    record["runs"] = [r for r in record["runs"] if not (r.get("folder") == run and r.get("steps") == entry["steps"])]
+    record["runs"].append(entry)
+    if better:
+        with atomic_output(shipped, ".tmp.weights.h5") as tmp:
+            shutil.copyfile(candidate, tmp)
+        run_config.save(denoiser.config_path_for_weights(shipped))
+        top = {k: v for k, v in summary.items() if k != "weights"}
+        top["weights"] = os.path.relpath(shipped, os.path.dirname(weights_dir))
+        top["fromRun"] = run
+        top["validation"] = validation["run"] | {"validationDir": validation_dir}
+        per_network = {}
+        for network in ("diffuse", "specular"):
+            base = per_network_before.get(network, {"steps": 0, "patches": 0, "seconds": 0.0})
+            per_network[network] = {k: base.get(k, 0) + summary[k] for k in ("steps", "patches", "seconds")}
+        record = top | {"runs": record["runs"], "perNetwork": per_network}
+    else:
+        record = {k: v for k, v in record.items() if k != "runs"} | {"runs": record["runs"]}
+    write_text_atomic(record_path, json.dumps(record, indent=2) + "\n")
+    return entry
+
+
+def _figures(values: dict) -> dict:
+    return {k: values[k] for k in VALIDATION_KEYS}
+
+
+COMMAND = Command("python -m reports.ship", __doc__)
+COMMAND.flag("string", "run", None, "The run folder (its model.weights.h5, training.json, config.json).")
+COMMAND.flag("string", "validationDir", "data/val_records2", "Validation records both are measured on.")
+COMMAND.flag("string", "name", "kpcn", "weights/NAME.weights.h5 (kpcn, dpcn).")
+COMMAND.flag("string", "note", "", "A sentence about the run, kept in its entry.")
+COMMAND.flag("boolean", "dryRun", False, "Validate and print, change nothing.")
+
+
+def main(command: Command, arguments: list[str]) -> int:
+    from reports.experiments import cpu_description
+
+    if not command.run:
+        raise ShipError("--run=RUN_FOLDER is needed")
+    entry = ship(command.run, command.validationDir, command.name, command.note, command.dryRun,
+                 cpu=cpu_description())
+    run, before = entry["validation"]["run"], entry["validation"].get("shipped")
+    line = f"{command.run} at step {entry['steps']}: relMSE ratio to noisy {run['relMSERatio']:.4f}"
+    if before:
+        line += f" against the shipped {before['relMSERatio']:.4f} ({100 * entry['improvement']:+.1f}%)"
+    if entry.get("alreadyShipped"):
+        line += " (these weights are the shipped ones already)"
+    print(line + ("; shipped to weights/" if entry["shipped"] else "; not shipped")
+          + (f"{command.name}.weights.h5" if entry["shipped"] else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(COMMAND.run(main, sys.argv))

@@ -1,0 +1,89 @@
+"""reports.ship: a run's weights replace the shipped ones only when they validate better, and every
+run is recorded in NAME.training.json."""
+
+import json
+import os
+import shutil
+
+import pytest
+
+import denoiser
+import utilities as U
+from reports import ship
+from test_denoiser import tiny_config, write_frames
+
+
+@pytest.fixture
+def trained_run(tmp_path):
+    write_frames(tmp_path)
+    config = tiny_config(tmp_path)
+    U.GenerateTrainingData(config, framesPerShard=2, progress=False)
+    denoiser.train(config, progress=False)
+    return config
+
+
+def test_the_first_run_ships_and_its_record_describes_it(trained_run, tmp_path):
+    weights_dir = tmp_path / "weights"
+    weights_dir.mkdir()
+    run = trained_run.checkpointDir
+    first = ship.ship(run, trained_run.outputDir, "tiny", note="first", weights_dir=str(weights_dir))
+    assert first["shipped"] and first["improvement"] is None
+    shipped = weights_dir / "tiny.weights.h5"
+    assert denoiser.file_digest(str(shipped)) == denoiser.file_digest(os.path.join(run, denoiser.WEIGHTS_NAME))
+    record = json.load(open(weights_dir / "tiny.training.json"))
+    assert record["perNetwork"]["diffuse"]["steps"] == record["steps"] == 9
+    assert record["validation"]["relMSERatio"] == pytest.approx(first["validation"]["run"]["relMSERatio"])
+    # the shipped weights load with their config and validate as the run's did
+    again = denoiser.validate_weights(str(shipped), trained_run.outputDir)
+    assert again["relMSERatio"] == pytest.approx(first["validation"]["run"]["relMSERatio"], rel=1e-6)
+
+    # the shipped weights again (from their run, or copied to another folder): nothing to decide
+    copy = str(tmp_path / "run-copy")
+    shutil.copytree(run, copy)
+    for folder in (run, copy):
+        assert ship.ship(folder, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))["alreadyShipped"]
+    assert len(json.load(open(weights_dir / "tiny.training.json"))["runs"]) == 1
+    # a dry run changes nothing
+    os.remove(shipped)
+    assert ship.ship(run, trained_run.outputDir, "tiny", dry_run=True, weights_dir=str(weights_dir))["shipped"] is False
+    assert not shipped.exists()
+
+
+def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run, tmp_path, monkeypatch):
+    weights_dir = tmp_path / "weights"
+    weights_dir.mkdir()
+    run = trained_run.checkpointDir
+    ship.ship(run, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))
+    shipped = str(weights_dir / "tiny.weights.h5")
+    # a second run from the shipped weights, its validation figures chosen to be better / worse
+    follow = tiny_config(tmp_path, checkpointDir=str(tmp_path / "run2"), initWeights=shipped, seed=5)
+    denoiser.train(follow, progress=False)
+    figures = {"relMSE": 0.1, "diffuse": 0.1, "diffuseNoisy": 0.2, "specular": 0.1, "specularNoisy": 0.2,
+               "patches": 4}
+    ratios = {os.path.abspath(shipped): 0.8, os.path.abspath(os.path.join(follow.checkpointDir,
+                                                                          denoiser.WEIGHTS_NAME)): 0.6}
+    monkeypatch.setattr(denoiser, "validate_weights",
+                        lambda w, d: figures | {"relMSERatio": ratios[os.path.abspath(w)]})
+    entry = ship.ship(follow.checkpointDir, follow.outputDir, "tiny", weights_dir=str(weights_dir))
+    assert entry["shipped"] and entry["improvement"] == pytest.approx(0.25)
+    assert denoiser.file_digest(shipped) == denoiser.file_digest(os.path.join(follow.checkpointDir,
+                                                                              denoiser.WEIGHTS_NAME))
+    record = json.load(open(weights_dir / "tiny.training.json"))
+    # each network: 9 steps of the first run, then 9 of this one
+    assert record["perNetwork"]["diffuse"]["steps"] == record["perNetwork"]["specular"]["steps"] == 18
+    assert record["fromRun"] == follow.checkpointDir
+    # a worse one (the first run again, in another folder) is recorded and leaves them alone
+    ratios[os.path.abspath(shipped)] = 0.6
+    copy = str(tmp_path / "run-copy")
+    shutil.copytree(run, copy)
+    ratios[os.path.abspath(os.path.join(copy, denoiser.WEIGHTS_NAME))] = 0.9
+    entry = ship.ship(copy, follow.outputDir, "tiny", weights_dir=str(weights_dir))
+    assert not entry["shipped"] and entry["improvement"] == pytest.approx(-0.5)
+    assert denoiser.file_digest(shipped) == denoiser.file_digest(os.path.join(follow.checkpointDir,
+                                                                              denoiser.WEIGHTS_NAME))
+    assert json.load(open(weights_dir / "tiny.training.json"))["perNetwork"]["diffuse"]["steps"] == 18
+
+
+def test_a_run_without_weights_is_refused_in_one_line(tmp_path):
+    with pytest.raises(ship.ShipError, match=r"run/model.weights.h5: no weights yet"):
+        ship.ship(str(tmp_path / "run"), str(tmp_path), "tiny", weights_dir=str(tmp_path))
