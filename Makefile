@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train train-continue results experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-2 ship-2 train-dpcn train train-continue results experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -108,6 +108,33 @@ train-continue: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records --validationDir=data/val_records \
 		--checkpointDir=runs/kpcn-continued --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS)
 
+# --- Training on the second dataset (issue 16): from the shipped weights, in calls of TRAIN_SECONDS
+# each (the same command resumes the run); `make ship-2` then ships the run's weights only when
+# they validate better on data/val_records2 (reports/ship.py), recording the run either way.
+TRAIN_SECONDS ?= 3600
+TRAIN_FLAGS_2 := --numIterations=12000 --fineTuneIterations=1500 \
+	--validationEvery=500 --checkpointEvery=250 --summaryEvery=25
+train-2: $(STAMP) native
+	$(PY) denoiser.py --mode=train --outputDir=data/records2 --validationDir=data/val_records2 \
+		--checkpointDir=runs/kpcn3 --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS_2) --maxTrainSeconds=$(TRAIN_SECONDS)
+
+ship-2: $(STAMP)
+	$(PY) -m reports.ship --run=runs/kpcn3 --validationDir=data/val_records2 --name=kpcn --note="$(NOTE)"
+
+# DPCN (direct prediction, the paper's comparison) at a smaller budget, from scratch.
+DPCN_FLAGS := --model=DPCN --numIterations=3000 --fineTuneIterations=300 \
+	--validationEvery=500 --checkpointEvery=250 --summaryEvery=25
+train-dpcn: $(STAMP) native
+	$(PY) denoiser.py --mode=train --outputDir=data/records2 --validationDir=data/val_records2 \
+		--checkpointDir=runs/dpcn $(DPCN_FLAGS) --maxTrainSeconds=$(TRAIN_SECONDS)
+	$(PY) -m reports.ship --run=runs/dpcn --validationDir=data/val_records2 --name=dpcn --note="$(NOTE)"
+
+# The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time.
+results: $(STAMP) llvm native test-data-2
+	$(PY) -m reports.compare --mode=table --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
+		--imageSpp=16 --output=docs/results
+	$(PY) -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing
+
 # The teaching notebook, executed, as HTML (out/notebook/kpcn_walkthrough.html).
 notebook: $(STAMP) llvm native
 	$(PY) -m nbconvert --to html --execute --ExecutePreprocessor.timeout=1200 \
@@ -122,6 +149,3 @@ export: $(STAMP)
 experiments: $(STAMP) native records
 	$(PY) -m reports.experiments $(EXPERIMENT_FLAGS)
 
-results: $(STAMP) llvm native test-data
-	$(PY) -m reports.compare --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 --output=docs/results
-	$(PY) -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing

@@ -1,15 +1,20 @@
-r"""KPCN against the noisy input and Open Image Denoise: result tables and error against run time.
+r"""KPCN (and DPCN) against the noisy input and Open Image Denoise: result tables and error against run time.
 
-    python -m reports.compare --mode=table --inputDir=data/test/input --gtDir=data/test/gt --spp=16 \
-        --weights=weights/kpcn.weights.h5 --output=out/results
+    python -m reports.compare --mode=table --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
+        --weights=weights/kpcn.weights.h5 [--dpcnWeights=weights/dpcn.weights.h5] --output=out/results
     python -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 \
         --weights=weights/kpcn.weights.h5 --output=out/timing
 
-table: every noisy file with the given spp -> results.csv (one row per scene and method) and
-results.md (relMSE / SSIM / PSNR per scene and the mean), all metrics from metrics.py.
-timing: renders the scene at spp = 1, 2, 4, ..., maxSpp, denoises each with KPCN and OIDN (albedo
-and normal as auxiliary images) and also renders the noisy image at the spp that costs as much
-time as rendering + KPCN; timing.csv and a log-log plot of relMSE against seconds (timing.png).
+table: every noisy file with the given spp -> results.csv (one row per scene, spp and method) and
+results.md (relMSE / SSIM / PSNR per scene and spp, the means, and a summary: geometric means over
+all frames and over the frames of families training never saw, and every frame where a denoiser is
+worse than the noisy input), all metrics from metrics.py; per scene (at --imageSpp) a PNG with the
+images, a zoomed inset and per-pixel error maps.
+timing: renders the scene at spp = 1, 2, 4, ..., maxSpp (exposed by the datasets' rule), denoises
+each with KPCN (warm, and with --coldCommandLine also one image through `denoiser.py` in a new
+process) and OIDN (albedo and normal as auxiliary images), and also renders the noisy image at the
+spp that costs as much time as rendering + KPCN; timing.csv and a log-log plot of relMSE against
+seconds (timing.png).
 """
 
 from __future__ import annotations
@@ -25,10 +30,11 @@ import numpy as np
 
 import metrics
 import utilities
-from initialize import SHIPPED_WEIGHTS, Command
+from initialize import SHIPPED_WEIGHTS, Command, UsageError
 from utilities import atomic_output, write_text_atomic
 
-METHODS = ("noisy", "KPCN", "OIDN")
+METHODS = ("noisy", "KPCN", "OIDN")   # and "DPCN" after KPCN, given its weights
+SHIPPED_DPCN = os.path.join(os.path.dirname(SHIPPED_WEIGHTS), "dpcn.weights.h5")
 
 
 def oidn_denoise(layers: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
@@ -56,15 +62,77 @@ def comparison_png(path: str, images: dict[str, np.ndarray], errors: dict[str, d
         ax.imshow(metrics.ldr(image), interpolation="nearest")
         ax.set_xticks([])
         ax.set_yticks([])
-        title = label
-        if errors and label in errors:
-            e = errors[label]
-            title += f"\nrelMSE {e['relMSE']:.4f}" + (f", SSIM {e['SSIM']:.3f}" if e.get("SSIM") is not None else "")
-        ax.set_title(title, fontsize=9)
+        ax.set_title(_title(label, errors), fontsize=9)
     figure.tight_layout()
     with atomic_output(path, ".tmp.png") as tmp:
         figure.savefig(tmp, dpi=110)
     plt.close(figure)
+
+
+def _title(label: str, errors: dict[str, dict] | None) -> str:
+    if not errors or label not in errors:
+        return label
+    e = errors[label]
+    return label + f"\nrelMSE {e['relMSE']:.4f}" + (f", SSIM {e['SSIM']:.3f}" if e.get("SSIM") is not None else "")
+
+
+def relative_error_map(image: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Per-pixel relMSE (format §5), the mean over the channels: [H, W, 3] -> [H, W]."""
+    x, r = np.asarray(image, np.float64), np.asarray(reference, np.float64)
+    return np.mean(np.square(x - r) / (np.square(r) + metrics.RELMSE_EPSILON), axis=-1)
+
+
+def inset_window(error: np.ndarray, side: int) -> tuple[int, int]:
+    """(y, x) of the side x side window with the largest summed error (an [H, W] map)."""
+    side = min(side, *error.shape)
+    table = np.pad(np.cumsum(np.cumsum(error, 0), 1), ((1, 0), (1, 0)))
+    sums = table[side:, side:] - table[:-side, side:] - table[side:, :-side] + table[:-side, :-side]
+    y, x = np.unravel_index(int(np.argmax(sums)), sums.shape)
+    return int(y), int(x)
+
+
+def inset_png(path: str, images: dict[str, np.ndarray], reference: np.ndarray,
+              errors: dict[str, dict] | None = None, inset: int | None = None) -> tuple[int, int, int]:
+    """One column per method and the reference: the image with the inset's square, the inset
+    zoomed (nearest neighbour), and the map of per-pixel relMSE (log scale, one range for all).
+    The inset is the window where the noisy image's error is largest (the same for every method,
+    chosen without looking at any denoiser). Returns the inset (y, x, side)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+    from matplotlib.patches import Rectangle
+
+    height, width = reference.shape[:2]
+    side = inset or max(16, min(height, width) // 4)
+    maps = {label: relative_error_map(image, reference) for label, image in images.items()}
+    y, x = inset_window(maps.get("noisy", next(iter(maps.values()))), side)
+    columns = {**images, "reference": reference}
+    figure, axes = plt.subplots(3, len(columns), figsize=(2.3 * len(columns) + 0.6, 2.3 * (2 + height / width) + 0.5),
+                                squeeze=False, layout="constrained")
+    norm = LogNorm(vmin=1e-5, vmax=1.0)
+    for column, (label, image) in enumerate(columns.items()):
+        full, zoom, error = axes[0][column], axes[1][column], axes[2][column]
+        shown = metrics.ldr(image)
+        full.imshow(shown, interpolation="nearest")
+        full.add_patch(Rectangle((x - 0.5, y - 0.5), side, side, fill=False, edgecolor="yellow", linewidth=1))
+        full.set_title(_title(label, errors), fontsize=8)
+        zoom.imshow(shown[y:y + side, x:x + side], interpolation="nearest")
+        if label in maps:
+            mapped = error.imshow(np.maximum(maps[label], 1e-5), norm=norm, cmap="inferno", interpolation="nearest")
+        else:
+            error.set_facecolor("white")
+            error.text(0.5, 0.5, "per-pixel relMSE\n(log scale, 1e-5 .. 1)", ha="center", va="center", fontsize=8,
+                       transform=error.transAxes)
+        for ax in (full, zoom, error):
+            ax.set_xticks([])
+            ax.set_yticks([])
+    if maps:
+        figure.colorbar(mapped, ax=axes[2].tolist(), fraction=0.05, pad=0.01, label="per-pixel relMSE")
+    with atomic_output(path, ".tmp.png") as tmp:
+        figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+    return y, x, side
 
 
 def _write_csv(path: str, rows: list[dict]) -> None:
@@ -75,60 +143,155 @@ def _write_csv(path: str, rows: list[dict]) -> None:
     write_text_atomic(path, buffer.getvalue())
 
 
-def results_table(input_dir: str, gt_dir: str, spp: int, weights: str, output_dir: str, tile_size=None) -> list[dict]:
-    """Noisy / KPCN / OIDN metrics for every `<name>_<spp>spp.exr` of input_dir; writes CSV and Markdown."""
+def family_of(scene: str) -> str:
+    """The family of a frame's scene name: 'cornell_0100' -> 'cornell', 'tabletop_0000' -> 'tabletop'."""
+    return scene.rsplit("_", 1)[0]
+
+
+def training_families(config) -> list[str] | None:
+    """The scene families of the data a model was trained on: the families of the dataset.json beside
+    the folder its records were made from (config.inputDir is DATASET/input); None when unknown."""
+    path = os.path.join(os.path.dirname(os.path.normpath(config.inputDir)), "dataset.json")
+    try:
+        with open(path) as f:
+            families = json.load(f)["families"]
+    except (OSError, ValueError, KeyError):
+        return None
+    return sorted(os.path.splitext(os.path.basename(f))[0] for f in families)
+
+
+def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: str, output_dir: str, tile_size=None,
+                  dpcn_weights: str | None = None, image_spp: int | None = None,
+                  seen_families: list[str] | None = None) -> list[dict]:
+    """Noisy / KPCN / DPCN (with dpcn_weights) / OIDN metrics for every `<name>_<spp>spp.exr` of
+    input_dir, at each spp; writes results.csv, results.md and, at image_spp (default: the first
+    spp), one PNG per scene: the images, a zoomed inset and per-pixel error maps.
+
+    seen_families: the families training saw (default: those of the KPCN weights' training data);
+    results.md summarises the frames of the others apart (geometric means)."""
     import denoiser
 
-    model, config = denoiser.load_model(weights, "auto")
+    spp_list = [spp] if isinstance(spp, int) else list(spp)
+    image_spp = image_spp or spp_list[0]
+    models = {"KPCN": denoiser.load_model(weights, "auto")}
+    if dpcn_weights:
+        models["DPCN"] = denoiser.load_model(dpcn_weights, "auto")
+    methods = ["noisy", *models, "OIDN"]
+    if seen_families is None:
+        seen_families = training_families(models["KPCN"][1])
     rows = []
-    frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp}spp.exr")]
-    if not frames:
-        raise utilities.BufferFileError(f"{input_dir}: no files ending in _{spp}spp.exr")
     utilities.make_folder(output_dir)
-    for noisy_path, reference_path in frames:
-        scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
-        noisy = utilities.read_buffers(noisy_path)
-        reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
-        start = time.perf_counter()
-        # as the command line denoises (converged passthrough on), so the table is what a user gets
-        passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
-        kpcn_image = denoiser.denoise_image(model, config, noisy.layers, tile_size,
-                                            converged_passthrough=passthrough)["default"]
-        kpcn_seconds = time.perf_counter() - start
-        oidn_image, oidn_seconds = oidn_denoise(noisy.layers)
-        images = {"noisy": noisy.layers["default"], "KPCN": kpcn_image, "OIDN": oidn_image}
-        errors = {m: metrics.all_metrics(images[m], reference) for m in METHODS}
-        comparison_png(os.path.join(output_dir, f"{scene}.png"), {**images, "reference": reference}, errors)
-        seconds = {"noisy": 0.0, "KPCN": kpcn_seconds, "OIDN": oidn_seconds}
-        for method in METHODS:
-            rows.append({"scene": scene, "spp": spp, "method": method, **errors[method],
-                         "denoiseSeconds": seconds[method]})
+    for spp_value in spp_list:
+        frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp_value}spp.exr")]
+        if not frames:
+            raise utilities.BufferFileError(f"{input_dir}: no files ending in _{spp_value}spp.exr")
+        for noisy_path, reference_path in frames:
+            scene = os.path.basename(noisy_path)[:-len(f"_{spp_value}spp.exr")]
+            noisy = utilities.read_buffers(noisy_path)
+            reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+            # as the command line denoises (converged passthrough on), so the table is what a user gets
+            passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
+            images, seconds = {"noisy": noisy.layers["default"]}, {"noisy": 0.0}
+            for method, (model, config) in models.items():
+                start = time.perf_counter()
+                images[method] = denoiser.denoise_image(model, config, noisy.layers, tile_size,
+                                                        converged_passthrough=passthrough)["default"]
+                seconds[method] = time.perf_counter() - start
+            images["OIDN"], seconds["OIDN"] = oidn_denoise(noisy.layers)
+            errors = {m: metrics.all_metrics(images[m], reference) for m in methods}
+            if spp_value == image_spp:
+                inset_png(os.path.join(output_dir, f"{scene}.png"), images, reference, errors)
+            family = family_of(scene)
+            seen = None if seen_families is None else family in seen_families
+            for method in methods:
+                rows.append({"scene": scene, "family": family, "seenInTraining": seen, "spp": spp_value,
+                             "method": method, **errors[method], "denoiseSeconds": seconds[method]})
     _write_csv(os.path.join(output_dir, "results.csv"), rows)
     write_text_atomic(os.path.join(output_dir, "results.md"), markdown_table(rows))
     return rows
 
 
+def methods_of(rows: list[dict]) -> list[str]:
+    return list(dict.fromkeys(r["method"] for r in rows))
+
+
+def geometric_mean(values) -> float:
+    values = np.maximum(np.asarray(values, np.float64), 1e-12)
+    return float(np.exp(np.mean(np.log(values))))
+
+
 def markdown_table(rows: list[dict]) -> str:
-    scenes = sorted({r["scene"] for r in rows})
-    lookup = {(r["scene"], r["method"]): r for r in rows}
-    lines = ["| scene | " + " | ".join(f"{m} relMSE" for m in METHODS) + " | " + " | ".join(f"{m} SSIM" for m in METHODS) + " |",
-             "|---" * (1 + 2 * len(METHODS)) + "|"]
-    for scene in scenes + ["mean"]:
-        def value(method, key):
-            if scene == "mean":
-                return float(np.mean([lookup[(s, method)][key] for s in scenes]))
-            return lookup[(scene, method)][key]
-        cells = [f"{value(m, 'relMSE'):.4f}" for m in METHODS] + [f"{value(m, 'SSIM'):.3f}" for m in METHODS]
-        name = f"**{scene}**" if scene == "mean" else scene
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    """One table per spp (relMSE, SSIM, PSNR of each method per scene, their means), then a summary:
+    per spp the geometric mean of relMSE over all frames and over the frames of families training
+    never saw, and the frames where a denoiser's relMSE is above the noisy input's."""
+    methods = methods_of(rows)
+    lines = []
+    for spp in sorted({r["spp"] for r in rows}):
+        at = [r for r in rows if r["spp"] == spp]
+        scenes = sorted({r["scene"] for r in at})
+        lookup = {(r["scene"], r["method"]): r for r in at}
+        lines += [f"**{spp} spp**", "",
+                  "| scene | " + " | ".join(f"{m} {k}" for k in ("relMSE", "SSIM", "PSNR") for m in methods) + " |",
+                  "|---" * (1 + 3 * len(methods)) + "|"]
+        for scene in scenes + ["mean"]:
+            def value(method, key):
+                if scene == "mean":
+                    return float(np.mean([lookup[(s, method)][key] for s in scenes]))
+                return lookup[(scene, method)][key]
+            unseen = lookup.get((scene, "noisy"), {}).get("seenInTraining") is False
+            cells = ([f"{value(m, 'relMSE'):.4f}" for m in methods] + [f"{value(m, 'SSIM'):.3f}" for m in methods]
+                     + [f"{value(m, 'PSNR'):.1f}" for m in methods])
+            name = "**mean**" if scene == "mean" else scene + (" (unseen family)" if unseen else "")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    lines += ["**Summary** (geometric mean of relMSE; frames where a denoiser is worse than the noisy input)", "",
+              "| spp | frames | " + " | ".join(f"{m} all" for m in methods) + " | "
+              + " | ".join(f"{m} unseen families" for m in methods) + " | worse than noisy |",
+              "|---" * (3 + 2 * len(methods)) + "|"]
+    for spp in sorted({r["spp"] for r in rows}):
+        at = [r for r in rows if r["spp"] == spp]
+        per = {m: {r["scene"]: r for r in at if r["method"] == m} for m in methods}
+        unseen = [s for s, r in per["noisy"].items() if r.get("seenInTraining") is False]
+        cells = [f"{geometric_mean([r['relMSE'] for r in per[m].values()]):.5f}" for m in methods]
+        cells += [f"{geometric_mean([per[m][s]['relMSE'] for s in unseen]):.5f}" if unseen else "-" for m in methods]
+        worse = [f"{m}: {s}" for m in methods if m != "noisy" for s in sorted(per[m])
+                 if per[m][s]["relMSE"] > per["noisy"][s]["relMSE"]]
+        lines.append(f"| {spp} | {len(per['noisy'])} ({len(unseen)} unseen) | " + " | ".join(cells) + " | "
+                     + (", ".join(worse) or "none") + " |")
     return "\n".join(lines) + "\n"
 
 
+COLD_METHOD = "KPCN, one image from the command line"
+
+
+def command_line_denoise(layers: dict[str, np.ndarray], spp: int, weights: str, work_dir: str) -> tuple[np.ndarray, float]:
+    """What a user pays for one image: `python denoiser.py --input=... --output=...` in a new process
+    (interpreter start, imports, model load, tracing, denoising, writing), timed from outside.
+    Returns (the denoised image it wrote, wall seconds)."""
+    import subprocess
+
+    folder = os.path.join(work_dir, "command_line")
+    utilities.make_folder(folder)
+    noisy, output = os.path.join(folder, "noisy.exr"), os.path.join(folder, "denoised.exr")
+    utilities.write_buffers(noisy, layers, {"kpcn.spp": int(spp)})
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "denoiser.py")
+    start = time.perf_counter()
+    subprocess.run([sys.executable, script, f"--input={noisy}", f"--output={output}", f"--weights={weights}"],
+                   check=True, capture_output=True)
+    seconds = time.perf_counter() - start
+    return utilities.read_buffers(output, required=("default",)).layers["default"], seconds
+
+
 def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str, output_dir: str,
-                       width: int = 256, height: int = 256, reference_spp: int = 1024, seed: int = 0) -> list[dict]:
+                       width: int = 256, height: int = 256, reference_spp: int = 1024, seed: int = 0,
+                       cold: bool = True, auto_exposure: bool = True) -> list[dict]:
     """Render seconds, denoise seconds and errors of noisy / KPCN / OIDN for spp = 1, 2, 4, ..., max_spp,
-    plus the noisy image at the spp costing as much as render + KPCN; writes timing.csv and timing.png."""
-    from renderer import render, scenes
+    plus the noisy image at the spp costing as much as render + KPCN; writes timing.csv and timing.png.
+
+    KPCN's time is the warm figure (model loaded, traced); with `cold`, also the command line's
+    for one image (COLD_METHOD: a new process each time, command_line_denoise). auto_exposure: the
+    datasets' exposure rule (dataset.exposure_for of the reference), else exposure 1."""
+    from renderer import dataset, render, scenes
 
     render.mitsuba()   # before TensorFlow (denoiser) is imported
     import denoiser
@@ -137,6 +300,9 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
     scene, camera, label = scenes.load(scene_name, variant=variant)
     reference = render.render_layers(scene, camera, width, height, reference_spp, 4,
                                      render.stream_seed(label, "reference", seed))["default"]
+    # the exposure rule of the datasets (renderer/dataset.py): exact scaling by a power of two
+    exposure = dataset.exposure_for(reference) if auto_exposure else 1.0
+    reference = reference * exposure
     # warm-up: compile the render kernels and trace the network once
     warm = render.render_layers(scene, camera, width, height, 2, 2, 1)
     denoiser.denoise_image(model, config, warm)
@@ -148,7 +314,8 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
         start = time.perf_counter()
         layers = render.render_layers(scene, camera, width, height, spp, 2, render.stream_seed(label, "noisy", spp, seed),
                                       method)
-        return layers, time.perf_counter() - start
+        seconds = time.perf_counter() - start
+        return dataset.expose(layers, exposure), seconds
 
     spp_list = [2 ** i for i in range(int(np.log2(max_spp)) + 1)]
     per_spp = []
@@ -160,8 +327,12 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
                                             converged_passthrough=denoiser.passthrough_applies(True, spp))["default"]
         kpcn_seconds = time.perf_counter() - start
         oidn_image, oidn_seconds = oidn_denoise(layers)
-        for method, image, seconds in (("noisy", layers["default"], 0.0), ("KPCN", kpcn_image, kpcn_seconds),
-                                       ("OIDN", oidn_image, oidn_seconds)):
+        results = [("noisy", layers["default"], 0.0), ("KPCN", kpcn_image, kpcn_seconds),
+                   ("OIDN", oidn_image, oidn_seconds)]
+        if cold:
+            cold_image, cold_seconds = command_line_denoise(layers, spp, weights, output_dir)
+            results.append((COLD_METHOD, cold_image, cold_seconds))
+        for method, image, seconds in results:
             rows.append({"scene": label, "spp": spp, "method": method, "renderSeconds": render_seconds,
                          "denoiseSeconds": seconds, "totalSeconds": render_seconds + seconds,
                          **metrics.all_metrics(image, reference)})
@@ -174,22 +345,26 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
                      **metrics.all_metrics(layers["default"], reference)})
     utilities.make_folder(output_dir)
     _write_csv(os.path.join(output_dir, "timing.csv"), rows)
-    _timing_plot(os.path.join(output_dir, "timing.png"), rows, label)
+    from reports.experiments import cpu_description
+
+    _timing_plot(os.path.join(output_dir, "timing.png"), rows, label, cpu_description())
     return rows
 
 
-def _timing_plot(path: str, rows: list[dict], label: str) -> None:
+def _timing_plot(path: str, rows: list[dict], label: str, cpu: str = "") -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figure, ax = plt.subplots(figsize=(6, 4.2))
-    for method, style in (("noisy", "o-"), ("KPCN", "s-"), ("OIDN", "^-")):
+    for method, style in (("noisy", "o-"), ("KPCN", "s-"), (COLD_METHOD, "s--"), ("OIDN", "^-")):
         points = sorted((r["totalSeconds"], r["relMSE"], r["spp"]) for r in rows if r["method"] == method)
+        if not points:
+            continue
         ax.loglog([p[0] for p in points], [p[1] for p in points], style, label=method)
         for t, e, spp in points:
             ax.annotate(str(spp), (t, e), fontsize=6, xytext=(2, 2), textcoords="offset points")
-    ax.set_xlabel("seconds (render + denoise), 2-core CPU")
+    ax.set_xlabel(f"seconds (render + denoise), {cpu or 'this CPU'}")
     ax.set_ylabel("relMSE")
     ax.set_title(f"error against time: {label}")
     ax.grid(True, which="both", alpha=0.3)
@@ -204,12 +379,18 @@ COMMAND = Command("python -m reports.compare", __doc__)
 COMMAND.flag("enum", "mode", "table", ["table", "timing"], "table: metrics per test file; timing: error against time.")
 COMMAND.flag("string", "inputDir", "data/test/input", "table: noisy buffer files.")
 COMMAND.flag("string", "gtDir", "data/test/gt", "table: reference buffer files.")
-COMMAND.flag("integer", "spp", 16, "table: the sample count of the files to compare.")
+COMMAND.flag("list", "spp", ["16"], "table: the sample counts of the files to compare (4,16,64).")
+COMMAND.flag("integer", "imageSpp", 0, "table: the sample count of the per-scene images (0: the first of --spp).")
+COMMAND.flag("string", "dpcnWeights", "auto", "table: DPCN weights as a fourth method ('auto': "
+             "weights/dpcn.weights.h5 when it exists, '' for none).")
 COMMAND.flag("string", "scene", "gallery", "timing: scene family or XML file.")
 COMMAND.flag("integer", "variant", 0, "timing: variant of the family.")
 COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).")
 COMMAND.flag("integer", "size", 256, "timing: image side.")
-COMMAND.flag("integer", "referenceSpp", 1024, "timing: reference spp.")
+COMMAND.flag("integer", "referenceSpp", 4096, "timing: reference spp (docs/convergence.json: gallery 4096).")
+COMMAND.flag("boolean", "coldCommandLine", True, "timing: also time one image from the command line (a new "
+             "process: start, imports, model load, tracing).")
+COMMAND.flag("enum", "exposure", "auto", ["auto", "none"], "timing: the datasets' exposure rule, or exposure 1.")
 COMMAND.flag("string", "weights", SHIPPED_WEIGHTS, "Weights (with <name>.config.json beside).")
 COMMAND.flag("string", "output", "out/results", "Output folder.")
 
@@ -217,10 +398,19 @@ COMMAND.flag("string", "output", "out/results", "Output folder.")
 def main(command: Command, arguments: list[str]) -> int:
     f = command
     if f.mode == "table":
-        rows = results_table(f.inputDir, f.gtDir, f.spp, f.weights, f.output)
+        dpcn = f.dpcnWeights
+        if dpcn == "auto":
+            dpcn = SHIPPED_DPCN if os.path.exists(SHIPPED_DPCN) else None
+        try:
+            spp = [int(v) for v in f.spp]
+        except ValueError:
+            raise UsageError(f"--spp={','.join(f.spp)}: sample counts, e.g. 4,16,64") from None
+        rows = results_table(f.inputDir, f.gtDir, spp, f.weights, f.output, dpcn_weights=dpcn or None,
+                             image_spp=f.imageSpp or None)
         print(markdown_table(rows))
     else:
-        rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp)
+        rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp,
+                                  cold=f.coldCommandLine, auto_exposure=f.exposure == "auto")
         print(json.dumps(rows, indent=1))
     return 0
 

@@ -2,12 +2,14 @@
 
 import csv
 import os
+import time
 
 import numpy as np
 import pytest
 
 from reports import compare
 import denoiser
+import metrics
 import utilities as U
 from helpers import random_layers
 from initialize import Config
@@ -32,25 +34,53 @@ def test_oidn_removes_most_noise_from_a_noisy_constant_image():
     assert np.std(image - 0.5) < 0.5 * np.std(layers["default"] - 0.5)
 
 
-def test_results_table_lists_every_scene_and_method(tmp_path, tiny_weights):
+def test_results_table_lists_every_scene_spp_and_method(tmp_path, tiny_weights):
+    rng = np.random.default_rng(4)
     for name in ("a_0001", "b_0002"):
         layers = random_layers(20, 24, seed=len(name) + ord(name[0]))
-        U.write_buffers(f"{tmp_path}/input/{name}_16spp.exr", layers)
-        U.write_buffers(f"{tmp_path}/input/{name}_4spp.exr", layers)
+        for spp, noise in ((16, 0.0), (4, 0.3)):
+            noisy = dict(layers, default=layers["default"] * (1 + noise * rng.standard_normal(layers["default"].shape)))
+            U.write_buffers(f"{tmp_path}/input/{name}_{spp}spp.exr", noisy.copy())
         U.write_buffers(f"{tmp_path}/gt/{name}.exr", layers)
-    rows = compare.results_table(f"{tmp_path}/input", f"{tmp_path}/gt", 16, tiny_weights, f"{tmp_path}/out")
-    assert [(r["scene"], r["method"]) for r in rows] == [(s, m) for s in ("a_0001", "b_0002") for m in compare.METHODS]
-    assert all(r["relMSE"] == 0 for r in rows if r["method"] == "noisy")   # noisy == reference here
+    rows = compare.results_table(f"{tmp_path}/input", f"{tmp_path}/gt", [16, 4], tiny_weights, f"{tmp_path}/out",
+                                 dpcn_weights=tiny_weights, seen_families=["a"])
+    methods = ["noisy", "KPCN", "DPCN", "OIDN"]
+    assert [(r["spp"], r["scene"], r["method"]) for r in rows] == [
+        (spp, s, m) for spp in (16, 4) for s in ("a_0001", "b_0002") for m in methods]
+    assert all(r["relMSE"] == 0 for r in rows if r["method"] == "noisy" and r["spp"] == 16)  # noisy == reference
+    assert [r["seenInTraining"] for r in rows[::4]] == [True, False, True, False]
     table = open(f"{tmp_path}/out/results.md").read()
-    assert "| **mean** |" in table and table.count("\n") == 2 + 2 + 1
+    assert table.count("| **mean** |") == 2 and "b_0002 (unseen family)" in table
+    # the summary: geometric means, all frames and the unseen family's, and who is worse than noisy
+    summary = [line for line in table.splitlines() if line.startswith("| 4 | 2 (1 unseen)")]
+    assert len(summary) == 1
+    noisy_4 = [r["relMSE"] for r in rows if r["spp"] == 4 and r["method"] == "noisy"]
+    assert f"{np.sqrt(noisy_4[0] * noisy_4[1]):.5f}" in summary[0] and f"{noisy_4[1]:.5f}" in summary[0]
     with open(f"{tmp_path}/out/results.csv") as f:
-        assert len(list(csv.DictReader(f))) == 6
+        assert len(list(csv.DictReader(f))) == 16
     assert os.path.exists(f"{tmp_path}/out/a_0001.png")
+
+
+def test_inset_is_where_the_error_is_largest():
+    error = np.zeros((40, 50))
+    error[22:30, 31:37] = 1.0
+    y, x = compare.inset_window(error, 8)
+    assert (y, x) == (22, 30) or (y <= 22 and y + 8 >= 30 and x <= 31 and x + 8 >= 37)
+    assert error[y:y + 8, x:x + 8].sum() == error.sum()
+    # the naive search agrees
+    best = max(((error[i:i + 8, j:j + 8].sum(), i, j) for i in range(33) for j in range(43)))
+    assert error[y:y + 8, x:x + 8].sum() == best[0]
+
+
+def test_relative_error_map_is_per_pixel_relmse():
+    rng = np.random.default_rng(1)
+    image, reference = rng.random((6, 7, 3)), rng.random((6, 7, 3))
+    assert compare.relative_error_map(image, reference).mean() == pytest.approx(metrics.relmse(image, reference))
 
 
 def test_error_against_time_report(tmp_path, tiny_weights):
     rows = compare.error_against_time("cornell", 0, 4, tiny_weights, str(tmp_path), width=16, height=12,
-                                      reference_spp=32)
+                                      reference_spp=32, cold=False)
     methods = [r["method"] for r in rows]
     assert methods[:9] == ["noisy", "KPCN", "OIDN"] * 3 and len(rows) == 12
     assert [r["spp"] for r in rows[:9:3]] == [1, 2, 4]
@@ -61,3 +91,14 @@ def test_error_against_time_report(tmp_path, tiny_weights):
     assert all(r["method"].startswith("noisy at KPCN's time") for r in rows[9:])
     assert all(r["spp"] >= 1 for r in rows[9:])
     assert os.path.exists(tmp_path / "timing.csv") and os.path.exists(tmp_path / "timing.png")
+
+
+def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp_path, tiny_weights):
+    layers = random_layers(20, 24, seed=9)
+    model, config = denoiser.load_model(tiny_weights, "auto")
+    start = time.perf_counter()
+    warm = denoiser.denoise_image(model, config, layers)["default"]
+    denoiser.denoise_image(model, config, layers)
+    image, seconds = compare.command_line_denoise(layers, 16, tiny_weights, str(tmp_path))
+    np.testing.assert_allclose(image, warm, rtol=1e-5, atol=1e-6)
+    assert seconds > (time.perf_counter() - start) / 2   # a process start costs more than a warm call
