@@ -2,10 +2,13 @@
 
 | module            | command                                  | what                                           |
 |-------------------|------------------------------------------|------------------------------------------------|
-| compare.py        | python -m reports.compare --mode=table   | noisy / KPCN / OIDN metrics per test frame     |
+| compare.py        | python -m reports.compare --mode=table   | noisy / KPCN / DPCN / OIDN metrics per frame   |
 |                   | python -m reports.compare --mode=timing  | error against render + denoise time            |
 | stability.py      | python -m reports.stability              | extreme HDR input through features and networks|
 | plot_training.py  | python -m reports.plot_training          | loss and validation curves of a training run   |
+| ship.py           | python -m reports.ship --run=RUN         | a run's weights into weights/ only if better   |
+| convergence.py    | python -m reports.convergence            | reference spp per family (docs/convergence.json)|
+| experiments.py    | python -m reports.experiments            | configurations at an equal budget (issue 15)   |
 
 Each command answers --help. The benchmarks (speed and memory) are in benchmarks/.
 """
