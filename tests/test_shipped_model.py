@@ -33,14 +33,15 @@ def shipped():
 
 # studio (a glossy floor under an environment map) and gallery (a family never trained on);
 # with the repository's assets and with procedural stand-ins (--assetsDir of a folder without assets).
-# And a hand-written XML scene (renderer/xml_scenes), from no family: its own assets.
-XML_SCENE = os.path.join(ROOT, "renderer", "xml_scenes", "tabletop.xml")
+# And the hand-written XML scenes (renderer/xml_scenes), from no family: their own assets.
+XML_SCENES = [os.path.join(ROOT, "renderer", "xml_scenes", name) for name in ("tabletop.xml", "hallway.xml")]
 
 
 @pytest.mark.parametrize("family, variant, assets", [("studio", 100, "default"), ("studio", 100, "none"),
                                                      ("gallery", 0, "default"), ("gallery", 0, "none"),
-                                                     (XML_SCENE, 0, "default")],
-                         ids=["studio", "studio-procedural", "gallery", "gallery-procedural", "tabletop.xml"])
+                                                     (XML_SCENES[0], 0, "default"), (XML_SCENES[1], 0, "default")],
+                         ids=["studio", "studio-procedural", "gallery", "gallery-procedural", "tabletop.xml",
+                              "hallway.xml"])
 def test_each_network_lowers_the_error_of_its_component(shipped, tmp_path, family, variant, assets):
     assets_dir = None if assets == "default" else str(tmp_path / "no-assets")
     paths = {}
