@@ -30,6 +30,22 @@ def read_scalars(log_dir: str) -> dict[str, list[tuple[int, float]]]:
     return {tag: sorted(points.items()) for tag, points in scalars.items()}
 
 
+def power_law_trend(points: list[tuple[int, float]], share: float = 0.5) -> tuple[float, float] | None:
+    """A straight line in log-log through the last `share` of (step, value) points (at least 3):
+    (exponent b, coefficient a) of value = a * step^b, by least squares; None with too few points.
+    What the curve says the next steps give, if it goes on as it went (it flattens, never steepens,
+    in practice: an optimistic figure for a loss curve that is bending)."""
+    import numpy as np
+
+    points = [(s, v) for s, v in points if s > 0 and v > 0]
+    tail = points[-max(3, int(round(len(points) * share))):]
+    if len(tail) < 3:
+        return None
+    steps, values = np.log([p[0] for p in tail]), np.log([p[1] for p in tail])
+    b, log_a = np.polyfit(steps, values, 1)
+    return float(b), float(np.exp(log_a))
+
+
 def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -46,7 +62,18 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
             losses.semilogy(steps, values, alpha=0.2)
             losses.semilogy(steps[window - 1:], smooth, label=f"{tag.split('/')[1]} (L1, training patches)",
                             color=losses.lines[-1].get_color())
-    if "validation/relMSE" in scalars:
+    if "validation/relMSE_ratio_to_noisy" in scalars:
+        # the figure reports.ship decides on, and its log-log trend to twice the steps
+        points = scalars["validation/relMSE_ratio_to_noisy"]
+        steps, values = zip(*points)
+        validation.semilogy(steps, values, "o-", label="relMSE ratio to noisy (geometric mean per patch)")
+        trend = power_law_trend(points)
+        if trend:
+            b, a = trend
+            ahead = np.linspace(steps[len(steps) // 2], 2 * steps[-1], 50)
+            validation.semilogy(ahead, a * ahead ** b, ":", color=validation.lines[-1].get_color(),
+                                label=f"trend, step^{b:.2f}")
+    elif "validation/relMSE" in scalars:
         steps, values = zip(*scalars["validation/relMSE"])
         validation.semilogy(steps, values, "o-", label="final image, validation patches")
     # Each network against its noisy input (what an identity kernel scores): a network whose curve
@@ -58,7 +85,7 @@ def plot(log_dir: str, output: str, fine_tune_start: int | None = None) -> None:
             steps, values = zip(*scalars[f"validation/{name}_L1_noisy_input"])
             networks.semilogy(steps, values, "--", color=networks.lines[-1].get_color(),
                               label=f"{name} noisy input")
-    for ax, title in ((losses, "training loss"), (validation, "validation relMSE"),
+    for ax, title in ((losses, "training loss"), (validation, "validation"),
                       (networks, "validation L1 per network")):
         if fine_tune_start is not None:
             ax.axvline(fine_tune_start, color="grey", linestyle="--", linewidth=0.8)
@@ -86,6 +113,13 @@ def main(command: Command, arguments: list[str]) -> int:
     start = Config.load(config_path).numIterations if os.path.exists(config_path) else None
     plot(log_dir, command.output, start)
     print(f"wrote {command.output}")
+    ratio = read_scalars(log_dir).get("validation/relMSE_ratio_to_noisy", [])
+    trend = power_law_trend(ratio)
+    if trend:
+        b, a = trend
+        step = ratio[-1][0]
+        print(f"validation relMSE ratio {ratio[-1][1]:.4f} at step {step}; the trend of the last half "
+              f"(step^{b:.3f}) gives {a * (2 * step) ** b:.4f} at step {2 * step}")
     return 0
 
 

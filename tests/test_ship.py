@@ -1,5 +1,6 @@
-"""reports.ship: a run's weights replace the shipped ones only when they validate better, and every
-run is recorded in NAME.training.json."""
+"""Deciding on weights: reports.ship (a run's weights replace the shipped ones only when they validate
+better, and every run is recorded in NAME.training.json) and the validation trend of
+reports.plot_training (what the next steps would give)."""
 
 import json
 import os
@@ -87,3 +88,13 @@ def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run
 def test_a_run_without_weights_is_refused_in_one_line(tmp_path):
     with pytest.raises(ship.ShipError, match=r"run/model.weights.h5: no weights yet"):
         ship.ship(str(tmp_path / "run"), str(tmp_path), "tiny", weights_dir=str(tmp_path))
+
+
+def test_power_law_trend_recovers_a_power_law_from_the_later_points():
+    from reports import plot_training
+
+    points = [(s, 3.0 * s ** -0.4) for s in (500, 1000, 1500, 2000, 2500, 3000)]
+    points[0] = (500, 10.0)   # the early, steeper part is left out (the last half only)
+    b, a = plot_training.power_law_trend(points)
+    assert b == pytest.approx(-0.4) and a == pytest.approx(3.0)
+    assert plot_training.power_law_trend(points[:2]) is None
