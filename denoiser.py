@@ -568,6 +568,34 @@ class ArraySource:
         return utilities.depth_scale(self.layers["depth"])
 
 
+class ExposedSource:
+    """A band source with every emitter `factor` times brighter (utilities.expose)."""
+
+    def __init__(self, source, factor: float):
+        self.source, self.factor, self.shape = source, factor, source.shape
+
+    def rows(self, y0: int, y1: int) -> dict[str, np.ndarray]:
+        return utilities.expose(self.source.rows(y0, y1), self.factor)
+
+    def depth_scale(self) -> float:
+        return self.source.depth_scale()
+
+
+EXPOSURES = ("auto", "none")
+EXPOSURE_BAND = 256   # lines read at a time to measure a file's exposure
+
+
+def exposure_of(source) -> float:
+    """The exposure rule (utilities.exposure_for) on a source's noisy colour: whole arrays, or a
+    file read band by band (one float32 luminance per pixel in memory)."""
+    if isinstance(source, ArraySource):
+        return utilities.exposure_for(source.layers["default"])
+    height = source.shape[0]
+    values = [utilities.luminance(source.rows(y, min(height, y + EXPOSURE_BAND), ("default",))["default"])
+              .astype(np.float32) for y in range(0, height, EXPOSURE_BAND)]
+    return utilities.exposure_from_luminance(np.concatenate(values))
+
+
 class ArraySink:
     """Collects the bands of denoise_image's outputs into whole-image arrays."""
 
@@ -583,7 +611,7 @@ class ArraySink:
 
 def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers, tile_size: int | None = None,
                   progress: bool = False, skip_empty: bool = True, converged_passthrough: bool = False,
-                  sink=None) -> dict:
+                  sink=None, exposure: str | float = 1.0) -> dict:
     """Denoise a whole image of any size, tile by tile, a row of tiles at a time.
 
     layers: the noisy buffer file's layers (read_buffers), or a source of bands of them
@@ -606,14 +634,21 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers, tile_size: in
     converged_passthrough: pixels of converged_pixels keep their noisy value (both components and
     the final colour); a tile made only of them is not run.
     progress: a tqdm bar over the tiles (frames of more than one tile).
+    exposure: the networks see the frame with every emitter this many times brighter (a power of
+    two, utilities.expose), and the outputs are scaled back: "auto" chooses it by the datasets'
+    rule from the noisy colour (exposure_of), so a frame reaches the networks at the brightness
+    they were trained at; 1.0 or "none" leaves the frame as it is.
     Returns {"diffuse", "specular" (transformed spaces), "diffuseLinear", "specularLinear",
-             "default" (linear), each H x W x 3 float32 (with the default sink); "skipped":
+             "default" (linear), each H x W x 3 float32 (with the default sink); "exposure"; "skipped":
              components run on no tile, "tilesRun" / "tilesSkipped": per component,
              "convergedPixels", "tiles", "tileShape" (window h, w), "featureSeconds", "networkSeconds"}.
     """
     from tqdm import tqdm
 
     source = ArraySource(layers) if isinstance(layers, dict) else layers
+    factor = exposure_of(source) if exposure == "auto" else 1.0 if exposure == "none" else float(exposure)
+    if factor != 1.0:
+        source = ExposedSource(source, factor)
     height, width = source.shape
     m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
     tile = tile_size or config.tileSize
@@ -673,12 +708,16 @@ def denoise_image(denoiser: kpcn.Denoiser, config: Config, layers, tile_size: in
         diffuse_linear = utilities.ApplyAlbedo(out["diffuse"].astype(np.float64), albedo.astype(np.float64))
         specular_linear = utilities.exp_transform(np.minimum(out["specular"].astype(np.float64), kpcn.MAX_LOG_SPECULAR))
         final = np.where(converged[..., None], band["default"][output_rows], diffuse_linear + specular_linear)
-        sink.write(y, {"diffuse": out["diffuse"], "specular": out["specular"], "diffuseLinear": f32(diffuse_linear),
-                       "specularLinear": f32(specular_linear), "default": f32(final)})
+        if factor != 1.0:   # back to the frame's own brightness: exact for a power of two
+            diffuse_linear, specular_linear, final = diffuse_linear / factor, specular_linear / factor, final / factor
+            out = {"diffuse": out["diffuse"] / factor, "specular": utilities.log_transform(specular_linear)}
+        sink.write(y, {"diffuse": f32(out["diffuse"]), "specular": f32(out["specular"]),
+                       "diffuseLinear": f32(diffuse_linear), "specularLinear": f32(specular_linear),
+                       "default": f32(final)})
         feature_seconds += time.perf_counter() - start
     bar.close()
     tiles = rows * cols
-    result = {"skipped": [name for name in networks if not tiles_run[name]],
+    result = {"exposure": factor, "skipped": [name for name in networks if not tiles_run[name]],
               "tilesRun": tiles_run, "tilesSkipped": {name: tiles - n for name, n in tiles_run.items()},
               "convergedPixels": converged_count, "tiles": tiles, "tileShape": (tile_h + 2 * m, tile_w + 2 * m),
               "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
@@ -825,7 +864,7 @@ class FileSink:
 def evaluate(input_path: str, output_path: str, weights: str, reference_path: str | None = None,
              tile_size: int | None = None, denoiser=None, config: Config | None = None,
              precision: str = "auto", progress: bool = False, weights_digest: str | None = None,
-             converged_passthrough: bool = True) -> dict:
+             converged_passthrough: bool = True, exposure: str = "auto") -> dict:
     """--mode=evaluate: denoise one buffer file; writes OUT.exr, OUT.png and OUT.json. Returns the JSON.
 
     The noisy file is read a band of lines at a time (utilities.BufferBands) and OUT.exr written
@@ -848,21 +887,21 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
                                attributes) as write:
         sink = FileSink(write, height, width)
         result = denoise_image(denoiser, config, noisy, tile_size, progress, converged_passthrough=passthrough,
-                               sink=sink)
+                               sink=sink, exposure=exposure)
     _write_png_atomic(base + ".png", sink.preview)
     report = {
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
         "precision": denoiser.precision,
         "madeFrom": _made_from(input_path, weights_digest or (file_digest(weights) if weights else None),
                                denoiser.precision, converged_passthrough,
-                               reference_path),
+                               reference_path, exposure),
         "size": [width, height],
         "tiling": {"tileSize": tile_size or config.tileSize, "overlap": config.receptiveRadius,
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
         "skippedComponents": result["skipped"],
         "tilesRun": result["tilesRun"], "tilesSkipped": result["tilesSkipped"],
         "convergedPassthrough": passthrough, "convergedPixels": result["convergedPixels"],
-        "previewStep": sink.step,
+        "exposure": result["exposure"], "previewStep": sink.step,
         "nonFiniteInputValues": noisy.nonfinite,
         "seconds": {"featuresAndIO": result["featureSeconds"], "network": result["networkSeconds"]},
     }
@@ -903,12 +942,12 @@ def file_digest(path: str) -> str:
 
 
 def _made_from(input_path: str, weights_digest: str | None, precision: str, converged_passthrough: bool,
-               reference_path: str | None) -> dict:
+               reference_path: str | None, exposure: str = "auto") -> dict:
     """What an output depends on: a frame whose recorded madeFrom equals this is already done."""
     status = os.stat(input_path)
     return {"input": os.path.abspath(input_path), "inputBytes": status.st_size, "inputMtimeNs": status.st_mtime_ns,
             "weightsSha256": weights_digest, "precision": precision, "convergedPassthrough": converged_passthrough,
-            "reference": os.path.abspath(reference_path) if reference_path else None}
+            "exposure": exposure, "reference": os.path.abspath(reference_path) if reference_path else None}
 
 
 def resolve_inputs(pattern: str) -> list[str]:
@@ -951,7 +990,7 @@ def frame_is_done(output_path: str, made_from: dict) -> bool:
 
 def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference: str | None = None,
                     tile_size: int | None = None, precision: str = "auto", overwrite: bool = False,
-                    progress: bool = True, converged_passthrough: bool = True) -> dict:
+                    progress: bool = True, converged_passthrough: bool = True, exposure: str = "auto") -> dict:
     """Denoise every frame of `inputs` into output_dir/<name>.exr (+ .png, .json) with one model.
 
     reference: a folder of references, paired with each input as for training data
@@ -974,14 +1013,14 @@ def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference:
         try:
             reference_path = utilities.reference_for(noisy_path, reference) if reference else None
             done = not overwrite and frame_is_done(output_path, _made_from(
-                noisy_path, digest, denoiser.precision, converged_passthrough, reference_path))
+                noisy_path, digest, denoiser.precision, converged_passthrough, reference_path, exposure))
             if done:
                 with open(os.path.splitext(output_path)[0] + ".json") as f:
                     report = json.load(f)
             else:
                 report = evaluate(noisy_path, output_path, weights, reference_path, tile_size, denoiser, config,
                                   progress=progress, weights_digest=digest,
-                                  converged_passthrough=converged_passthrough)
+                                  converged_passthrough=converged_passthrough, exposure=exposure)
             entry |= {"status": "skipped" if done else "denoised", "seconds": report["seconds"]["total"]}
             if "metrics" in report:
                 entry["relMSE"] = {k: report["metrics"][k]["relMSE"] for k in ("denoised", "noisy")}
@@ -1046,7 +1085,7 @@ def _evaluate_command(command) -> int:
             raise initialize.UsageError(f"--output={output}: an .exr file (or a folder, ending in {os.sep})")
         report = evaluate(command.input, output, weights, command.reference, command.tileSize,
                           precision=command.precision, progress=True,
-                          converged_passthrough=command.convergedPassthrough)
+                          converged_passthrough=command.convergedPassthrough, exposure=command.exposure)
         line = f"{output}: {report['size'][0]}x{report['size'][1]} in {report['seconds']['total']:.1f} s"
         if "metrics" in report:
             line += (f", relMSE {report['metrics']['denoised']['relMSE']:.5f} "
@@ -1061,7 +1100,7 @@ def _evaluate_command(command) -> int:
         raise initialize.UsageError(f"--reference={command.reference}: for several frames, a folder of references")
     summary = evaluate_frames(resolve_inputs(command.input), output_dir, weights, command.reference,
                               command.tileSize, command.precision, command.overwrite,
-                              converged_passthrough=command.convergedPassthrough)
+                              converged_passthrough=command.convergedPassthrough, exposure=command.exposure)
     counts = summary["counts"]
     line = (f"{output_dir}: {counts['denoised']} denoised, {counts['skipped']} already done, "
             f"{counts['failed']} failed in {summary['seconds']:.1f} s")

@@ -243,6 +243,10 @@ _define("boolean", "convergedPassthrough", True, "Evaluate: pixels whose colour,
         "variances are all zero while the colour is not (a noise-free emitter or background) keep their "
         "noisy value, and tiles of only such pixels are not run (denoiser.converged_pixels); off for a "
         "file of kpcn.spp 1, whose variance is 0 everywhere. Measured: README.")
+_define("enum", "exposure", "auto", ["auto", "none"], "Evaluate: auto: the networks see the frame scaled "
+        "by the power of two that brings its 90th-percentile luminance to about 0.8 (the rule the "
+        "training data was exposed by, utilities.exposure_for), and the output is scaled back "
+        "exactly; none: the frame as it is.")
 _define("string", "weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
         "(default: the shipped model, weights/kpcn.weights.h5 in the repository).")
 _define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation.")

@@ -36,7 +36,9 @@ from tqdm import tqdm
 import utilities
 from initialize import Command, UsageError
 from renderer import render, scenes
-from utilities import write_text_atomic
+# The exposure rule lives beside its inverse in utilities.py (evaluation applies it too).
+from utilities import (EXPOSURE_LIMIT, EXPOSURE_PERCENTILE, EXPOSURE_TARGET, RADIANCE_LAYERS,  # noqa: F401
+                       RADIANCE_VARIANCES, expose, exposure_for, write_text_atomic)
 
 # Its own flag set: these names (outputDir, width, ...) mean other things in initialize.py.
 COMMAND = Command("python -m renderer dataset", __doc__)
@@ -62,38 +64,6 @@ COMMAND.flag("enum", "exposure", "auto", ["auto", "none"], "Scale each variant's
              "chosen from its reference (auto, see above) or leave it as rendered (none).")
 
 SETTINGS_FILE = "dataset.json"
-EXPOSURE_PERCENTILE = 90
-EXPOSURE_TARGET = 0.8
-EXPOSURE_LIMIT = 8   # |log2 s| at most
-RADIANCE_LAYERS = ("default", "diffuse", "specular")
-RADIANCE_VARIANCES = ("defaultVariance", "diffuseVariance", "specularVariance")
-
-
-def exposure_for(reference_default) -> float:
-    """The exposure factor of a variant from its reference's `default` (H x W x 3): a power of two."""
-    import numpy as np
-
-    luminance = np.asarray(reference_default, np.float64) @ np.array([0.2126, 0.7152, 0.0722])
-    level = float(np.percentile(luminance, EXPOSURE_PERCENTILE))
-    if not level > 0 or not np.isfinite(level):
-        return 1.0   # a black reference: nothing to choose from
-    return float(2.0 ** np.clip(np.round(np.log2(EXPOSURE_TARGET / level)), -EXPOSURE_LIMIT, EXPOSURE_LIMIT))
-
-
-def expose(layers: dict, factor: float) -> dict:
-    """The layers of the render with every emitter `factor` times brighter (radiance x factor,
-    its variances x factor^2); albedo, normal and depth do not depend on the emitters. The inverse
-    is expose(layers, 1 / factor), exact for a power of two."""
-    out = dict(layers)
-    for name in RADIANCE_LAYERS:
-        if name in out:
-            out[name] = out[name] * factor
-    for name in RADIANCE_VARIANCES:
-        if name in out:
-            out[name] = out[name] * factor ** 2
-    return out
-
-
 def jobs(families, variants, first_variant, spp_list):
     """Every render of the dataset, in a fixed order: (family, variant, spp or None=reference)."""
     out = []

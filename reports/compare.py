@@ -189,13 +189,13 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
             scene = os.path.basename(noisy_path)[:-len(f"_{spp_value}spp.exr")]
             noisy = utilities.read_buffers(noisy_path)
             reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
-            # as the command line denoises (converged passthrough on), so the table is what a user gets
+            # as the command line denoises (converged passthrough, auto exposure), so the table is what a user gets
             passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
             images, seconds = {"noisy": noisy.layers["default"]}, {"noisy": 0.0}
             for method, (model, config) in models.items():
                 start = time.perf_counter()
                 images[method] = denoiser.denoise_image(model, config, noisy.layers, tile_size,
-                                                        converged_passthrough=passthrough)["default"]
+                                                        converged_passthrough=passthrough, exposure="auto")["default"]
                 seconds[method] = time.perf_counter() - start
             images["OIDN"], seconds["OIDN"] = oidn_denoise(noisy.layers)
             errors = {m: metrics.all_metrics(images[m], reference) for m in methods}
@@ -323,7 +323,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
         layers, render_seconds = noisy_render(spp)
         per_spp.append(render_seconds / spp)
         start = time.perf_counter()
-        kpcn_image = denoiser.denoise_image(model, config, layers,
+        kpcn_image = denoiser.denoise_image(model, config, layers, exposure="auto",
                                             converged_passthrough=denoiser.passthrough_applies(True, spp))["default"]
         kpcn_seconds = time.perf_counter() - start
         oidn_image, oidn_seconds = oidn_denoise(layers)

@@ -227,7 +227,7 @@ def run_case(name: str, models: dict, folder: str | None = None) -> dict:
         row["features seconds"] = time.perf_counter() - start
         for label, (model, config) in models.items():
             start = time.perf_counter()
-            result = denoiser.denoise_image(model, config, layers, tile_size=16)
+            result = denoiser.denoise_image(model, config, layers, tile_size=16, exposure="auto")   # as the CLI
             out = result["default"]
             row[f"{label} output range"] = (float(np.nanmin(out)), float(np.nanmax(out))) if out.size else (0, 0)
             row[f"{label} non-finite"] = int(out.size - np.isfinite(out).sum())

@@ -97,7 +97,7 @@ def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp
     layers = random_layers(20, 24, seed=9)
     model, config = denoiser.load_model(tiny_weights, "auto")
     start = time.perf_counter()
-    warm = denoiser.denoise_image(model, config, layers)["default"]
+    warm = denoiser.denoise_image(model, config, layers, exposure="auto")["default"]   # as the CLI does
     denoiser.denoise_image(model, config, layers)
     image, seconds = compare.command_line_denoise(layers, 16, tiny_weights, str(tmp_path))
     np.testing.assert_allclose(image, warm, rtol=1e-5, atol=1e-6)

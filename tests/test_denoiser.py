@@ -544,6 +544,44 @@ def test_tiled_equals_untiled_and_keeps_the_size(tiny_model, size):
     assert config.receptiveRadius == 3 * 1 + 2
 
 
+def test_auto_exposure_makes_the_result_scale_with_the_frame(tiny_model, tmp_path):
+    """A frame 2^k times brighter reaches the networks alike under "auto" (its factor is 2^-k times
+    the other's), so every output is exactly 2^k times the other's; a fixed exposure is the frame
+    exposed, denoised as it is, and scaled back."""
+    model, config, _ = tiny_model
+    layers = random_layers(21, 18, seed=8)
+    auto = denoiser.denoise_image(model, config, layers, exposure="auto")
+    assert auto["exposure"] == U.exposure_for(layers["default"]) != 1.0
+    for k in (-3, 4):
+        brighter = denoiser.denoise_image(model, config, U.expose(layers, 2.0 ** k), exposure="auto")
+        assert brighter["exposure"] == auto["exposure"] * 2.0 ** -k
+        for key in ("diffuseLinear", "specularLinear", "default", "diffuse"):
+            # equal but for oneDNN's threaded summation order
+            np.testing.assert_allclose(brighter[key], auto[key] * np.float32(2.0 ** k), rtol=1e-5, atol=1e-7)
+    as_is = denoiser.denoise_image(model, config, U.expose(layers, auto["exposure"]), exposure="none")
+    for key in ("diffuseLinear", "specularLinear", "default", "diffuse"):
+        np.testing.assert_allclose(auto[key], as_is[key] / auto["exposure"], rtol=1e-6)
+    np.testing.assert_allclose(auto["specular"], U.log_transform(auto["specularLinear"].astype(np.float64)),
+                               rtol=1e-5, atol=1e-6)
+    # the networks' output differs with the brightness they see: exposure matters to the result
+    plain = denoiser.denoise_image(model, config, layers, exposure="none")
+    assert np.abs(plain["default"] - auto["default"]).max() > 1e-4
+    # a file read band by band gets the factor of the whole arrays
+    U.write_buffers(f"{tmp_path}/frame.exr", layers)
+    assert denoiser.exposure_of(U.BufferBands(f"{tmp_path}/frame.exr")) == auto["exposure"]
+
+
+def test_auto_exposure_of_a_dark_frame_with_extreme_values_stays_finite(tiny_model):
+    model, config, _ = tiny_model
+    layers = {k: v * (1e-4 if k in U.RADIANCE_LAYERS else 1) for k, v in random_layers(16, 16, seed=2).items()}
+    for name in ("default", "diffuse", "specular"):
+        layers[name][3, 3] = 3e38                 # one value near float32's largest
+    result = denoiser.denoise_image(model, config, layers, exposure="auto")
+    assert result["exposure"] == 2.0 ** U.EXPOSURE_LIMIT
+    for key in ("diffuse", "specular", "default", "diffuseLinear", "specularLinear"):
+        assert np.all(np.isfinite(result[key])), key
+
+
 def test_untiled_output_equals_the_network_on_the_padded_image(tiny_model):
     """The tiling is checked against a direct computation, not only against itself."""
     model, config, _ = tiny_model
@@ -654,7 +692,7 @@ def test_a_batch_loads_the_model_once_and_resumes(tiny_model, tmp_path, monkeypa
     for i, frame in enumerate(summary["frames"]):
         assert frame["output"] == f"{out}/frame{i}_4spp.exr"
         noisy = U.read_buffers(inputs[i]).layers
-        expected = denoiser.denoise_image(model, config, noisy, tile_size=16)["default"]
+        expected = denoiser.denoise_image(model, config, noisy, tile_size=16, exposure="auto")["default"]
         got = U.read_buffers(frame["output"], required=("default",)).layers["default"]
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
         reference = U.read_buffers(f"{tmp_path}/gt/frame{i}.exr", U.REQUIRED_REFERENCE_LAYERS).layers["default"]
@@ -671,6 +709,10 @@ def test_a_batch_loads_the_model_once_and_resumes(tiny_model, tmp_path, monkeypa
     assert evaluated == [inputs[1]]
     evaluated.clear()
     denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", overwrite=True, precision="float32", progress=False)
+    assert evaluated == inputs
+    evaluated.clear()   # another exposure is another output
+    denoiser.evaluate_frames(inputs, out, weights, f"{tmp_path}/gt", precision="float32", progress=False,
+                             exposure="none")
     assert evaluated == inputs
     # other weights (same path, new contents) or no reference: everything again
     evaluated.clear()
@@ -753,7 +795,8 @@ def test_an_exported_model_runs_in_a_fresh_process_with_tensorflow_alone(tiny_mo
                             text=True, timeout=300, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
     assert result.returncode == 0, result.stderr[-3000:]
     out = U.read_buffers(f"{tmp_path}/out/den.exr", required=("default",)).layers["default"]
-    np.testing.assert_allclose(out, expected["default"], rtol=1e-5, atol=1e-5)
+    as_the_cli = denoiser.denoise_image(model, config, layers, exposure="auto")["default"]   # its default exposure
+    np.testing.assert_allclose(out, as_the_cli, rtol=1e-5, atol=1e-5)
     report = json.load(open(f"{tmp_path}/out/den.json"))
     assert report["precision"] == "float32" and report["tiling"]["tiles"] == 12
 
@@ -856,10 +899,11 @@ def test_evaluation_reads_and_writes_by_bands(tiny_model, tmp_path, monkeypatch)
     report = denoiser.evaluate(f"{tmp_path}/noisy.exr", f"{tmp_path}/den.exr", weights, tile_size=16,
                                precision="float32")
     m = config.receptiveRadius
-    # never the whole image: a tile row and its margins (the depth scale: a pass over depth alone)
+    # never the whole image: a tile row and its margins (the depth scale: a pass over depth alone;
+    # the exposure: a pass over the colour alone)
     assert max(h for h, names in heights if names is None) <= 16 + 2 * m + 1 < 70
-    assert {names for _, names in heights} == {None, ("depth",)}
-    expected = denoiser.denoise_image(model, config, layers, tile_size=16)["default"]
+    assert {names for _, names in heights} == {None, ("depth",), ("default",)}
+    expected = denoiser.denoise_image(model, config, layers, tile_size=16, exposure="auto")["default"]
     np.testing.assert_allclose(U.read_buffers(f"{tmp_path}/den.exr", ("default",)).layers["default"], expected,
                                rtol=1e-5, atol=1e-6)
     import imageio.v3 as iio

@@ -52,7 +52,7 @@ def test_each_network_lowers_the_error_of_its_component(shipped, tmp_path, famil
     noisy = U.read_buffers(paths["noisy"]).layers
     reference = U.read_buffers(paths["reference"]).layers
     model, config = shipped
-    out = denoiser.denoise_image(model, config, noisy)
+    out = denoiser.denoise_image(model, config, noisy, exposure="auto")   # as the command line denoises
     final = reference["default"]
     errors = {}
     for name in ("diffuse", "specular"):
