@@ -10,6 +10,8 @@ results.md (relMSE / SSIM / PSNR per scene and spp, the means, and a summary: ge
 all frames and over the frames of families training never saw, and every frame where a denoiser is
 worse than the noisy input), all metrics from metrics.py; per scene (at --imageSpp) a PNG with the
 images, a zoomed inset and per-pixel error maps.
+exposure: the frames at one spp made 2^stop times brighter, denoised with --exposure=auto and
+=none (exposure.md: the geometric mean of relMSE per stop and mode).
 timing: renders the scene at spp = 1, 2, 4, ..., maxSpp (exposed by the datasets' rule), denoises
 each with KPCN (warm, and with --coldCommandLine also one image through `denoiser.py` in a new
 process) and OIDN (albedo and normal as auxiliary images), and also renders the noisy image at the
@@ -261,6 +263,45 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def exposure_robustness(input_dir: str, gt_dir: str, spp: int, weights: str, output_dir: str,
+                        stops: tuple[int, ...] = (-6, -3, 0, 3, 6)) -> list[dict]:
+    """The test frames at `spp` made 2^stop times brighter (utilities.expose, reference alike),
+    denoised with --exposure=auto and =none: relMSE per frame, stop and mode; exposure.csv and
+    exposure.md (the geometric mean over the frames per stop and mode). With auto the networks
+    see every stop alike, so its row is flat; none shows what the networks do to a frame at a
+    brightness they were not trained at."""
+    import denoiser
+
+    model, config = denoiser.load_model(weights, "auto")
+    frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp}spp.exr")]
+    if not frames:
+        raise utilities.BufferFileError(f"{input_dir}: no files ending in _{spp}spp.exr")
+    rows = []
+    for noisy_path, reference_path in frames:
+        scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
+        noisy = utilities.read_buffers(noisy_path)
+        reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+        passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
+        for stop in stops:
+            layers = utilities.expose(noisy.layers, 2.0 ** stop)
+            for mode in ("auto", "none"):
+                image = denoiser.denoise_image(model, config, layers, converged_passthrough=passthrough,
+                                               exposure=mode)["default"]
+                rows.append({"scene": scene, "stop": stop, "exposure": mode,
+                             "relMSE": metrics.relmse(image, reference * 2.0 ** stop),
+                             "noisyRelMSE": metrics.relmse(layers["default"], reference * 2.0 ** stop)})
+    utilities.make_folder(output_dir)
+    _write_csv(os.path.join(output_dir, "exposure.csv"), rows)
+    lines = [f"Geometric mean of relMSE over {len(frames)} frames at {spp} spp, each made 2^stop times brighter",
+             "", "| --exposure | " + " | ".join(f"stop {s:+d}" for s in stops) + " |", "|---" * (1 + len(stops)) + "|"]
+    for mode in ("auto", "none", "noisy input"):
+        key, pick = ("noisyRelMSE", "auto") if mode == "noisy input" else ("relMSE", mode)
+        cells = [geometric_mean([r[key] for r in rows if r["stop"] == s and r["exposure"] == pick]) for s in stops]
+        lines.append(f"| {mode} | " + " | ".join(f"{c:.5f}" for c in cells) + " |")
+    write_text_atomic(os.path.join(output_dir, "exposure.md"), "\n".join(lines) + "\n")
+    return rows
+
+
 COLD_METHOD = "KPCN, one image from the command line"
 
 
@@ -376,7 +417,8 @@ def _timing_plot(path: str, rows: list[dict], label: str, cpu: str = "") -> None
 
 
 COMMAND = Command("python -m reports.compare", __doc__)
-COMMAND.flag("enum", "mode", "table", ["table", "timing"], "table: metrics per test file; timing: error against time.")
+COMMAND.flag("enum", "mode", "table", ["table", "timing", "exposure"], "table: metrics per test file; timing: "
+             "error against time; exposure: the test frames at other brightnesses, --exposure auto and none.")
 COMMAND.flag("string", "inputDir", "data/test/input", "table: noisy buffer files.")
 COMMAND.flag("string", "gtDir", "data/test/gt", "table: reference buffer files.")
 COMMAND.flag("list", "spp", ["16"], "table: the sample counts of the files to compare (4,16,64).")
@@ -408,6 +450,9 @@ def main(command: Command, arguments: list[str]) -> int:
         rows = results_table(f.inputDir, f.gtDir, spp, f.weights, f.output, dpcn_weights=dpcn or None,
                              image_spp=f.imageSpp or None)
         print(markdown_table(rows))
+    elif f.mode == "exposure":
+        exposure_robustness(f.inputDir, f.gtDir, int(f.spp[0]), f.weights, f.output)
+        print(open(os.path.join(f.output, "exposure.md")).read())
     else:
         rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp,
                                   cold=f.coldCommandLine, auto_exposure=f.exposure == "auto")

@@ -102,3 +102,25 @@ def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp
     image, seconds = compare.command_line_denoise(layers, 16, tiny_weights, str(tmp_path))
     np.testing.assert_allclose(image, warm, rtol=1e-5, atol=1e-6)
     assert seconds > (time.perf_counter() - start) / 2   # a process start costs more than a warm call
+
+
+def test_exposure_robustness_is_flat_with_auto_exposure(tmp_path, tiny_weights):
+    for name in ("a_0001", "b_0002"):
+        layers = random_layers(20, 24, seed=ord(name[0]))
+        U.write_buffers(f"{tmp_path}/input/{name}_16spp.exr", layers)
+        U.write_buffers(f"{tmp_path}/gt/{name}.exr", {k: v * 0.9 for k, v in layers.items()})
+    rows = compare.exposure_robustness(f"{tmp_path}/input", f"{tmp_path}/gt", 16, tiny_weights, str(tmp_path),
+                                       stops=(-4, 0, 4))
+    assert len(rows) == 2 * 3 * 2
+    auto = {(r["scene"], r["stop"]): r["relMSE"] for r in rows if r["exposure"] == "auto"}
+    none = {(r["scene"], r["stop"]): r["relMSE"] for r in rows if r["exposure"] == "none"}
+    # under auto every stop's result is the stop-0 result scaled: its relMSE follows from it
+    model, config = denoiser.load_model(tiny_weights, "auto")
+    noisy = U.read_buffers(f"{tmp_path}/input/a_0001_16spp.exr").layers
+    reference = U.read_buffers(f"{tmp_path}/gt/a_0001.exr", U.REQUIRED_REFERENCE_LAYERS).layers["default"]
+    out = denoiser.denoise_image(model, config, noisy, converged_passthrough=True, exposure="auto")["default"]
+    for stop in (-4, 0, 4):
+        assert auto[("a_0001", stop)] == pytest.approx(metrics.relmse(out * 2.0 ** stop, reference * 2.0 ** stop),
+                                                       rel=1e-4)
+    assert any(abs(none[k] - auto[k]) > 1e-4 * auto[k] for k in auto)   # without it, the stop matters
+    assert "| auto |" in open(tmp_path / "exposure.md").read()
