@@ -119,7 +119,7 @@ train-2: $(STAMP) native
 		--checkpointDir=runs/kpcn3 --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS_2) --maxTrainSeconds=$(TRAIN_SECONDS)
 
 ship-2: $(STAMP)
-	$(PY) -m reports.ship --run=runs/kpcn3 --validationDir=data/val_records2 --name=kpcn --note="$(NOTE)"
+	$(PY) -m reports.ship --checkpointDir=runs/kpcn3 --validationDir=data/val_records2 --name=kpcn --note="$(NOTE)"
 
 # DPCN (direct prediction, the paper's comparison) at a smaller budget, from scratch.
 DPCN_FLAGS := --model=DPCN --numIterations=3000 --fineTuneIterations=300 \
@@ -127,7 +127,7 @@ DPCN_FLAGS := --model=DPCN --numIterations=3000 --fineTuneIterations=300 \
 train-dpcn: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records2 --validationDir=data/val_records2 \
 		--checkpointDir=runs/dpcn $(DPCN_FLAGS) --maxTrainSeconds=$(TRAIN_SECONDS)
-	$(PY) -m reports.ship --run=runs/dpcn --validationDir=data/val_records2 --name=dpcn --note="$(NOTE)"
+	$(PY) -m reports.ship --checkpointDir=runs/dpcn --validationDir=data/val_records2 --name=dpcn --note="$(NOTE)"
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time.
 results: $(STAMP) llvm native test-data-2

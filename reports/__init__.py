@@ -6,7 +6,7 @@
 |                   | python -m reports.compare --mode=timing  | error against render + denoise time            |
 | stability.py      | python -m reports.stability              | extreme HDR input through features and networks|
 | plot_training.py  | python -m reports.plot_training          | loss and validation curves of a training run   |
-| ship.py           | python -m reports.ship --run=RUN         | a run's weights into weights/ only if better   |
+| ship.py           | python -m reports.ship --checkpointDir=RUN | a run's weights into weights/ only if better   |
 | convergence.py    | python -m reports.convergence            | reference spp per family (docs/convergence.json)|
 | experiments.py    | python -m reports.experiments            | configurations at an equal budget (issue 15)   |
 

@@ -1,6 +1,6 @@
 r"""Ship a training run's weights only when they validate better than the shipped ones.
 
-    python -m reports.ship --run=runs/kpcn3 --validationDir=data/val_records2 --name=kpcn \
+    python -m reports.ship --checkpointDir=runs/kpcn3 --validationDir=data/val_records2 --name=kpcn \
         [--note="what this run was"] [--dryRun]
 
 Both the run's exported weights (RUN/model.weights.h5, written whenever a training call stops) and
@@ -122,7 +122,7 @@ def _figures(values: dict) -> dict:
 
 
 COMMAND = Command("python -m reports.ship", __doc__)
-COMMAND.flag("string", "run", None, "The run folder (its model.weights.h5, training.json, config.json).")
+COMMAND.flag("string", "checkpointDir", None, "The run folder (its model.weights.h5, training.json, config.json).")
 COMMAND.flag("string", "validationDir", "data/val_records2", "Validation records both are measured on.")
 COMMAND.flag("string", "name", "kpcn", "weights/NAME.weights.h5 (kpcn, dpcn).")
 COMMAND.flag("string", "note", "", "A sentence about the run, kept in its entry.")
@@ -132,12 +132,12 @@ COMMAND.flag("boolean", "dryRun", False, "Validate and print, change nothing.")
 def main(command: Command, arguments: list[str]) -> int:
     from reports.experiments import cpu_description
 
-    if not command.run:
-        raise ShipError("--run=RUN_FOLDER is needed")
-    entry = ship(command.run, command.validationDir, command.name, command.note, command.dryRun,
+    if not command.checkpointDir:
+        raise ShipError("--checkpointDir=RUN_FOLDER is needed")
+    entry = ship(command.checkpointDir, command.validationDir, command.name, command.note, command.dryRun,
                  cpu=cpu_description())
     run, before = entry["validation"]["run"], entry["validation"].get("shipped")
-    line = f"{command.run} at step {entry['steps']}: relMSE ratio to noisy {run['relMSERatio']:.4f}"
+    line = f"{command.checkpointDir} at step {entry['steps']}: relMSE ratio to noisy {run['relMSERatio']:.4f}"
     if before:
         line += f" against the shipped {before['relMSERatio']:.4f} ({100 * entry['improvement']:+.1f}%)"
     if entry.get("alreadyShipped"):
