@@ -355,6 +355,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
     reference = reference * exposure
     # warm-up: compile the render kernels and trace the network once
     warm = render.render_layers(scene, camera, width, height, 2, 2, 1)
+    render.render_layers(scene, camera, width, height, 1, 2, 1, "moments")   # the 1-spp path's kernels too
     denoiser.denoise_image(model, config, warm)
     rows = []
 
@@ -414,9 +415,9 @@ def _timing_plot(path: str, rows: list[dict], label: str, cpu: str = "") -> None
         ax.loglog([p[0] for p in points], [p[1] for p in points], style, label=method)
         for t, e, spp in points:
             ax.annotate(str(spp), (t, e), fontsize=6, xytext=(2, 2), textcoords="offset points")
-    ax.set_xlabel(f"seconds (render + denoise), {cpu or 'this CPU'}")
+    ax.set_xlabel("seconds (render + denoise)")
     ax.set_ylabel("relMSE")
-    ax.set_title(f"error against time: {label}")
+    ax.set_title(f"error against time: {label}\n{cpu or 'this CPU'}", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     figure.tight_layout()
