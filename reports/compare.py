@@ -154,13 +154,11 @@ def training_families(config) -> list[str] | None:
     """The scene families a model was trained on: those of the frames its training records were made
     from (the sidecar of config.outputDir, format §7), else of the dataset.json beside
     config.inputDir's parent; None when neither is there."""
-    import utilities as u
-
     try:
-        sidecar = u.load_sidecar(config.outputDir, config.dataName, config)
+        sidecar = utilities.load_sidecar(config.outputDir, config.dataName, config)
         names = [f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]]
         return sorted({family_of(os.path.basename(n).rsplit("_", 1)[0]) for n in names})
-    except (u.KpcnError, OSError, KeyError, ValueError):
+    except (utilities.KpcnError, OSError, KeyError, ValueError):
         pass
     path = os.path.join(os.path.dirname(os.path.normpath(config.inputDir)), "dataset.json")
     try:

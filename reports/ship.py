@@ -62,10 +62,10 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
     record = _load_json(record_path) if os.path.exists(record_path) else {"runs": []}
 
     digest = denoiser.file_digest(candidate)
-    for entry in record["runs"]:
-        if entry.get("sha256") == digest and entry.get("shipped") and os.path.exists(shipped) \
+    for earlier_entry in record["runs"]:
+        if earlier_entry.get("sha256") == digest and earlier_entry.get("shipped") and os.path.exists(shipped) \
                 and denoiser.file_digest(shipped) == digest:
-            return entry | {"alreadyShipped": True}   # these very weights are the shipped ones
+            return earlier_entry | {"alreadyShipped": True}   # these very weights are the shipped ones
 
     validation = {"run": _figures(denoiser.validate_weights(candidate, validation_dir))}
     if os.path.exists(shipped):
@@ -111,8 +111,6 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
             base = per_network_before.get(network, {"steps": 0, "patches": 0, "seconds": 0.0})
             per_network[network] = {k: base.get(k, 0) + summary[k] for k in ("steps", "patches", "seconds")}
         record = top | {"runs": record["runs"], "perNetwork": per_network}
-    else:
-        record = {k: v for k, v in record.items() if k != "runs"} | {"runs": record["runs"]}
     write_text_atomic(record_path, json.dumps(record, indent=2) + "\n")
     return entry
 
