@@ -13,9 +13,22 @@ SAMPLE_LAYERS = (("diffuse", 3), ("albedo", 3), ("normal", 3), ("depth", 1))
 MOMENT_LAYERS = ("default", "diffuse", "specular", "albedo", "normal", "depth")
 
 def mis_weight(pdf_a, pdf_b):
-    """Balance heuristic, as in Mitsuba's `path` (power 2)."""
-    a2 = dr.square(pdf_a)
-    return dr.detach(dr.select(pdf_a > 0, a2 / dr.fma(pdf_b, pdf_b, a2), 0))
+    """Power heuristic (exponent 2): pdf_a^2 / (pdf_a^2 + pdf_b^2), 0 where pdf_a is 0.
+
+    Written as 1 / (1 + (pdf_b / pdf_a)^2): the squares of float32 densities overflow (a light
+    seen at a grazing angle: pdf ~1e20) or underflow (~1e-20) and would give inf/inf or 0/0, a
+    NaN weight that poisons the whole pixel; the ratio stays exact there. Anything still not
+    finite (both densities infinite) weighs 0.
+    """
+    w = dr.select(pdf_a > 0, dr.rcp(1 + dr.square(pdf_b / pdf_a)), 0)
+    return dr.detach(dr.select(dr.isfinite(w), w, 0))
+
+
+def finite_or_zero(valid, value):
+    """`value` where every sample's radiance is finite (`valid`), else 0: a path that met a
+    non-finite number contributes nothing instead of a NaN/Inf pixel (the box filter averages it
+    into the pixel and no later sample can undo it). Costs a negligible bias."""
+    return dr.select(valid, value, 0)
 
 
 class SplitPathIntegrator(mi.SamplingIntegrator):
@@ -136,6 +149,8 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
             rr_continue = sampler.next_1d() < rr_prob
             active = active_next & (~rr_active | rr_continue) & (beta_max != 0)
 
+        finite = dr.all(dr.isfinite(L)) & dr.all(dr.isfinite(L_diffuse))
+        L, L_diffuse = finite_or_zero(finite, L), finite_or_zero(finite, L_diffuse)
         channels = [L_diffuse[0], L_diffuse[1], L_diffuse[2],
                     albedo[0], albedo[1], albedo[2],
                     normal[0], normal[1], normal[2], distance]

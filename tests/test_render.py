@@ -141,6 +141,42 @@ def test_distinct_seeds_give_independent_noise_and_equal_seeds_repeat(mi):
     assert len(seeds) == 4
 
 
+def test_mis_weight_is_the_power_heuristic_and_finite_at_extreme_densities(mi):
+    from renderer import integrator
+    a = [1.0, 2.0, 1.0, 0.0, 0.0, 1e-25, 1e30, 1e30, float("inf"), 1.0, float("inf")]
+    b = [1.0, 1.0, 2.0, 1.0, 0.0, 1e-25, 1e30, 1.0, 1.0, float("inf"), float("inf")]
+    w = np.array(integrator.mis_weight(mi.Float(a), mi.Float(b)))
+    # a^2 / (a^2 + b^2) in float64, 0 where a is 0 or both are infinite
+    with np.errstate(all="ignore"):
+        a64, b64 = np.array(a), np.array(b)
+        expected = np.where(a64 > 0, 1 / (1 + np.square(b64 / a64)), 0)
+    expected[-1] = 0
+    np.testing.assert_allclose(w, expected, rtol=1e-6, atol=0)
+
+
+def test_a_path_that_meets_a_non_finite_value_adds_nothing(mi):
+    """One emitter of NaN radiance (as a NaN texel or a NaN density would give): its paths are
+    dropped and every layer stays finite; the rest of the image is what it is without it."""
+    T = mi.ScalarTransform4f
+    def scene(bad_radiance):
+        objects = {"floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                             "to_world": T().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(3)},
+                   "light": {"type": "rectangle", "to_world": T().translate([0, 0.5, 0]).rotate([1, 0, 0], 90).scale(0.5),
+                             "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [5.0] * 3}}},
+                   "bad": {"type": "sphere", "center": [1.5, -0.5, 0], "radius": 0.3,
+                           "emitter": {"type": "area", "radiance": {"type": "rgb", "value": bad_radiance}}}}
+        return mi.load_dict({"type": "scene", **objects})
+    camera = {"fov": 60, "to_world": T().look_at(origin=[0, -0.5, 3], target=[0, 0, 0], up=[0, 1, 0])}
+    poisoned = render.render_layers(scene([float("nan"), 1.0, 1.0]), camera, 32, 32, 8, 2, seed=3)
+    dark = render.render_layers(scene([0.0, 0.0, 0.0]), camera, 32, 32, 8, 2, seed=3)
+    for name, value in poisoned.items():
+        assert np.isfinite(value).all(), name
+    # a path that reaches the NaN emitter is dropped whole, so the image can only be darker than
+    # with a black emitter, and it is equal wherever the bad sphere plays no part
+    assert (poisoned["default"] <= dark["default"] + 1e-6).all()
+    assert np.mean(np.isclose(poisoned["default"], dark["default"], atol=1e-6)) > 0.5
+
+
 @pytest.mark.parametrize("family", sorted(scenes.FAMILIES))
 def test_every_family_renders_finite_layers(mi, family, tmp_path):
     path = str(tmp_path / f"{family}.exr")
