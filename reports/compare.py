@@ -145,6 +145,17 @@ def _write_csv(path: str, rows: list[dict]) -> None:
     write_text_atomic(path, buffer.getvalue())
 
 
+def read_reference(path: str) -> np.ndarray:
+    """The reference colour [H, W, 3]. One with non-finite pixels is refused: the reader would set
+    them to 0, and a bright pixel scored against 0 decides a frame's relMSE (hallway's 8 NaN pixels
+    once made its noisy relMSE 7.05 instead of 0.50)."""
+    reference = utilities.read_buffers(path, utilities.REQUIRED_REFERENCE_LAYERS)
+    if reference.nonfinite.get("default"):
+        raise utilities.BufferFileError(f"{path}: the reference has {reference.nonfinite['default']} non-finite "
+                                        "values in its colour; render it again (errors against it would mean nothing)")
+    return reference.layers["default"]
+
+
 def family_of(scene: str) -> str:
     """The family of a frame's scene name: 'cornell_0100' -> 'cornell', 'tabletop_0000' -> 'tabletop'."""
     return scene.rsplit("_", 1)[0]
@@ -197,7 +208,7 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
         for noisy_path, reference_path in frames:
             scene = os.path.basename(noisy_path)[:-len(f"_{spp_value}spp.exr")]
             noisy = utilities.read_buffers(noisy_path)
-            reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+            reference = read_reference(reference_path)
             # as the command line denoises (converged passthrough, auto exposure), so the table is what a user gets
             passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
             images, seconds = {"noisy": noisy.layers["default"]}, {"noisy": 0.0}
@@ -287,7 +298,7 @@ def exposure_robustness(input_dir: str, gt_dir: str, spp: int, weights: str, out
     for noisy_path, reference_path in frames:
         scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
         noisy = utilities.read_buffers(noisy_path)
-        reference = utilities.read_buffers(reference_path, utilities.REQUIRED_REFERENCE_LAYERS).layers["default"]
+        reference = read_reference(reference_path)
         passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
         for stop in stops:
             layers = utilities.expose(noisy.layers, 2.0 ** stop)

@@ -61,6 +61,16 @@ def test_results_table_lists_every_scene_spp_and_method(tmp_path, tiny_weights):
     assert os.path.exists(f"{tmp_path}/out/a_0001.png")
 
 
+def test_a_reference_with_non_finite_pixels_is_refused_by_name(tmp_path, tiny_weights):
+    layers = random_layers(12, 12, seed=5)
+    U.write_buffers(f"{tmp_path}/input/a_0001_16spp.exr", dict(layers))
+    reference = dict(layers, default=layers["default"].copy())
+    reference["default"][3, 4, 1] = np.nan
+    U.write_buffers(f"{tmp_path}/gt/a_0001.exr", reference)
+    with pytest.warns(U.NonFiniteInputWarning), pytest.raises(U.BufferFileError, match=r"gt/a_0001\.exr: the reference has 1 non-finite"):
+        compare.results_table(f"{tmp_path}/input", f"{tmp_path}/gt", [16], tiny_weights, f"{tmp_path}/out")
+
+
 def test_inset_is_where_the_error_is_largest():
     error = np.zeros((40, 50))
     error[22:30, 31:37] = 1.0
