@@ -145,15 +145,24 @@ def _write_csv(path: str, rows: list[dict]) -> None:
     write_text_atomic(path, buffer.getvalue())
 
 
-def read_reference(path: str) -> np.ndarray:
-    """The reference colour [H, W, 3]. One with non-finite pixels is refused: the reader would set
-    them to 0, and a bright pixel scored against 0 decides a frame's relMSE (hallway's 8 NaN pixels
-    once made its noisy relMSE 7.05 instead of 0.50)."""
+def read_reference(path: str) -> tuple[np.ndarray, float | None]:
+    """The reference colour [H, W, 3] and its own error: the relMSE it is expected to have against
+    the converged image, from its variance layer (the variance of its pixel mean),
+    mean(defaultVariance / (reference^2 + 0.01)); None when the file has no variance layer. A
+    denoiser's relMSE near that figure is decided by the reference's noise, not by the denoiser.
+
+    A reference with non-finite pixels is refused: the reader would set them to 0, and a bright
+    pixel scored against 0 decides a frame's relMSE (hallway's 8 NaN pixels once made its noisy
+    relMSE 7.05 instead of 0.50)."""
     reference = utilities.read_buffers(path, utilities.REQUIRED_REFERENCE_LAYERS)
     if reference.nonfinite.get("default"):
         raise utilities.BufferFileError(f"{path}: the reference has {reference.nonfinite['default']} non-finite "
                                         "values in its colour; render it again (errors against it would mean nothing)")
-    return reference.layers["default"]
+    colour = reference.layers["default"]
+    variance = reference.layers.get("defaultVariance")
+    own = None if variance is None else float(np.mean(
+        np.asarray(variance, np.float64) / (np.square(colour.astype(np.float64)) + metrics.RELMSE_EPSILON)))
+    return colour, own
 
 
 def family_of(scene: str) -> str:
@@ -208,7 +217,7 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
         for noisy_path, reference_path in frames:
             scene = os.path.basename(noisy_path)[:-len(f"_{spp_value}spp.exr")]
             noisy = utilities.read_buffers(noisy_path)
-            reference = read_reference(reference_path)
+            reference, reference_error = read_reference(reference_path)
             # as the command line denoises (converged passthrough, auto exposure), so the table is what a user gets
             passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
             images, seconds = {"noisy": noisy.layers["default"]}, {"noisy": 0.0}
@@ -225,7 +234,8 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
             seen = None if seen_families is None else family in seen_families
             for method in methods:
                 rows.append({"scene": scene, "family": family, "seenInTraining": seen, "spp": spp_value,
-                             "method": method, **errors[method], "denoiseSeconds": seconds[method]})
+                             "method": method, **errors[method], "denoiseSeconds": seconds[method],
+                             "referenceRelMSE": reference_error})
     _write_csv(os.path.join(output_dir, "results.csv"), rows)
     write_text_atomic(os.path.join(output_dir, "results.md"), markdown_table(rows))
     return rows
@@ -241,7 +251,8 @@ def geometric_mean(values) -> float:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """One table per spp (relMSE, SSIM, PSNR of each method per scene, their means), then a summary:
+    """One table per spp (the reference's own relMSE, then relMSE, SSIM, PSNR of each method per scene,
+    their means), then a summary:
     per spp the geometric mean of relMSE over all frames and over the frames of families training
     never saw, and the frames where a denoiser's relMSE is above the noisy input's."""
     methods = methods_of(rows)
@@ -251,8 +262,9 @@ def markdown_table(rows: list[dict]) -> str:
         scenes = sorted({r["scene"] for r in at})
         lookup = {(r["scene"], r["method"]): r for r in at}
         lines += [f"**{spp} spp**", "",
-                  "| scene | " + " | ".join(f"{m} {k}" for k in ("relMSE", "SSIM", "PSNR") for m in methods) + " |",
-                  "|---" * (1 + 3 * len(methods)) + "|"]
+                  "| scene | reference's own relMSE | "
+                  + " | ".join(f"{m} {k}" for k in ("relMSE", "SSIM", "PSNR") for m in methods) + " |",
+                  "|---" * (2 + 3 * len(methods)) + "|"]
         for scene in scenes + ["mean"]:
             def value(method, key):
                 if scene == "mean":
@@ -262,7 +274,8 @@ def markdown_table(rows: list[dict]) -> str:
             cells = ([f"{value(m, 'relMSE'):.4f}" for m in methods] + [f"{value(m, 'SSIM'):.3f}" for m in methods]
                      + [f"{value(m, 'PSNR'):.1f}" for m in methods])
             name = "**mean**" if scene == "mean" else scene + (" (unseen family)" if unseen else "")
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            own = None if scene == "mean" else lookup[(scene, "noisy")].get("referenceRelMSE")
+            lines.append(f"| {name} | {'-' if own is None else f'{own:.5f}'} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["**Summary** (geometric mean of relMSE; frames where a denoiser is worse than the noisy input)", "",
               "| spp | frames | " + " | ".join(f"{m} all" for m in methods) + " | "
@@ -298,7 +311,7 @@ def exposure_robustness(input_dir: str, gt_dir: str, spp: int, weights: str, out
     for noisy_path, reference_path in frames:
         scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
         noisy = utilities.read_buffers(noisy_path)
-        reference = read_reference(reference_path)
+        reference, _ = read_reference(reference_path)
         passthrough = denoiser.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
         for stop in stops:
             layers = utilities.expose(noisy.layers, 2.0 ** stop)

@@ -49,8 +49,13 @@ def test_results_table_lists_every_scene_spp_and_method(tmp_path, tiny_weights):
         (spp, s, m) for spp in (16, 4) for s in ("a_0001", "b_0002") for m in methods]
     assert all(r["relMSE"] == 0 for r in rows if r["method"] == "noisy" and r["spp"] == 16)  # noisy == reference
     assert [r["seenInTraining"] for r in rows[::4]] == [True, False, True, False]
+    # the reference's own error, from its variance layer, naively per channel
+    gt = U.read_buffers(f"{tmp_path}/gt/b_0002.exr").layers
+    own = np.mean([float(gt["defaultVariance"][y, x, 0]) / (float(gt["default"][y, x, c]) ** 2 + 0.01)
+                   for y in range(20) for x in range(24) for c in range(3)])
+    assert [r["referenceRelMSE"] for r in rows if r["scene"] == "b_0002"] == pytest.approx([own] * 8, rel=1e-9)
     table = open(f"{tmp_path}/out/results.md").read()
-    assert table.count("| **mean** |") == 2 and "b_0002 (unseen family)" in table
+    assert table.count("| **mean** | - |") == 2 and f"| b_0002 (unseen family) | {own:.5f} |" in table
     # the summary: geometric means, all frames and the unseen family's, and who is worse than noisy
     summary = [line for line in table.splitlines() if line.startswith("| 4 | 2 (1 unseen)")]
     assert len(summary) == 1
