@@ -112,7 +112,8 @@ train-continue: $(STAMP) native
 # each (the same command resumes the run); `make ship-2` then ships the run's weights only when
 # they validate better on data/val_records2 (reports/ship.py), recording the run either way.
 TRAIN_SECONDS ?= 3600
-TRAIN_FLAGS_2 := --numIterations=12000 --fineTuneIterations=1500 \
+# Phase 1 was 12,000 steps until step 7,500 of runs/kpcn3; lengthened so the issue's 3 h end in phase 2.
+TRAIN_FLAGS_2 := --numIterations=14000 --fineTuneIterations=1500 \
 	--validationEvery=500 --checkpointEvery=250 --summaryEvery=25
 train-2: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records2 --validationDir=data/val_records2 \
