@@ -70,6 +70,12 @@ class OutputError(KpcnError, OSError):
     """An output file could not be written; the message names it. Nothing partial is left."""
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)   # os.umask can only be read by setting it
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_output(path: str, suffix: str = ".tmp"):
     """Yield a temporary path in `path`'s folder; on success rename it to `path`, else remove it.
@@ -89,6 +95,7 @@ def atomic_output(path: str, suffix: str = ".tmp"):
         yield tmp
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_current_umask())   # mkstemp's 0600 would make outputs private; open() would not
         os.replace(tmp, path)
     except BaseException as e:
         if os.path.exists(tmp):

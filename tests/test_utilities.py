@@ -401,3 +401,18 @@ def test_band_writer_writes_what_write_buffers_writes_or_nothing(tmp_path):
         with U.band_writer(str(tmp_path / "b.exr"), 17, 30, {"default": 3, "depth": 1}) as write:
             write({k: v[:16] for k, v in layers.items()})
     assert not os.path.exists(tmp_path / "b.exr") and os.listdir(tmp_path) == ["a.exr"]
+
+
+def test_atomic_outputs_get_the_permissions_open_would_give(tmp_path, layers):
+    """mkstemp makes its file 0600; a finished output must be as readable as one open() writes."""
+    mask = os.umask(0o022)
+    try:
+        U.write_text_atomic(str(tmp_path / "a.json"), "{}\n")
+        U.write_buffers(str(tmp_path / "b.exr"), dict(layers))
+        with open(tmp_path / "c.txt", "w") as f:
+            f.write("x")
+    finally:
+        os.umask(mask)
+    expected = os.stat(tmp_path / "c.txt").st_mode & 0o777
+    assert expected == 0o644
+    assert [os.stat(tmp_path / n).st_mode & 0o777 for n in ("a.json", "b.exr")] == [expected, expected]
