@@ -130,11 +130,14 @@ train-dpcn: $(STAMP) native
 		--checkpointDir=runs/dpcn $(DPCN_FLAGS) --maxTrainSeconds=$(TRAIN_SECONDS)
 	$(PY) -m reports.ship --checkpointDir=runs/dpcn --validationDir=data/val_records2 --name=dpcn --note="$(NOTE)"
 
-# The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time.
+# The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
+# and the exposure report (--exposure=auto against none at stops -6, -3, 0, +3, +6).
 results: $(STAMP) llvm native test-data-2
 	$(PY) -m reports.compare --mode=table --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
 		--imageSpp=16 --output=docs/results
 	$(PY) -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing
+	$(PY) -m reports.compare --mode=exposure --inputDir=data/test2/input --gtDir=data/test2/gt --spp=16 \
+		--output=docs/exposure
 
 # The teaching notebook, executed, as HTML (out/notebook/kpcn_walkthrough.html).
 notebook: $(STAMP) llvm native
