@@ -15,7 +15,7 @@ import dataclasses
 import json
 import os
 import re
-import tempfile
+import secrets
 import warnings
 
 import numpy as np
@@ -70,10 +70,17 @@ class OutputError(KpcnError, OSError):
     """An output file could not be written; the message names it. Nothing partial is left."""
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)   # os.umask can only be read by setting it
-    os.umask(mask)
-    return mask
+def _create_temporary(directory: str, prefix: str, suffix: str) -> str:
+    """Create a new empty file in `directory` and return its path. Unlike mkstemp (always 0600) its
+    mode is 0666 less the umask, so a finished output is as readable as one open() writes."""
+    for _ in range(100):
+        path = os.path.join(directory, prefix + secrets.token_hex(6) + suffix)
+        try:
+            os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+            return path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{directory}: no free temporary name")
 
 
 @contextlib.contextmanager
@@ -87,15 +94,13 @@ def atomic_output(path: str, suffix: str = ".tmp"):
     directory = os.path.dirname(os.path.abspath(path))
     try:
         os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=directory)
-        os.close(fd)
+        tmp = _create_temporary(directory, "." + os.path.basename(path) + ".", suffix)
     except OSError as e:
         raise OutputError(f"{path}: cannot write here ({e.strerror or e})") from e
     try:
         yield tmp
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_current_umask())   # mkstemp's 0600 would make outputs private; open() would not
         os.replace(tmp, path)
     except BaseException as e:
         if os.path.exists(tmp):

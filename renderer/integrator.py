@@ -24,13 +24,6 @@ def mis_weight(pdf_a, pdf_b):
     return dr.detach(dr.select(dr.isfinite(w), w, 0))
 
 
-def finite_or_zero(valid, value):
-    """`value` where every sample's radiance is finite (`valid`), else 0: a path that met a
-    non-finite number contributes nothing instead of a NaN/Inf pixel (the box filter averages it
-    into the pixel and no later sample can undo it). Costs a negligible bias."""
-    return dr.select(valid, value, 0)
-
-
 class SplitPathIntegrator(mi.SamplingIntegrator):
     """Path tracer (NEE + MIS) writing every format §1 layer per sample.
 
@@ -149,8 +142,10 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
             rr_continue = sampler.next_1d() < rr_prob
             active = active_next & (~rr_active | rr_continue) & (beta_max != 0)
 
+        # A path that met a non-finite number contributes nothing: the box filter would average a
+        # NaN/Inf into its pixel and no later sample could undo it (a negligible bias).
         finite = dr.all(dr.isfinite(L)) & dr.all(dr.isfinite(L_diffuse))
-        L, L_diffuse = finite_or_zero(finite, L), finite_or_zero(finite, L_diffuse)
+        L, L_diffuse = dr.select(finite, L, 0), dr.select(finite, L_diffuse, 0)
         channels = [L_diffuse[0], L_diffuse[1], L_diffuse[2],
                     albedo[0], albedo[1], albedo[2],
                     normal[0], normal[1], normal[2], distance]
