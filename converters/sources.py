@@ -32,6 +32,11 @@ them. What each renderer writes, and how it becomes these layers:
   network never saw; the log transform of the specular route takes any radiance.
 - Any renderer, through a channel map (JSON): for each layer the channels that hold it, or a list
   of channel lists that are added (a diffuse of two passes); see channel_map_layers.
+- One render as Open Image Denoise takes it (read_plain): a beauty with its albedo and normal,
+  and a depth if there is one, each `FILE` or `FILE:LAYER` (one multilayer EXR, or one file each).
+  No split: the beauty goes to split_missing (specular by default, as for the aov integrator);
+  the albedo is clipped to [0, 1] (a Cycles Denoising Albedo may be given); without a depth the
+  depth layer is 0 (every ray a miss: no depth gradients).
 
 A ray that leaves the scene has depth 0 in the format: depths of 1e9 or more (Cycles writes 1e10)
 and non-finite ones become 0.
@@ -40,6 +45,7 @@ and non-finite ones become 0.
 from __future__ import annotations
 
 import json
+import os
 import warnings
 
 import numpy as np
@@ -50,6 +56,12 @@ from kpcnlib.exr import read_exr_channels
 LAYERS = ("default", "diffuse", "specular", "albedo", "normal", "depth")
 DEPTH_MISS = 1e9   # a depth at least this large is a miss (Cycles: 1e10 for the background)
 SPLIT_MISSING = ("diffuse", "specular")
+
+# The one-render form (read_plain): what a render holds where no other source fits.
+PLAIN_HINT = ("a single render with albedo and normal (what Open Image Denoise takes): python -m converters.convert "
+              "--beauty=B.exr --albedo=A.exr --normal=N.exr [--depth=D.exr] --output=OUT.exr "
+              "(README 'Denoise your own render')")
+PLAIN_CHANNELS = {"beauty": ("RGB",), "albedo": ("RGB",), "normal": ("XYZ", "RGB"), "depth": ("Z", "Y", "R", "T", "V")}
 
 # Cycles pass -> its names (Blender 2.8-3.x, then Blender 4.x) and channels.
 CYCLES_PASSES = {
@@ -122,7 +134,8 @@ def read_cycles(path: str, view_layer: str | None = None) -> dict[str, np.ndarra
     if view_layer is None:
         if not layers_found:
             raise BufferFileError(f"{path}: no Cycles Combined pass (<ViewLayer>.Combined.R); save the render "
-                                  "as OpenEXR MultiLayer with the passes of the README's 'Denoise your own render'")
+                                  "as OpenEXR MultiLayer with the passes of the README's 'Denoise your own render', "
+                                  f"or for {PLAIN_HINT}")
         if len(layers_found) > 1:
             raise BufferFileError(f"{path}: several view layers ({', '.join(layers_found)}): choose one with "
                                   "--viewLayer")
@@ -200,7 +213,7 @@ def read_mitsuba_aov(path: str, aovs: str = "", split_missing: str = "specular")
     if missing:
         raise BufferFileError(f"{path}: no {', '.join(missing)} in the aov render; render with the aov integrator "
                               "and aovs=\"albedo:albedo,nn:sh_normal,dd.y:depth\" around the beauty integrator "
-                              "(or name yours with --aovs)")
+                              f"(or name yours with --aovs); for {PLAIN_HINT}")
     layers = {"default": _stack(path, channels, ("R", "G", "B")), "albedo": _stack(path, channels, lookup["albedo"]),
               "normal": _stack(path, channels, lookup["normal"]), "depth": _depth(path, channels, depth_channel)}
     return single_component(layers, split_missing)
@@ -257,3 +270,61 @@ def channel_map_layers(path: str, mapping: dict, split_missing: str = "specular"
         read = single_component(read, split_missing)
     return read
 
+
+# --- one render as Open Image Denoise takes it: beauty, albedo, normal (and depth) ---------------
+
+def parse_image(spec: str, beauty_file: str | None = None) -> tuple[str, str]:
+    """`FILE` or `FILE:LAYER` -> (file, layer; '' for the file's plain channels). `:LAYER` alone
+    names a layer of the beauty's file. A spec that is an existing file is a file (a ':' in its
+    name is kept)."""
+    if os.path.isfile(spec) or ":" not in spec:
+        return spec, ""
+    path, _, layer = spec.rpartition(":")
+    if not path:
+        if beauty_file is None:
+            raise BufferFileError(f"'{spec}': name the file before ':{layer}'")
+        path = beauty_file
+    return path, layer
+
+
+def plain_channels(path: str, channels: dict, kind: str, layer: str) -> tuple[str, ...]:
+    """The channels of `layer` ('' for a file's plain channels) that hold `kind` (PLAIN_CHANNELS:
+    R/G/B for beauty and albedo, X/Y/Z or R/G/B for the normal, one of Z/Y/R/T/V or the layer's own
+    name for depth); BufferFileError naming the file and what it has otherwise."""
+    prefix = f"{layer}." if layer else ""
+    candidates = [tuple(f"{prefix}{c}" for c in suffixes) for suffixes in PLAIN_CHANNELS[kind]]
+    if kind == "depth":
+        candidates = [(f"{prefix}{c}",) for c in PLAIN_CHANNELS["depth"]] + ([(layer,)] if layer else [])
+    for names in candidates:
+        if all(n in channels for n in names):
+            return names
+    layers = sorted({name.rsplit(".", 1)[0] for name in channels if "." in name})
+    wanted = " or ".join("/".join(c) for c in candidates)
+    raise BufferFileError(f"{path}: no {kind} ({wanted}); its layers: {', '.join(layers) or 'none'}"
+                          + (f" (name one as {path}:LAYER)" if layers else ""))
+
+
+def read_plain(beauty: str, albedo: str, normal: str, depth: str | None = None,
+               split_missing: str = "specular") -> dict[str, np.ndarray]:
+    """One render given as a beauty with its albedo and normal (and depth), each `FILE` or
+    `FILE:LAYER` (parse_image), as the six layers: no split (the beauty to split_missing), the
+    albedo clipped to [0, 1], depth 0 where it is not given. Files of different sizes are refused."""
+    specs = {"beauty": parse_image(beauty)}
+    specs |= {kind: parse_image(spec, specs["beauty"][0]) for kind, spec in
+              (("albedo", albedo), ("normal", normal), ("depth", depth)) if spec}
+    files, read = {}, {}
+    for kind, (path, layer) in specs.items():
+        if path not in files:
+            files[path] = read_exr_channels(path)[1]
+        channels = files[path]
+        names = plain_channels(path, channels, kind, layer)
+        read[kind] = (_depth(path, channels, names[0]) if kind == "depth" else _stack(path, channels, names), path)
+    first = specs["beauty"][0]
+    shape = read["beauty"][0].shape[:2]
+    for kind, (array, path) in read.items():
+        if array.shape[:2] != shape:
+            raise BufferFileError(f"{path}: {array.shape[1]}x{array.shape[0]} ({kind}), but {first} is "
+                                  f"{shape[1]}x{shape[0]} (the images must be one frame)")
+    layers = {"default": read["beauty"][0], "albedo": np.clip(read["albedo"][0], 0, 1), "normal": read["normal"][0],
+              "depth": read["depth"][0] if "depth" in read else np.zeros(shape + (1,), np.float32)}
+    return single_component(layers, split_missing)

@@ -12,6 +12,7 @@ does and each with its `__all__`:
 | `exr` | buffer files (format §1): layer names, reading, checking, writing whole files |
 | `bands` | buffer files a band of scanlines at a time: the `BandSource` protocol, readers, writers |
 | `exposure` | the exposure rule of the datasets and of evaluation, beside its inverse |
+| `variance` | the variance of a pixel mean where no spread exists (one render, 1 spp), from the image itself |
 | `distribute` | the training run's tf.distribute strategy |
 | `callbacks` | what a training loop does around its steps: progress, TensorBoard, validation, checkpoints |
 | `validation` | the validation metrics that decide shipping (per patch, then reduced) |
@@ -19,8 +20,8 @@ does and each with its `__all__`:
 | `export` | a SavedModel that loads without this repository |
 | `frames` | many frames with one model: inputs, outputs, what an output was made from |
 
-Importing this package imports none of them: `errors`, `files`, `numeric`, `exr`, `bands` and
-`exposure` need no TensorFlow (the renderer uses them); the rest do.
+Importing this package imports none of them: `errors`, `files`, `numeric`, `exr`, `bands`,
+`exposure` and `variance` need no TensorFlow (the renderer uses them); the rest do.
 """
 
 __all__: list[str] = []

@@ -159,10 +159,17 @@ def converged_pixels(layers: dict[str, np.ndarray]) -> np.ndarray:
     return zero("defaultVariance") & zero("diffuseVariance") & zero("specularVariance") & lit
 
 
-def passthrough_applies(requested: bool, spp: int) -> bool:
-    """Whether the converged passthrough runs on a frame of `spp` samples: not at 1 spp, where a
-    variance from second moments is 0 everywhere and nothing is known to be converged."""
-    return requested and spp > 1
+def passthrough_applies(requested: bool, spp) -> bool:
+    """Whether the converged passthrough runs on a frame: `spp` its samples per pixel, or its
+    header attributes (BufferFile.attributes: kpcn.spp, 2 when absent, and kpcn.variance). Not at
+    1 spp, and not where the variances are estimated from the image itself (kpcn.variance =
+    spatial: one render, kpcnlib.variance): there a variance of 0 does not say that the samples
+    agreed, and nothing is known to be converged."""
+    if isinstance(spp, dict):
+        if spp.get("kpcn.variance") == "spatial":
+            return False
+        spp = spp.get("kpcn.spp", 2)
+    return bool(requested) and spp > 1
 
 
 DEPTH_BAND = 256   # lines read at a time to find a source's depth scale

@@ -8,7 +8,9 @@ r"""Render one buffer file (format §1) with Mitsuba 3.
 importance sampling (the estimator of Mitsuba's built-in `path`) that also writes, per sample, the
 diffuse/specular split, albedo, shading normal and depth. The pixel variance of every layer comes
 from `passes` independent renders with distinct seeds (or, with --varianceMethod=moments, from
-per-sample second moments). The pixel filter is always a box (format §1).
+per-sample second moments); at 1 spp, where no spread exists, from the image itself
+(kpcnlib.variance, header kpcn.variance = spatial). Any --spp works with the default --passes.
+The pixel filter is always a box (format §1).
 
 `SplitPathIntegrator` is in integrator.py, the scene families in scenes.py, and the dataset command
 (noisy/reference pairs of randomized scene variants) in dataset.py.
@@ -24,11 +26,14 @@ import numpy as np
 
 from initialize import Command
 from kpcnlib import exr
+from kpcnlib.variance import SPATIAL, single_render_variances
 from renderer import scenes
 from renderer.backend import VARIANT, RenderError, mitsuba, stream_seed
 
 RENDERER_NAME = "kpcn-split-path (Mitsuba {version}, {variant})"
 VARIANCE_METHODS = ("passes", "moments")
+AUTO = 0            # --passes=0, the default: AUTO_PASSES passes where spp allows (pass_sizes)
+AUTO_PASSES = 4
 DEFAULT_SIZE = (256, 256)
 __all__ = ["RenderError", "mitsuba", "stream_seed", "render_layers", "render_to_file", "header_attributes"]
 
@@ -85,9 +90,14 @@ def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes
 
     passes: with variance_method "passes", the spp are split over `passes` renders with distinct
         seeds (stream_seed(seed, p)); the variance of the pixel mean of each layer is the spread
-        of the pass means, var / passes (passes - 1 degrees of freedom). With "moments", one render
-        with per-sample second moments: var = (E[x^2] - E[x]^2) / (spp - 1) (spp - 1 degrees of
-        freedom; 0 at 1 spp).
+        of the pass means, var / passes (passes - 1 degrees of freedom). 0 (AUTO): AUTO_PASSES
+        passes, or spp of them below AUTO_PASSES spp, of as equal sizes as spp allows (pass_sizes;
+        unequal passes weigh each mean by its samples: var = sum n_i (m_i - m)^2 / ((P - 1) spp)).
+        With "moments", one render with per-sample second moments: var = (E[x^2] - E[x]^2) /
+        (spp - 1) (spp - 1 degrees of freedom).
+        At 1 spp (AUTO passes, or "moments") no spread exists: one render, and the variance of
+        each colour layer estimated from the image itself (kpcnlib.variance.spatial_variance;
+        albedo, normal and depth 0); header_attributes says kpcn.variance = spatial.
     Each layer's variance is the mean over its channels (format §1).
     max_depth, hide_emitters: as Mitsuba's `path` integrator (-1: unlimited; emitters seen by a
     camera ray left out).
@@ -99,44 +109,75 @@ def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes
     mi = mitsuba()
     if variance_method not in VARIANCE_METHODS:
         raise RenderError(f"--varianceMethod must be one of {VARIANCE_METHODS} (got {variance_method!r})")
-    if spp < 1:
-        raise RenderError(f"--spp must be at least 1 (got {spp})")
     if width < 1 or height < 1:
         raise RenderError(f"--width and --height must be at least 1 (got {width}x{height})")
-    if variance_method == "moments":
-        passes = 1
-    elif passes < 2 or spp % passes:
-        raise RenderError(f"--passes must be at least 2 and divide --spp (got spp={spp}, "
-                          f"passes={passes}); or use --varianceMethod=moments")
-    if half_buffers and (variance_method != "passes" or passes % 2):
+    sizes = pass_sizes(spp, passes, variance_method)
+    estimate = variance_estimate(spp, passes, variance_method)
+    if half_buffers and (estimate != "passes" or len(sizes) % 2 or len(set(sizes)) > 1):
         raise RenderError(f"half buffers need --varianceMethod=passes and an even --passes "
-                          f"(got {variance_method}, passes={passes})")
-    moments = variance_method == "moments"
+                          f"(got {variance_method}, passes={len(sizes)} of {'/'.join(map(str, sizes))} spp)")
+    moments = estimate == "moments"
     integrator = mi.load_dict({"type": "kpcn_split_path", "max_depth": int(max_depth),
                                "moments": moments, "hide_emitters": bool(hide_emitters)})
-    pass_spp = spp // passes
-    sensor = make_sensor(mi, camera, width, height, pass_spp)
+    sensor = make_sensor(mi, camera, width, height, sizes[0])
 
     means = []
-    for p in range(passes):
+    for p, pass_spp in enumerate(sizes):
         image = mi.render(scene, sensor=sensor, integrator=integrator, spp=pass_spp,
                           seed=stream_seed(seed, p))
         means.append(_split_channels(np.array(image, dtype=np.float64), moments))
 
     layers = {}
+    weights = np.asarray(sizes, np.float64)[:, None, None, None] / spp
     for name in exr.FEATURE_LAYERS:
         stack = np.stack([m[name] for m in means])          # passes x H x W x C
-        layers[name] = stack.mean(axis=0)
+        if len(set(sizes)) == 1:
+            layers[name] = stack.mean(axis=0)
+        else:   # unequal passes: each mean weighed by its samples
+            layers[name] = (weights * stack).sum(axis=0)
+        if estimate == SPATIAL:
+            continue
         if moments:
             second = means[0]["m2." + name][..., 0] / stack.shape[-1]     # mean_c E[x_c^2]
             spread = second - np.mean(np.square(layers[name]), axis=-1)
-            variance = np.maximum(spread, 0) / max(spp - 1, 1) if spp > 1 else np.zeros_like(spread)
-        else:
-            variance = stack.var(axis=0, ddof=1).mean(axis=-1) / passes
+            variance = np.maximum(spread, 0) / (spp - 1)
+        elif len(set(sizes)) == 1:
+            variance = stack.var(axis=0, ddof=1).mean(axis=-1) / len(sizes)
+        else:   # E[sum n_i (m_i - m)^2] = (P - 1) sigma^2, and var(m) = sigma^2 / spp
+            variance = (weights * np.square(stack - layers[name])).sum(axis=0).mean(axis=-1) / (len(sizes) - 1)
         layers[name + "Variance"] = variance[..., None]
+    if estimate == SPATIAL:
+        layers |= single_render_variances(layers)
     if half_buffers:
         layers |= _half_buffers(means)
     return {name: value.astype(np.float32) for name, value in layers.items()}
+
+
+def pass_sizes(spp: int, passes: int, variance_method: str = "passes") -> list[int]:
+    """The samples per pixel of each pass render_layers makes: one render with "moments" or at
+    1 spp with AUTO passes; `passes` equal passes (passes >= 2 dividing spp, else RenderError); with
+    AUTO, min(AUTO_PASSES, spp) passes whose sizes differ by at most one sample."""
+    if spp < 1:
+        raise RenderError(f"--spp must be at least 1 (got {spp})")
+    if variance_method == "moments" or (passes == AUTO and spp == 1):
+        return [spp]
+    if passes == AUTO:
+        count = min(AUTO_PASSES, spp)
+        return [spp // count + (p < spp % count) for p in range(count)]
+    if passes < 2 or spp % passes:
+        raise RenderError(f"--passes must be at least 2 and divide --spp (got spp={spp}, passes={passes}); "
+                          "or leave --passes out (any spp: passes of unequal sizes, one render at 1 spp), "
+                          "or use --varianceMethod=moments")
+    return [spp // passes] * passes
+
+
+def variance_estimate(spp: int, passes: int, variance_method: str = "passes") -> str:
+    """What render_layers' variances hold (the header's kpcn.variance, format §1): "passes" (the
+    spread of the passes), "moments" (per-sample second moments, from 2 spp) or "spatial" (one
+    render of 1 spp: kpcnlib.variance)."""
+    if len(pass_sizes(spp, passes, variance_method)) > 1:
+        return "passes"
+    return "moments" if spp > 1 else SPATIAL
 
 
 def _half_buffers(means: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -164,8 +205,10 @@ def renderer_name() -> str:
 def header_attributes(spp: int, passes: int, seed: int, label: str, variance_method: str,
                       seconds: float, assets: str) -> dict:
     """The format §1 header attributes of a render, plus its render time and the assets it used
-    (scenes.assets_identity)."""
-    return {"kpcn.spp": int(spp), "kpcn.passes": int(passes if variance_method == "passes" else 1),
+    (scenes.assets_identity). passes as render_layers takes it (AUTO too); kpcn.passes is the
+    number rendered, kpcn.variance what the variances hold (variance_estimate)."""
+    return {"kpcn.spp": int(spp), "kpcn.passes": len(pass_sizes(spp, passes, variance_method)),
+            "kpcn.variance": variance_estimate(spp, passes, variance_method),
             "kpcn.seed": int(seed), "kpcn.scene": label, "kpcn.renderer": renderer_name(),
             "kpcn.renderSeconds": float(seconds), "kpcn.assets": assets}
 
@@ -247,9 +290,13 @@ COMMAND = Command("python -m renderer render", __doc__)
 COMMAND.flag("string", "scene", "cornell", "A built-in scene family (renderer/scenes.py) or a Mitsuba 3 XML file.")
 COMMAND.flag("integer", "variant", 0, "Randomized variant of a built-in family.")
 COMMAND.flag("integer", "spp", 16, "Samples per pixel (all passes together).")
-COMMAND.flag("integer", "passes", 4, "Independent passes for the variance (must divide spp).")
+COMMAND.flag("integer", "passes", AUTO, "Independent passes for the variance (must divide spp). 0, the default: "
+             f"{AUTO_PASSES}, or spp passes of 1 below {AUTO_PASSES} spp, of sizes as equal as spp allows (any "
+             "spp); at 1 spp one render with the variance estimated from the image itself (docs/format.md §1).",
+             lower_bound=0)
 COMMAND.flag("enum", "varianceMethod", "passes", list(VARIANCE_METHODS),
-             "Pixel variance from independent passes or from per-sample second moments.")
+             "Pixel variance from independent passes or from per-sample second moments (at 1 spp: from the image "
+             "itself either way).")
 COMMAND.flag("integer", "seed", 0, "Seed of the render (each pass derives its own).")
 COMMAND.flag("integer", "width", None, "Image width in pixels (default: the XML film's, or 256).")
 COMMAND.flag("integer", "height", None, "Image height in pixels (default: the XML film's, or 256).")

@@ -169,8 +169,13 @@ def test_cli_converts_and_names_bad_input_in_one_line(tmp_path):
     loaded = subprocess.run([sys.executable, "-c", "import sys, converters.convert; print('tensorflow' in sys.modules)"],
                             cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert loaded.stdout.strip() == "False"   # the converter does not load TensorFlow
-    one = run("--from=cycles", f"--output={tmp_path}/out.exr", f"{tmp_path}/r0.exr")
-    assert one.returncode == 2 and "K >= 2 renders" in one.stderr
+    # one render converts too (tests/test_one_render.py), its variance from the image itself
+    one = run("--from=cycles", f"--output={tmp_path}/one.exr", f"{tmp_path}/r0.exr")
+    assert one.returncode == 0 and "24x20 from one render" in one.stdout, one.stderr
+    assert read_buffers(str(tmp_path / "one.exr")).attributes["kpcn.variance"] == "spatial"
+    assert read_buffers(str(tmp_path / "out.exr")).attributes["kpcn.variance"] == "passes"
+    none = run("--from=cycles", f"--output={tmp_path}/out.exr")
+    assert none.returncode == 2 and "K >= 2 with different seeds" in none.stderr
     bad = run("--from=cycles", f"--output={tmp_path}/x.exr", f"{tmp_path}/r0.exr", f"{tmp_path}/missing.exr")
     assert bad.returncode == 1 and "missing.exr: no such file" in bad.stderr and len(bad.stderr.splitlines()) == 1
 

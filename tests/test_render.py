@@ -479,3 +479,71 @@ def test_a_dataset_writes_half_buffers_into_its_noisy_renders_exposed_alike(mi, 
     two = exr.read_buffers(str(tmp_path / "input" / "glossy_0000_2spp.exr"), extra=exr.HALF_BUFFER_LAYERS)
     reference = exr.read_buffers(str(tmp_path / "gt" / "glossy_0000.exr"), extra=exr.HALF_BUFFER_LAYERS)
     assert "defaultA" not in two.layers and "defaultA" not in reference.layers   # 2 spp < 4 passes; no halves
+
+
+# --- every sample count from 1 (issue 27 item 2) ---------------------------------------------------
+
+def test_pass_sizes_for_every_spp_with_the_default_passes():
+    assert render.pass_sizes(1, render.AUTO) == [1]
+    assert render.pass_sizes(2, render.AUTO) == [1, 1] and render.pass_sizes(3, render.AUTO) == [1, 1, 1]
+    assert render.pass_sizes(6, render.AUTO) == [2, 2, 1, 1] and render.pass_sizes(16, render.AUTO) == [4] * 4
+    assert all(sum(render.pass_sizes(spp, render.AUTO)) == spp for spp in range(1, 70))
+    assert render.pass_sizes(16, 2) == [8, 8] and render.pass_sizes(7, 2, "moments") == [7]
+    with pytest.raises(render.RenderError, match="--passes must be at least 2 and divide --spp.*leave --passes out"):
+        render.pass_sizes(6, 4)   # an explicit --passes still divides spp
+    assert [render.variance_estimate(spp, render.AUTO) for spp in (1, 2, 16)] == ["spatial", "passes", "passes"]
+    assert render.variance_estimate(1, 4, "moments") == "spatial"
+    assert render.variance_estimate(8, 4, "moments") == "moments"
+
+
+def test_render_at_1_spp_without_flags_writes_spatial_variances(tmp_path):
+    from kpcnlib import tiling, variance
+
+    out = tmp_path / "one.exr"
+    result = run_cli("-m", "renderer", "render", "--scene=cornell", "--spp=1", "--width=12", "--height=10",
+                     f"--output={out}")
+    assert result.returncode == 0, result.stderr
+    buffer = exr.read_buffers(str(out))
+    assert (buffer.attributes["kpcn.spp"], buffer.attributes["kpcn.passes"], buffer.attributes["kpcn.variance"]) == (
+        1, 1, "spatial")
+    layers = buffer.layers
+    for name in ("default", "diffuse", "specular"):   # format §1: the colour's variance from the image itself
+        np.testing.assert_array_equal(layers[name + "Variance"], variance.spatial_variance(layers[name]))
+    assert layers["defaultVariance"].any()
+    for name in ("albedo", "normal", "depth"):
+        assert not layers[name + "Variance"].any()
+    assert not tiling.passthrough_applies(True, buffer.attributes)
+    assert not tiling.passthrough_applies(True, buffer.attributes["kpcn.spp"])   # as denoiser.py asks today
+    # moments at 1 spp: the same estimate, no longer 0 everywhere
+    scene, camera, _ = scenes.load("cornell", 0)
+    moments = render.render_layers(scene, camera, 12, 10, 1, 4, 5, "moments")
+    np.testing.assert_array_equal(moments["defaultVariance"], variance.spatial_variance(moments["default"]))
+    header = render.header_attributes(1, 4, 5, "cornell/0", "moments", 1.0, "procedural")
+    assert header["kpcn.variance"] == "spatial" and header["kpcn.passes"] == 1
+    header = render.header_attributes(16, render.AUTO, 5, "cornell/0", "passes", 1.0, "procedural")
+    assert header["kpcn.variance"] == "passes" and header["kpcn.passes"] == 4
+
+
+def test_unequal_passes_give_the_variance_of_the_mean(mi):
+    # 6 spp in the default passes: 2, 2, 1, 1 samples, each mean weighed by its samples
+    scene, camera = mixed_scene(mi)
+    renders = [render.render_layers(scene, camera, 16, 16, spp=6, passes=render.AUTO, seed=2000 + r)
+               for r in range(12)]
+    for layer in ("default", "diffuse", "depth"):
+        values = np.stack([r[layer] for r in renders])
+        empirical = values.var(axis=0, ddof=1).mean(axis=-1)
+        estimated = np.mean([r[layer + "Variance"][..., 0] for r in renders], axis=0)
+        ratio = empirical.mean() / estimated.mean()
+        assert 0.7 < ratio < 1.4, f"{layer}: empirical / estimated variance = {ratio:.3f}"
+    # the mean is that of the 6 samples: the passes' means weighed 2, 2, 1, 1
+    integrator = mi.load_dict({"type": "kpcn_split_path", "max_depth": -1, "moments": False, "hide_emitters": False})
+    sensor = render.make_sensor(mi, camera, 16, 16, 2)
+    images = [np.array(mi.render(scene, sensor=sensor, integrator=integrator, spp=n,
+                                 seed=render.stream_seed(2000, p)), dtype=np.float64)[..., :3]
+              for p, n in enumerate([2, 2, 1, 1])]
+    mean = (2 * images[0] + 2 * images[1] + images[2] + images[3]) / 6
+    np.testing.assert_allclose(renders[0]["default"], mean, rtol=1e-5, atol=1e-7)
+    # and its variance sum n_i (m_i - m)^2 / ((P - 1) spp), unbiased (E[...] = (P - 1) sigma^2) where the
+    # unweighted spread / P is not (it gives 9/8 of it for 2, 2, 1, 1)
+    spread = sum(n * (image - mean) ** 2 for n, image in zip([2, 2, 1, 1], images)) / (3 * 6)
+    np.testing.assert_allclose(renders[0]["defaultVariance"][..., 0], spread.mean(axis=-1), rtol=1e-4, atol=1e-9)
