@@ -416,7 +416,7 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     denoiser, config = loaded or load_model(weights, options.precision)
     noisy = BufferBands(input_path)
     height, width = noisy.shape
-    passthrough = passthrough_applies(options.converged_passthrough, noisy.attributes.get("kpcn.spp", 2))
+    passthrough = passthrough_applies(options.converged_passthrough, noisy.attributes)
     tile = options.tile_size or config.tileSize
     if options.max_memory_mb:
         try:

@@ -134,8 +134,14 @@ def layer_channels(path: str, available, required: tuple[str, ...],
         names = next((c for c in _channel_candidates(layer) if all(n in available for n in c)), None)
         if names is None:
             if layer in required:
+                # a render rather than a buffer file (no split, no variances): say how to convert it
+                render = layer in ("diffuse", "specular") and not any(
+                    n.startswith(("diffuse.", "specular.")) for n in available)
+                hint = ("; a render, not a buffer file? convert it: python -m converters.convert --beauty=FILE "
+                        "--albedo=A.exr --normal=N.exr --output=OUT.exr (one render; README 'Denoise your own "
+                        "render')") if render else ""
                 raise BufferFileError(f"{path}: missing layer '{layer}' (looked for channels "
-                                      f"{' or '.join('/'.join(c) for c in _channel_candidates(layer))})")
+                                      f"{' or '.join('/'.join(c) for c in _channel_candidates(layer))}){hint}")
             continue
         found[layer] = names
     return found

@@ -222,7 +222,7 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
             noisy = exr.read_buffers(noisy_path)
             reference, reference_error = read_reference(reference_path)
             # as the command line denoises (converged passthrough, auto exposure), so the table is what a user gets
-            passthrough = tiling.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
+            passthrough = tiling.passthrough_applies(True, noisy.attributes)
             images, seconds = {"noisy": noisy.layers["default"]}, {"noisy": 0.0}
             for method, (model, config) in models.items():
                 start = time.perf_counter()
@@ -313,7 +313,7 @@ def exposure_robustness(input_dir: str, gt_dir: str, spp: int, weights: str, out
         scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
         noisy = exr.read_buffers(noisy_path)
         reference, _ = read_reference(reference_path)
-        passthrough = tiling.passthrough_applies(True, noisy.attributes.get("kpcn.spp", 2))
+        passthrough = tiling.passthrough_applies(True, noisy.attributes)
         for stop in stops:
             layers = expose(noisy.layers, 2.0 ** stop)
             for mode in ("auto", "none"):

@@ -274,8 +274,6 @@ def test_the_passthrough_is_on_for_spread_variances_only():
     assert tiling.passthrough_applies(True, 16) and not tiling.passthrough_applies(True, 1)
 
 
-@pytest.mark.xfail(strict=True, reason="the denoiser's message comes from kpcnlib/exr.py (layer_channels), not this "
-                                       "item's to edit: its hint is a patch handed over with this change")
 def test_the_denoisers_missing_layer_names_the_one_render_path(tmp_path):
     # what a user meets first: a render given to the denoiser as it is
     write_exr(tmp_path / "render.exr", {c: np.ones((4, 5)) for c in "RGB"})

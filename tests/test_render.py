@@ -513,7 +513,7 @@ def test_render_at_1_spp_without_flags_writes_spatial_variances(tmp_path):
     for name in ("albedo", "normal", "depth"):
         assert not layers[name + "Variance"].any()
     assert not tiling.passthrough_applies(True, buffer.attributes)
-    assert not tiling.passthrough_applies(True, buffer.attributes["kpcn.spp"])   # as denoiser.py asks today
+    assert not tiling.passthrough_applies(True, buffer.attributes["kpcn.spp"])   # its spp alone says so too
     # moments at 1 spp: the same estimate, no longer 0 everywhere
     scene, camera, _ = scenes.load("cornell", 0)
     moments = render.render_layers(scene, camera, 12, 10, 1, 4, 5, "moments")
