@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-2 ship-2 train-dpcn train train-continue results experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -138,6 +138,41 @@ results: $(STAMP) llvm native test-data-2
 	$(PY) -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing
 	$(PY) -m reports.compare --mode=exposure --inputDir=data/test2/input --gtDir=data/test2/gt --spp=16 \
 		--output=docs/exposure
+
+# --- The held-out set (issue 27 item 4, issue 30 item 2), rendered once with what every method needs:
+# the half buffers NFOR filters against each other (--passes=0: 2 spp in two passes, 4, 16 and 64 in
+# four, two a half; 1 spp one render, no halves), at HELDOUT_SPP. Scenes training never sees:
+# random variants 1000-1007 (training and validation take variants below 1000 of --sceneSeed=0, so
+# none of theirs is one of these), the gallery family (3 variants) and the hand-written scenes of
+# renderer/xml_scenes (from no family). Reference counts: 4096 (docs/convergence.json's largest for
+# a family, the random ones unmeasured), more where data/test2's 256x256 references measured above
+# 5e-4 (gallery_0001 0.0019 at 4096, hallway 0.0035 and tabletop 0.0010 at 2048) and for the lights
+# seen through glass or a narrow opening (guesses): check the table's "reference's own relMSE"
+# column (its summary names every reference above 5e-4) and render those again with more.
+# HELDOUT_WIDTH / HELDOUT_HEIGHT lower the size (make heldout-data HELDOUT_WIDTH=128 HELDOUT_HEIGHT=128).
+HELDOUT_WIDTH ?= 256
+HELDOUT_HEIGHT ?= 256
+HELDOUT_SPP := 1,2,4,16,64
+comma := ,
+space := $(subst ,, )
+HELDOUT_SCENES := tabletop hallway fine_geometry narrow_opening env_small_emitter glass_over_light
+HELDOUT_XML := $(subst $(space),$(comma),$(HELDOUT_SCENES:%=renderer/xml_scenes/%.xml))
+REFERENCE_SPP_HELDOUT := $(subst $(space),$(comma),4096 gallery=16384 hallway=16384 tabletop=8192 \
+	narrow_opening=16384 env_small_emitter=8192 glass_over_light=16384)
+HELDOUT_FLAGS := --outputDir=data/heldout --spp=$(HELDOUT_SPP) --passes=0 --halfBuffers \
+	--referenceSpp=$(REFERENCE_SPP_HELDOUT) --width=$(HELDOUT_WIDTH) --height=$(HELDOUT_HEIGHT)
+heldout-data: $(STAMP) llvm
+	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=random --variants=8 --firstVariant=1000
+	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=gallery --variants=3 --firstVariant=0
+	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=$(HELDOUT_XML) --variants=1 --firstVariant=0
+
+# The held-out table in docs/heldout/ (results.md, results.csv, a PNG per scene at 4 spp): noisy,
+# KPCN, DPCN (where weights/dpcn.weights.h5 exists), OIDN and NFOR (from 2 spp) with today's
+# weights, relMSE, edge relMSE, SSIM, PSNR and seconds. NFOR is the slow one: about 100 s a
+# 256x256 frame on the 2-core CPU (baselines/nfor.py), some 2 h for its 68 frames.
+heldout-table: $(STAMP) llvm native heldout-data
+	$(PY) -m reports.compare --mode=table --inputDir=data/heldout/input --gtDir=data/heldout/gt \
+		--spp=$(HELDOUT_SPP) --imageSpp=4 --output=docs/heldout
 
 # The teaching notebook, executed, as HTML (out/notebook/kpcn_walkthrough.html).
 notebook: $(STAMP) llvm native

@@ -1,7 +1,8 @@
 """Image error metrics of format §5, defined once for training, evaluation and reports.
 
 All take linear HDR images H x W x 3 (x: the estimate, r: the reference) over all pixels and
-channels; PSNR and SSIM are computed on the LDR image clip(x, 0, 1) ^ (1 / 2.2).
+channels, but the edge relMSE (relMSE over the pixels where the reference has its largest
+gradients, issue 27); PSNR and SSIM are computed on the LDR image clip(x, 0, 1) ^ (1 / 2.2).
 """
 
 from __future__ import annotations
@@ -9,12 +10,14 @@ from __future__ import annotations
 import numpy as np
 from skimage.metrics import structural_similarity
 
+from kpcnlib.exposure import luminance
 from kpcnlib.numeric import ldr  # the display image, beside the other numeric clean-ups
 
-__all__ = ["RELMSE_EPSILON", "ldr", "relmse_denominator", "relative_squared_error", "relmse", "mse", "psnr", "ssim",
-           "all_metrics"]
+__all__ = ["RELMSE_EPSILON", "EDGE_FRACTION", "ldr", "relmse_denominator", "relative_squared_error", "relmse", "mse",
+           "psnr", "ssim", "edge_strength", "edge_pixels", "edge_relmse", "all_metrics"]
 
 RELMSE_EPSILON = 0.01
+EDGE_FRACTION = 0.1   # the edge relMSE's share of the pixels (issue 27: "the 10% of pixels")
 
 
 def relmse_denominator(r):
@@ -51,8 +54,38 @@ def ssim(x: np.ndarray, r: np.ndarray) -> float:
     return float(structural_similarity(ldr(x), ldr(r), channel_axis=-1, data_range=1.0))
 
 
+def edge_strength(r: np.ndarray) -> np.ndarray:
+    """The reference's gradient magnitude, H x W x 3 -> H x W: sqrt(gx^2 + gy^2) of L, the luminance
+    (Rec. 709, kpcnlib.exposure.luminance) of its LDR image ldr(r), by central differences,
+    gx = (L[y, x+1] - L[y, x-1]) / 2 and gy = (L[y+1, x] - L[y-1, x]) / 2, one-sided at the border
+    (numpy.gradient; 0 along a side of one pixel). On the LDR image, as a viewer sees edges: on
+    linear values the rim of a seen emitter would outweigh every other edge of the frame."""
+    luma = luminance(ldr(r))
+    gy, gx = (np.gradient(luma, axis=axis) if luma.shape[axis] > 1 else np.zeros_like(luma) for axis in (0, 1))
+    return np.hypot(gx, gy)
+
+
+def edge_pixels(r: np.ndarray, fraction: float = EDGE_FRACTION) -> np.ndarray:
+    """The H x W mask of the ceil(fraction * H * W) pixels of largest edge_strength(r); of equal
+    strengths the first in row-major order (a stable sort, so the set is always the same)."""
+    strength = edge_strength(r).ravel()
+    count = int(np.ceil(fraction * strength.size))
+    mask = np.zeros(strength.size, bool)
+    mask[np.argsort(-strength, kind="stable")[:count]] = True
+    return mask.reshape(np.shape(r)[:2])
+
+
+def edge_relmse(x: np.ndarray, r: np.ndarray, fraction: float = EDGE_FRACTION) -> float:
+    """relMSE over the edge pixels of the reference (edge_pixels: the 10% of pixels with the largest
+    reference gradient, issue 27) and their channels: where a denoiser blurs edges or keeps noise
+    beside them, which the whole image's mean hides."""
+    mask = edge_pixels(r, fraction)
+    return relmse(np.asarray(x)[mask], np.asarray(r)[mask])
+
+
 def all_metrics(x: np.ndarray, r: np.ndarray) -> dict[str, float | None]:
-    """relMSE, MSE, PSNR and SSIM (None where the image is too small for SSIM's 7x7 window)."""
+    """relMSE, the edge relMSE, MSE, PSNR and SSIM (None where the image is too small for SSIM's
+    7x7 window) of an H x W x 3 estimate x against the reference r."""
     small = min(np.shape(x)[:2]) < 7
-    return {"relMSE": relmse(x, r), "MSE": mse(x, r), "PSNR": psnr(x, r),
+    return {"relMSE": relmse(x, r), "edgeRelMSE": edge_relmse(x, r), "MSE": mse(x, r), "PSNR": psnr(x, r),
             "SSIM": None if small else ssim(x, r)}

@@ -56,8 +56,10 @@ COMMAND.flag("list", "families", ["cornell", "studio", "caustics", "textured", "
 COMMAND.flag("integer", "variants", 10, "Randomized variants per family.")
 COMMAND.flag("integer", "firstVariant", 0, "Index of the first variant (a test set uses other indices).")
 COMMAND.flag("list", "spp", ["4", "16", "64"], "Sample counts of the noisy renders.")
-COMMAND.flag("integer", "passes", 4, "Variance passes of the noisy renders (must divide every spp; "
-             "renders with fewer spp use per-sample moments).")
+COMMAND.flag("integer", "passes", 4, "Variance passes of the noisy renders (where they do not divide an spp, "
+             "per-sample moments; 0: the renderer's rule, as `render` without --passes: up to 4 passes of as "
+             "equal sizes as spp allows, one render at 1 spp; with --halfBuffers, 2 spp and every multiple "
+             "of 4 get half buffers).")
 COMMAND.flag("list", "referenceSpp", ["1024"], "Samples per pixel of the references: N for every family, "
              "then family=N pairs for families that need more (e.g. 1024,caustics=8192; measure with "
              "python -m reports.convergence).")
@@ -149,6 +151,13 @@ def check_settings(output_dir: str, settings: dict) -> None:
     write_text_atomic(path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
 
 
+def variance_method(spp: int, passes: int) -> str:
+    """The renderer's --varianceMethod for a render of `spp` samples: "passes" where `passes` divides
+    spp or is 0 (render.AUTO: the renderer's own split, one render with the spatial estimate at
+    1 spp), "moments" (one render, per-sample moments) otherwise."""
+    return "passes" if passes == render.AUTO or (spp % passes == 0 and spp >= passes) else "moments"
+
+
 def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_dir=None):
     """Render one job: (layers, header attributes, seconds). With settings["exposure"] 'auto' a
     reference sets the variant's exposure and a noisy render takes it from the reference's file
@@ -171,9 +180,11 @@ def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_d
                              render.stream_seed(family, variant, "reference"))
     else:
         passes, seed = settings["passes"], render.stream_seed(family, variant, "noisy", spp)
-    method = "passes" if spp % passes == 0 and spp >= passes else "moments"
-    # the half buffers NFOR needs, for the noisy renders whose passes split in two
-    halves = settings.get("halfBuffers", False) and not is_reference and method == "passes" and passes % 2 == 0
+    method = variance_method(spp, passes)
+    # the half buffers NFOR needs, for the noisy renders whose passes split in two equal halves
+    sizes = render.pass_sizes(spp, passes, method)
+    halves = (settings.get("halfBuffers", False) and not is_reference and len(sizes) % 2 == 0
+              and len(set(sizes)) == 1)
     start = time.perf_counter()
     layers = render.render_layers(scene, camera, settings["width"], settings["height"], spp, passes, seed, method,
                                   half_buffers=halves)

@@ -1,22 +1,25 @@
-r"""KPCN (and DPCN) against the noisy input and Open Image Denoise: result tables and error against run time.
+r"""KPCN (and DPCN) against the noisy input, Open Image Denoise and NFOR: result tables and error against run time.
 
     python -m reports.compare --mode=table --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
         --weights=weights/kpcn.weights.h5 [--dpcnWeights=weights/dpcn.weights.h5] --output=out/results
     python -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 \
         --weights=weights/kpcn.weights.h5 --output=out/timing
 
-table: every noisy file with the given spp -> results.csv (one row per scene, spp and method) and
-results.md (relMSE / SSIM / PSNR per scene and spp, the means, and a summary: geometric means over
-all frames and over the frames of families training never saw, and every frame where a denoiser is
-worse than the noisy input), all metrics from metrics.py; per scene (at --imageSpp) a PNG with the
-images, a zoomed inset and per-pixel error maps.
+table: every noisy file with the given spp -> results.csv (one row per scene, spp and method, with
+its seconds) and results.md (relMSE / edge relMSE / SSIM / PSNR per scene and spp, the reference's
+own relMSE, the means, and a summary: geometric means over all frames and over the frames of
+families training never saw, every frame where a denoiser is worse than the noisy input, the
+references above 5e-4, seconds per frame), all metrics from metrics.py; per scene (at --imageSpp)
+a PNG with the images, a zoomed inset and per-pixel error maps. The methods (--methods): KPCN,
+DPCN, Open Image Denoise, and NFOR (Bitterli et al. 2016, baselines/nfor.py) on the frames that
+carry the two half buffers (format §1; none at 1 spp).
 exposure: the frames at one spp made 2^stop times brighter, denoised with --exposure=auto and
 =none (exposure.md: the geometric mean of relMSE per stop and mode).
 timing: renders the scene at spp = 1, 2, 4, ..., maxSpp (exposed by the datasets' rule), denoises
 each with KPCN (warm, and with --coldCommandLine also one image through `denoiser.py` in a new
-process) and OIDN (albedo and normal as auxiliary images), and also renders the noisy image at the
-spp that costs as much time as rendering + KPCN; timing.csv and a log-log plot of relMSE against
-seconds (timing.png).
+process), OIDN (albedo and normal as auxiliary images) and, from 2 spp, NFOR (the renders carry
+their half buffers), and also renders the noisy image at the spp that costs as much time as
+rendering + KPCN; timing.csv and a log-log plot of relMSE against seconds (timing.png).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 import denoiser  # noqa: E402
 import metrics  # noqa: E402
 import utilities  # noqa: E402
+from baselines.nfor import halves_from_layers, nfor  # noqa: E402
 from initialize import SHIPPED_WEIGHTS, Command, UsageError  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import BufferFileError, KpcnError  # noqa: E402
@@ -55,6 +59,9 @@ from renderer import render, scenes  # noqa: E402
 from reports.experiments import cpu_description  # noqa: E402
 
 SHIPPED_DPCN = os.path.join(os.path.dirname(SHIPPED_WEIGHTS), "dpcn.weights.h5")
+METHODS = ("noisy", "KPCN", "DPCN", "OIDN", "NFOR")   # the table's, in its order
+NFOR_MIN_SPP = 2           # NFOR's two half buffers need two samples (issue 30)
+REFERENCE_TARGET = 5e-4    # a reference's own relMSE at most (issue 27; reports.convergence --target)
 
 
 def oidn_denoise(layers: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
@@ -194,24 +201,49 @@ def training_families(config) -> list[str] | None:
     return sorted(os.path.splitext(os.path.basename(f))[0] for f in families)
 
 
+def nfor_denoise(layers: dict[str, np.ndarray]) -> tuple[np.ndarray, float] | None:
+    """NFOR (Bitterli et al. 2016, baselines/nfor.py) of a frame from its two half buffers (format
+    §1: `<layer>A`, `<layer>B`, read with extra=exr.HALF_BUFFER_LAYERS): (image H x W x 3, seconds),
+    or None where the frame has none (1 spp, or rendered without --halfBuffers)."""
+    try:
+        halves = halves_from_layers(layers)
+    except KeyError:
+        return None
+    start = time.perf_counter()
+    image = nfor(*halves)
+    return image, time.perf_counter() - start
+
+
 def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: str, output_dir: str, tile_size=None,
                   dpcn_weights: str | None = None, image_spp: int | None = None,
-                  seen_families: list[str] | None = None) -> list[dict]:
-    """Noisy / KPCN / DPCN (with dpcn_weights) / OIDN metrics for every `<name>_<spp>spp.exr` of
-    input_dir, at each spp; writes results.csv, results.md and, at image_spp (default: the first
-    spp), one PNG per scene: the images, a zoomed inset and per-pixel error maps.
+                  seen_families: list[str] | None = None, methods: list[str] | None = None) -> list[dict]:
+    """Metrics (metrics.all_metrics: relMSE, edge relMSE, SSIM, PSNR) and seconds of the noisy input
+    and each method of METHODS for every `<name>_<spp>spp.exr` of input_dir, at each spp; writes
+    results.csv, results.md and, at image_spp (default: the first spp), one PNG per scene: the
+    images, a zoomed inset and per-pixel error maps.
 
+    methods: of METHODS, default all available (DPCN with dpcn_weights); the noisy input is always
+    in. NFOR runs on the frames with half buffers at NFOR_MIN_SPP spp or more; other frames get no
+    NFOR row (results.md shows "—"). Seconds are warm ones: on the first frame of each size KPCN,
+    DPCN and OIDN run twice, the second run timed.
     seen_families: the families training saw (default: those of the KPCN weights' training data);
     results.md summarises the frames of the others apart (geometric means)."""
     spp_list = [spp] if isinstance(spp, int) else list(spp)
     image_spp = image_spp or spp_list[0]
-    models = {"KPCN": denoiser.load_model(weights, "auto")}
-    if dpcn_weights:
+    if methods is None:
+        methods = [m for m in METHODS if m != "DPCN" or dpcn_weights]
+    if set(methods) - set(METHODS) or ("DPCN" in methods and not dpcn_weights):
+        raise ValueError(f"methods {methods}: of {', '.join(METHODS)} (DPCN with dpcn_weights)")
+    methods = [m for m in METHODS if m == "noisy" or m in methods]
+    models = {}
+    if "KPCN" in methods:
+        models["KPCN"] = denoiser.load_model(weights, "auto")
+    if "DPCN" in methods:
         models["DPCN"] = denoiser.load_model(dpcn_weights, "auto")
-    methods = ["noisy", *models, "OIDN"]
-    if seen_families is None:
+    if seen_families is None and "KPCN" in models:
         seen_families = training_families(models["KPCN"][1])
-    rows = []
+    extra = exr.HALF_BUFFER_LAYERS if "NFOR" in methods else ()
+    rows, warm = [], set()
     make_folder(output_dir)
     for spp_value in spp_list:
         frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp_value}spp.exr")]
@@ -219,28 +251,36 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
             raise BufferFileError(f"{input_dir}: no files ending in _{spp_value}spp.exr")
         for noisy_path, reference_path in frames:
             scene = os.path.basename(noisy_path)[:-len(f"_{spp_value}spp.exr")]
-            noisy = exr.read_buffers(noisy_path)
+            noisy = exr.read_buffers(noisy_path, extra=extra)
+            layers = {k: v for k, v in noisy.layers.items() if k not in exr.HALF_BUFFER_LAYERS}
             reference, reference_error = read_reference(reference_path)
             # as the command line denoises (converged passthrough, auto exposure), so the table is what a user gets
             passthrough = tiling.passthrough_applies(True, noisy.attributes)
-            images, seconds = {"noisy": noisy.layers["default"]}, {"noisy": 0.0}
+            images, seconds = {"noisy": layers["default"]}, {"noisy": 0.0}
+            runs = 1 if reference.shape in warm else 2   # a new size traces the networks: the first run untimed
+            warm.add(reference.shape)
             for method, (model, config) in models.items():
-                start = time.perf_counter()
-                images[method] = tiling.denoise_image(model, config, noisy.layers, tile_size,
-                                                        converged_passthrough=passthrough, exposure="auto")["default"]
-                seconds[method] = time.perf_counter() - start
-            images["OIDN"], seconds["OIDN"] = oidn_denoise(noisy.layers)
-            errors = {m: metrics.all_metrics(images[m], reference) for m in methods}
+                for _ in range(runs):
+                    start = time.perf_counter()
+                    images[method] = tiling.denoise_image(model, config, layers, tile_size, exposure="auto",
+                                                            converged_passthrough=passthrough)["default"]
+                    seconds[method] = time.perf_counter() - start
+            if "OIDN" in methods:
+                for _ in range(runs):
+                    images["OIDN"], seconds["OIDN"] = oidn_denoise(layers)
+            if "NFOR" in methods and spp_value >= NFOR_MIN_SPP and (result := nfor_denoise(noisy.layers)):
+                images["NFOR"], seconds["NFOR"] = result
+            errors = {m: metrics.all_metrics(image, reference) for m, image in images.items()}
             if spp_value == image_spp:
                 inset_png(os.path.join(output_dir, f"{scene}.png"), images, reference, errors)
             family = family_of(scene)
             seen = None if seen_families is None else family in seen_families
-            for method in methods:
+            for method in images:
                 rows.append({"scene": scene, "family": family, "seenInTraining": seen, "spp": spp_value,
                              "method": method, **errors[method], "denoiseSeconds": seconds[method],
-                             "referenceRelMSE": reference_error})
+                             "pixels": reference.shape[0] * reference.shape[1], "referenceRelMSE": reference_error})
     _write_csv(os.path.join(output_dir, "results.csv"), rows)
-    write_text_atomic(os.path.join(output_dir, "results.md"), markdown_table(rows))
+    write_text_atomic(os.path.join(output_dir, "results.md"), markdown_table(rows, cpu_description()))
     return rows
 
 
@@ -253,11 +293,22 @@ def geometric_mean(values) -> float:
     return float(np.exp(np.mean(np.log(values))))
 
 
-def markdown_table(rows: list[dict]) -> str:
-    """One table per spp (the reference's own relMSE, then relMSE, SSIM, PSNR of each method per scene,
-    their means), then a summary:
-    per spp the geometric mean of relMSE over all frames and over the frames of families training
-    never saw, and the frames where a denoiser's relMSE is above the noisy input's."""
+MISSING = "—"   # a method without a result for a frame (NFOR at 1 spp or without half buffers)
+TABLE_METRICS = (("relMSE", "relMSE", ".4f"), ("edgeRelMSE", "edge relMSE", ".4f"), ("SSIM", "SSIM", ".3f"),
+                 ("PSNR", "PSNR", ".1f"))
+
+
+def _cell(value, spec: str) -> str:
+    return MISSING if value is None else format(value, spec)
+
+
+def markdown_table(rows: list[dict], cpu: str = "") -> str:
+    """One table per spp (the reference's own relMSE, then relMSE, edge relMSE, SSIM, PSNR of each
+    method per scene, their means), then a summary: per spp the geometric mean of relMSE over all
+    frames and over the frames of families training never saw, that of the edge relMSE, and the
+    frames where a denoiser's relMSE is above the noisy input's; the references whose own relMSE is
+    above REFERENCE_TARGET; the seconds per frame of each method. A method without a result for a
+    frame shows "—" there, and in every mean of that spp."""
     methods = methods_of(rows)
     lines = []
     for spp in sorted({r["spp"] for r in rows}):
@@ -266,34 +317,60 @@ def markdown_table(rows: list[dict]) -> str:
         lookup = {(r["scene"], r["method"]): r for r in at}
         lines += [f"**{spp} spp**", "",
                   "| scene | reference's own relMSE | "
-                  + " | ".join(f"{m} {k}" for k in ("relMSE", "SSIM", "PSNR") for m in methods) + " |",
-                  "|---" * (2 + 3 * len(methods)) + "|"]
+                  + " | ".join(f"{m} {label}" for _, label, _ in TABLE_METRICS for m in methods) + " |",
+                  "|---" * (2 + len(TABLE_METRICS) * len(methods)) + "|"]
         for scene in scenes + ["mean"]:
             def value(method, key):
-                if scene == "mean":
-                    return float(np.mean([lookup[(s, method)][key] for s in scenes]))
-                return lookup[(scene, method)][key]
+                if scene != "mean":
+                    return lookup.get((scene, method), {}).get(key)
+                values = [lookup.get((s, method), {}).get(key) for s in scenes]
+                return None if None in values else float(np.mean(values))
             unseen = lookup.get((scene, "noisy"), {}).get("seenInTraining") is False
-            cells = ([f"{value(m, 'relMSE'):.4f}" for m in methods] + [f"{value(m, 'SSIM'):.3f}" for m in methods]
-                     + [f"{value(m, 'PSNR'):.1f}" for m in methods])
+            cells = [_cell(value(m, key), spec) for key, _, spec in TABLE_METRICS for m in methods]
             name = "**mean**" if scene == "mean" else scene + (" (unseen family)" if unseen else "")
             own = None if scene == "mean" else lookup[(scene, "noisy")].get("referenceRelMSE")
             lines.append(f"| {name} | {'-' if own is None else f'{own:.5f}'} | " + " | ".join(cells) + " |")
         lines.append("")
-    lines += ["**Summary** (geometric mean of relMSE; frames where a denoiser is worse than the noisy input)", "",
+    lines += ["**Summary** (geometric mean of relMSE, and of the edge relMSE; frames where a denoiser is worse "
+              "than the noisy input)", "",
               "| spp | frames | " + " | ".join(f"{m} all" for m in methods) + " | "
-              + " | ".join(f"{m} unseen families" for m in methods) + " | worse than noisy |",
-              "|---" * (3 + 2 * len(methods)) + "|"]
+              + " | ".join(f"{m} unseen families" for m in methods) + " | "
+              + " | ".join(f"{m} edge" for m in methods) + " | worse than noisy |",
+              "|---" * (3 + 3 * len(methods)) + "|"]
+
+    def summary(per, scenes, key="relMSE"):
+        if not scenes or any(s not in per for s in scenes):
+            return MISSING if scenes else "-"
+        return f"{geometric_mean([per[s][key] for s in scenes]):.5f}"
+
     for spp in sorted({r["spp"] for r in rows}):
         at = [r for r in rows if r["spp"] == spp]
         per = {m: {r["scene"]: r for r in at if r["method"] == m} for m in methods}
-        unseen = [s for s, r in per["noisy"].items() if r.get("seenInTraining") is False]
-        cells = [f"{geometric_mean([r['relMSE'] for r in per[m].values()]):.5f}" for m in methods]
-        cells += [f"{geometric_mean([per[m][s]['relMSE'] for s in unseen]):.5f}" if unseen else "-" for m in methods]
+        frames = sorted(per["noisy"])
+        unseen = [s for s in frames if per["noisy"][s].get("seenInTraining") is False]
+        cells = ([summary(per[m], frames) for m in methods] + [summary(per[m], unseen) for m in methods]
+                 + [summary(per[m], frames, "edgeRelMSE") for m in methods])
         worse = [f"{m}: {s}" for m in methods if m != "noisy" for s in sorted(per[m])
                  if per[m][s]["relMSE"] > per["noisy"][s]["relMSE"]]
-        lines.append(f"| {spp} | {len(per['noisy'])} ({len(unseen)} unseen) | " + " | ".join(cells) + " | "
+        lines.append(f"| {spp} | {len(frames)} ({len(unseen)} unseen) | " + " | ".join(cells) + " | "
                      + (", ".join(worse) or "none") + " |")
+    own = {r["scene"]: r.get("referenceRelMSE") for r in rows if r["method"] == "noisy"}
+    above = [f"{s} ({e:.5f})" for s, e in sorted(own.items()) if e is not None and e > REFERENCE_TARGET]
+    unknown = sorted(s for s, e in own.items() if e is None)
+    lines += ["", f"References whose own relMSE is above {REFERENCE_TARGET:g} (render them with more samples): "
+              + (", ".join(above) or "none")
+              + (f"; without a variance layer (not measured): {', '.join(unknown)}" if unknown else "") + "."]
+    lines += ["", f"**Seconds per frame** (denoising only, the mean over the frames; s/Mpx in brackets; "
+              f"{cpu or 'this CPU'})", "", "| spp | " + " | ".join(m for m in methods if m != "noisy") + " |",
+              "|---" * len(methods) + "|"]
+    for spp in sorted({r["spp"] for r in rows}):
+        cells = []
+        for m in methods[1:]:
+            done = [r for r in rows if r["spp"] == spp and r["method"] == m]
+            seconds = sum(r["denoiseSeconds"] for r in done)
+            pixels = sum(r.get("pixels", 0) for r in done)
+            cells.append(f"{seconds / len(done):.2f} ({seconds / pixels * 1e6:.0f})" if done and pixels else MISSING)
+        lines.append(f"| {spp} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -357,7 +434,9 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
                        width: int = 256, height: int = 256, reference_spp: int = 1024, seed: int = 0,
                        cold: bool = True, auto_exposure: bool = True) -> list[dict]:
     """Render seconds, denoise seconds and errors of noisy / KPCN / OIDN for spp = 1, 2, 4, ..., max_spp,
-    plus the noisy image at the spp costing as much as render + KPCN; writes timing.csv and timing.png.
+    and of NFOR (nfor_denoise) from NFOR_MIN_SPP spp on (the noisy renders carry the half buffers
+    there: two passes, one a half), plus the noisy image at the spp costing as much as render + KPCN;
+    writes timing.csv and timing.png.
 
     KPCN's time is the warm figure (model loaded, traced); with `cold`, also the command line's
     for one image (COLD_METHOD: a new process each time, command_line_denoise). auto_exposure: the
@@ -375,19 +454,21 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
     tiling.denoise_image(model, config, warm)
     rows = []
 
-    def noisy_render(spp):
-        # two passes for the variance where they divide spp, per-sample moments otherwise
+    def noisy_render(spp, half_buffers=False):
+        # two passes for the variance where they divide spp, per-sample moments otherwise; the half
+        # buffers NFOR needs are those two passes
         method = "passes" if spp >= 2 and spp % 2 == 0 else "moments"
         start = time.perf_counter()
         layers = render.render_layers(scene, camera, width, height, spp, 2, render.stream_seed(label, "noisy", spp, seed),
-                                      method)
+                                      method, half_buffers=half_buffers and method == "passes")
         seconds = time.perf_counter() - start
         return expose(layers, exposure), seconds
 
     spp_list = [2 ** i for i in range(int(np.log2(max_spp)) + 1)]
     per_spp = []
     for spp in spp_list:
-        layers, render_seconds = noisy_render(spp)
+        layers, render_seconds = noisy_render(spp, half_buffers=spp >= NFOR_MIN_SPP)
+        halves = {name: layers.pop(name) for name in exr.HALF_BUFFER_LAYERS if name in layers}
         per_spp.append(render_seconds / spp)
         start = time.perf_counter()
         kpcn_image = tiling.denoise_image(model, config, layers, exposure="auto",
@@ -396,6 +477,8 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
         oidn_image, oidn_seconds = oidn_denoise(layers)
         results = [("noisy", layers["default"], 0.0), ("KPCN", kpcn_image, kpcn_seconds),
                    ("OIDN", oidn_image, oidn_seconds)]
+        if halves:
+            results.append(("NFOR", *nfor_denoise(halves)))
         if cold:
             cold_image, cold_seconds = command_line_denoise(layers, spp, weights, output_dir)
             results.append((COLD_METHOD, cold_image, cold_seconds))
@@ -418,7 +501,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
 
 def _timing_plot(path: str, rows: list[dict], label: str, cpu: str = "") -> None:
     figure, ax = plt.subplots(figsize=(6, 4.2))
-    for method, style in (("noisy", "o-"), ("KPCN", "s-"), (COLD_METHOD, "s--"), ("OIDN", "^-")):
+    for method, style in (("noisy", "o-"), ("KPCN", "s-"), (COLD_METHOD, "s--"), ("OIDN", "^-"), ("NFOR", "d-")):
         points = sorted((r["totalSeconds"], r["relMSE"], r["spp"]) for r in rows if r["method"] == method)
         if not points:
             continue
@@ -445,6 +528,9 @@ COMMAND.flag("list", "spp", ["16"], "table: the sample counts of the files to co
 COMMAND.flag("integer", "imageSpp", 0, "table: the sample count of the per-scene images (0: the first of --spp).")
 COMMAND.flag("string", "dpcnWeights", "auto", "table: DPCN weights as a fourth method ('auto': "
              "weights/dpcn.weights.h5 when it exists, '' for none).")
+COMMAND.flag("list", "methods", ["all"], "table: the methods, of " + ",".join(METHODS) + " ('all': every one "
+             "available, DPCN where --dpcnWeights gives weights; the noisy input is always in). NFOR needs the half "
+             "buffers (render with --halfBuffers) and 2 spp or more; other frames get none.")
 COMMAND.flag("string", "scene", "gallery", "timing: scene family or XML file.")
 COMMAND.flag("integer", "variant", 0, "timing: variant of the family.")
 COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).")
@@ -467,9 +553,13 @@ def main(command: Command, arguments: list[str]) -> int:
             spp = [int(v) for v in f.spp]
         except ValueError:
             raise UsageError(f"--spp={','.join(f.spp)}: sample counts, e.g. 4,16,64") from None
+        methods = None if f.methods == ["all"] else f.methods
+        if methods is not None and (set(methods) - set(METHODS) or ("DPCN" in methods and not dpcn)):
+            raise UsageError(f"--methods={','.join(f.methods)}: 'all' or some of {','.join(METHODS)} "
+                             f"(DPCN needs --dpcnWeights or {SHIPPED_DPCN})")
         rows = results_table(f.inputDir, f.gtDir, spp, f.weights, f.output, dpcn_weights=dpcn or None,
-                             image_spp=f.imageSpp or None)
-        print(markdown_table(rows))
+                             image_spp=f.imageSpp or None, methods=methods)
+        print(markdown_table(rows, cpu_description()))
     elif f.mode == "exposure":
         exposure_robustness(f.inputDir, f.gtDir, int(f.spp[0]), f.weights, f.output)
         print(open(os.path.join(f.output, "exposure.md")).read())

@@ -97,14 +97,16 @@ def test_error_against_time_report(tmp_path, tiny_weights):
     rows = compare.error_against_time("cornell", 0, 4, tiny_weights, str(tmp_path), width=16, height=12,
                                       reference_spp=32, cold=False)
     methods = [r["method"] for r in rows]
-    assert methods[:9] == ["noisy", "KPCN", "OIDN"] * 3 and len(rows) == 12
-    assert [r["spp"] for r in rows[:9:3]] == [1, 2, 4]
+    # NFOR from 2 spp, where the renders carry their two half buffers
+    assert methods[:11] == ["noisy", "KPCN", "OIDN"] + ["noisy", "KPCN", "OIDN", "NFOR"] * 2 and len(rows) == 14
+    assert [r["spp"] for r in rows[:11]] == [1] * 3 + [2] * 4 + [4] * 4
+    assert all(np.isfinite(r["relMSE"]) and r["denoiseSeconds"] > 0 for r in rows if r["method"] == "NFOR")
     noisy = [r["relMSE"] for r in rows if r["method"] == "noisy"]
     assert noisy[2] < noisy[0]                    # more samples, less error
     for row in rows:
         assert row["totalSeconds"] == pytest.approx(row["renderSeconds"] + row["denoiseSeconds"])
-    assert all(r["method"].startswith("noisy at KPCN's time") for r in rows[9:])
-    assert all(r["spp"] >= 1 for r in rows[9:])
+    assert all(r["method"].startswith("noisy at KPCN's time") for r in rows[11:])
+    assert all(r["spp"] >= 1 for r in rows[11:])
     assert os.path.exists(tmp_path / "timing.csv") and os.path.exists(tmp_path / "timing.png")
 
 

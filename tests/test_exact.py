@@ -87,6 +87,49 @@ def test_ssim_is_computed_on_the_ldr_image():
     assert metrics.ssim(r, r) == pytest.approx(1.0)
 
 
+def test_edge_relmse_by_hand_on_one_bright_pixel():
+    # a 4 x 5 grey reference, black but one pixel (2, 4) at 1 (LDR 1): central differences give
+    # strength 1 at (2, 4) (one-sided in x) and at (3, 4) (one-sided in y), 0.5 at (2, 3) and (1, 4),
+    # 0 elsewhere; 10% of 20 pixels is those two
+    r = np.zeros((4, 5, 3))
+    r[2, 4] = 1.0
+    expected = np.zeros((4, 5), bool)
+    expected[2:4, 4] = True
+    np.testing.assert_array_equal(metrics.edge_pixels(r), expected)
+    x = r.copy()
+    x[3, 4] += 0.5                         # an error on an edge pixel
+    x[0, 0] += 0.5                         # and one off the edges, which the edge relMSE leaves out
+    # (2, 4) exact, (3, 4) 0.5^2 / (0^2 + 0.01) per channel: 6 values, 3 of them 25
+    assert metrics.edge_relmse(x, r) == pytest.approx(3 * 0.25 / 0.01 / 6, rel=1e-12)
+    assert metrics.relmse(x, r) == pytest.approx(6 * 25 / 60, rel=1e-12)
+    assert metrics.all_metrics(x, r)["edgeRelMSE"] == metrics.edge_relmse(x, r)
+
+
+def test_edge_relmse_against_a_loop():
+    rng = np.random.default_rng(3)
+    h, w = 13, 17
+    r = rng.uniform(0, 1.5, (h, w, 3))       # some values above 1: clipped in the LDR image
+    x = r + rng.normal(0, 0.2, (h, w, 3))
+    luma = [[sum(wt * min(max(r[y, i, c], 0.0), 1.0) ** (1 / 2.2) for c, wt in enumerate((0.2126, 0.7152, 0.0722)))
+             for i in range(w)] for y in range(h)]
+
+    def difference(y, i, dy, dx):          # central inside, one-sided at the border
+        before = (max(y - dy, 0), max(i - dx, 0))
+        after = (min(y + dy, h - 1), min(i + dx, w - 1))
+        steps = (after[0] - before[0]) + (after[1] - before[1])
+        return (luma[after[0]][after[1]] - luma[before[0]][before[1]]) / steps
+
+    strength = {(y, i): (difference(y, i, 0, 1) ** 2 + difference(y, i, 1, 0) ** 2) ** 0.5
+                for y in range(h) for i in range(w)}
+    count = -(-h * w // 10)                # ceil(10%)
+    edges = sorted(strength, key=lambda p: -strength[p])[:count]
+    expected = np.mean([(x[y, i, c] - r[y, i, c]) ** 2 / (r[y, i, c] ** 2 + 0.01) for y, i in edges for c in range(3)])
+    assert int(metrics.edge_pixels(r).sum()) == count == 23
+    assert metrics.edge_relmse(x, r) == pytest.approx(expected, rel=1e-10)
+    own = metrics.edge_pixels(x)           # the estimate's edges are other pixels
+    assert metrics.relmse(x[own], r[own]) != pytest.approx(expected, rel=1e-3)
+
+
 # --- initialisation ---------------------------------------------------------------------------------
 
 def test_glorot_uniform_weights_have_its_bound_and_standard_deviation():
