@@ -28,9 +28,12 @@ native: $(STAMP)
 test: $(STAMP) llvm native
 	$(PY) -m pytest -q tests
 
+# The network's speed, the renderer's, and the evaluate command against the bare two-network stack
+# (issue 31's ratios, medians of 3, with where the time goes).
 benchmark: $(STAMP) llvm native
 	$(PY) benchmarks/benchmark_network.py
 	$(PY) benchmarks/benchmark_renderer.py
+	$(PY) benchmarks/benchmark_evaluation.py --sections=0,1
 
 benchmark-renderer: $(STAMP) llvm
 	$(PY) benchmarks/benchmark_renderer.py

@@ -430,7 +430,8 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
     with band_writer(output_path, width, height, {"default": 3, "diffuse": 3, "specular": 3}, attributes) as write:
         sink = FileSink(write, height, width)
         result = denoise_image(denoiser, config, noisy, tile, options.progress,
-                               converged_passthrough=passthrough, sink=sink, exposure=options.exposure)
+                               converged_passthrough=passthrough, sink=sink, exposure=options.exposure,
+                               strategy=options.strategy)
     frames.write_png_atomic(base + ".png", sink.preview)
     report = {
         "input": input_path, "output": output_path, "weights": weights, "model": config.model,
@@ -439,7 +440,7 @@ def evaluate(input_path: str, output_path: str, weights: str, reference_path: st
                                      denoiser.precision, options.converged_passthrough, reference_path,
                                      options.exposure),
         "size": [width, height],
-        "tiling": {"tileSize": tile, "overlap": config.receptiveRadius,
+        "tiling": {"strategy": result["strategy"], "tileSize": tile, "overlap": config.receptiveRadius,
                    "tiles": result["tiles"], "tileInputShape": list(result["tileShape"])},
         "skippedComponents": result["skipped"],
         "tilesRun": result["tilesRun"], "tilesSkipped": result["tilesSkipped"],
@@ -552,7 +553,8 @@ def _evaluate_command(command) -> int:
     weights = command.weights or initialize.SHIPPED_WEIGHTS
     options = EvaluationOptions(tile_size=command.tileSize, max_memory_mb=command.maxMemoryMB or None,
                                 precision=command.precision,
-                                converged_passthrough=command.convergedPassthrough, exposure=command.exposure)
+                                converged_passthrough=command.convergedPassthrough, exposure=command.exposure,
+                                strategy=command.evaluation)
     if not frames.is_batch(command.input, command.output):
         output = command.output or "out/denoised.exr"
         if os.path.splitext(output)[1].lower() != ".exr":

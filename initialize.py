@@ -311,6 +311,11 @@ _define("string", "weights", None, "Evaluate: a Keras weights file with its <nam
         "(default: the shipped model, weights/kpcn.weights.h5 in the repository).")
 _define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation: with the width, "
         "what evaluation's memory depends on (the frame's height does not).")
+_define("enum", "evaluation", "auto", ["auto", "rows", "tiles"], "Evaluate: rows: each network streams down "
+        "the frame a strip of rows at a time at its full width, every convolution computed once "
+        "(kpcnlib.streaming); tiles: tiles of --tileSize, each computed with its margin of the receptive "
+        "radius (28 px) that its neighbours compute too; auto: rows for a frame larger than one tile "
+        "(tiles for an exported model). The same output either way (tested); rows is faster (README).")
 _define("integer", "maxMemoryMB", 0, "Evaluate: the largest tile (at most --tileSize) whose evaluation is "
         "estimated to fit in this many MB for the whole process (kpcnlib.tiling.tile_for_memory); 0: --tileSize.",
         lower_bound=0)

@@ -2,6 +2,11 @@
 
     python benchmarks/benchmark_evaluation.py [--tiles=128,256,512] [--costSize=1024] [--sizes=2,32]
 
+0. The targets of issue 31, medians of `repeats` runs: the evaluate command in a fresh process on a
+   frame of `ratioMegapixels` with no skippable tile, less `import tensorflow` (timed alone in fresh
+   processes), against the bare two-network stack on its output pixels (the convolutions alone on
+   256^2 tiles with SAME padding and no overlap); the same for one 256^2 frame; and where the
+   command's time goes (its OUT.json: network, features and file I/O; the rest is start-up).
 1. Per configuration (precision x tile size), on a frame of costSize^2 pixels made by tiling a real
    render: the time of `denoiser.evaluate` per megapixel, split into the networks, features and file
    I/O; the bare convolution stack on the same tile windows (the networks' time without kernel
@@ -15,6 +20,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import resource
@@ -50,6 +56,10 @@ COMMAND = Command("python benchmarks/benchmark_evaluation.py", __doc__)
 COMMAND.flag("list", "tiles", ["128", "256", "512"], "Tile sizes (output pixels per side).")
 COMMAND.flag("integer", "costSize", 1024, "Side of the frame of the cost model.", lower_bound=64)
 COMMAND.flag("list", "sizes", ["2", "32"], "Megapixels of the frames of the memory figures.")
+COMMAND.flag("float", "ratioMegapixels", 2.0, "Megapixels of the frame of the command-line ratio (section 0).",
+             lower_bound=0.1)
+COMMAND.flag("integer", "repeats", 3, "Runs per figure of section 0 (their median).", lower_bound=1)
+COMMAND.flag("list", "sections", ["0", "1", "2", "3"], "The sections to run.")
 COMMAND.flag("integer", "renderSize", 256, "Side of the render that is tiled into the frames.", lower_bound=32)
 
 
@@ -107,12 +117,109 @@ def io_seconds(path: str, out: str) -> float:
     return time.perf_counter() - start
 
 
+def import_seconds(repeats: int) -> float:
+    """Median seconds of `import tensorflow` in a fresh process (what every command pays first)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import tensorflow"], check=True, capture_output=True,
+                       env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def command_seconds(frame: str, out: str, repeats: int) -> tuple[float, dict]:
+    """Median seconds of the evaluate command on `frame` in a fresh process (default settings), and
+    the OUT.json of its median run."""
+    runs = []
+    for _ in range(repeats):
+        seconds, _ = peak_of_command([sys.executable, "denoiser.py", f"--input={frame}", f"--output={out}",
+                                      "--overwrite"])
+        with open(os.path.splitext(out)[0] + ".json") as f:
+            runs.append((seconds, json.load(f)))
+    runs.sort(key=lambda run: run[0])
+    return runs[len(runs) // 2]
+
+
+def bare_stack_per_pixel(model, config, repeats: int, side: int = 256) -> float:
+    """Median seconds per output pixel of the two networks' convolutions alone on side^2 tiles with
+    SAME padding (no overlap: each tile's pixels are its outputs)."""
+    return float(np.median([bare_stack_seconds(model, config, side, 2) / 2 for _ in range(repeats)])) / side ** 2
+
+
+def ratios(command: Command, source: str, work: str) -> None:
+    """Section 0: the command line against the bare stack (issue 31's two targets)."""
+    tf_import = import_seconds(command.repeats)
+    model, config = denoiser.load_model(SHIPPED_WEIGHTS, "auto")
+    bare = bare_stack_per_pixel(model, config, command.repeats)
+    print(f"\n0. the command line against the bare two-network stack ({model.precision}; medians of "
+          f"{command.repeats}): import tensorflow {tf_import:.2f} s; bare stack {bare * 1e6:.2f} s/Mpx "
+          f"(256^2 tiles, SAME padding, no overlap)")
+    megapixels = command.ratioMegapixels
+    width = int(math.sqrt(megapixels * 1e6 * 4 / 3)) // 8 * 8
+    height = int(megapixels * 1e6 / width)
+    frames = {"large": (height, width), "one 256^2": (256, 256)}
+    for label, (h, w) in frames.items():
+        frame = os.path.join(work, f"ratio_{h}x{w}.exr")
+        tiled_frame(source, frame, h, w)
+        seconds, report = command_seconds(frame, os.path.join(work, "ratio_out.exr"), command.repeats)
+        beyond_import = seconds - tf_import
+        inner = report["seconds"]
+        startup = beyond_import - inner["total"]
+        print(f"{label} frame {w}x{h} ({w * h / 1e6:.2f} Mpx, {report['tiling']['strategy']}, "
+              f"{report['tiling']['tiles']} {'strips' if report['tiling']['strategy'] == 'rows' else 'tiles'} of "
+              f"{report['tiling']['tileInputShape']}): command {seconds:.2f} s, {beyond_import:.2f} s beyond the "
+              f"import = {beyond_import / (bare * w * h):.2f}x the bare stack on its pixels "
+              f"({bare * w * h:.2f} s); of it: network {inner['network']:.2f} s, features and file I/O "
+              f"{inner['featuresAndIO']:.2f} s, the rest of evaluate {inner['total'] - inner['network'] - inner['featuresAndIO']:.2f} s, "
+              f"start-up beyond the import (imports, model load) {startup:.2f} s")
+        os.remove(frame)
+
+
 def peak_of_command(arguments: list[str]) -> tuple[float, float]:
     """(seconds, peak resident GiB) of a command in a fresh process."""
     start = time.perf_counter()
     subprocess.run(arguments, check=True, cwd=ROOT, capture_output=True, env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"))
     seconds = time.perf_counter() - start
     return seconds, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+
+
+def cost_model(command: Command, cost_frame: str, side: int, work: str, flags_of_cpu) -> None:
+    """Section 1: where the time of denoiser.evaluate goes, per precision and strategy (rows, and tiles
+    of each size), against the bare stack on the same windows and on the output pixels alone."""
+    mpx = side * side / 1e6
+    io = io_seconds(cost_frame, os.path.join(work, "io.exr"))
+    print(f"\n1. cost model, {side}x{side} frame tiled from a {command.renderSize}^2 gallery render at 16 spp; "
+          f"file I/O alone {io / mpx:.2f} s/Mpx")
+    print(f"{'precision':15s} {'strategy':>10s} {'total s/Mpx':>12s} {'network':>8s} {'features':>9s} {'I/O':>6s} "
+          f"{'bare on its windows s/Mpx':>26s} {'network/bare on outputs':>24s} {'overlap share':>14s}")
+    precisions = ["mixed_bfloat16", "float32"] if {"amx_bf16", "avx512_bf16"} & flags_of_cpu else ["float32"]
+    best = {}
+    for precision in precisions:
+        model, config = denoiser.load_model(SHIPPED_WEIGHTS, precision)
+        m = config.receptiveRadius
+        ideal = bare_stack_per_pixel(model, config, 1) * side * side
+        for strategy, tile in [("rows", 256)] + [("tiles", int(t)) for t in command.tiles]:
+            out = os.path.join(work, "out.exr")
+            options = tiling.EvaluationOptions(tile_size=tile, strategy=strategy)
+            denoiser.evaluate(cost_frame, out, SHIPPED_WEIGHTS, options=options, loaded=(model, config))  # trace
+            report = denoiser.evaluate(cost_frame, out, SHIPPED_WEIGHTS, options=options, loaded=(model, config))
+            seconds = report["seconds"]
+            if strategy == "tiles":
+                window = min(tile, side) + 2 * m
+                bare = f"{bare_stack_seconds(model, config, window, report['tiling']['tiles']) / mpx:26.2f}"
+                overlap = 1 - min(tile, side) ** 2 / window ** 2
+            else:   # a stream computes the frame and its margin of m once
+                bare, overlap = f"{'':26s}", 1 - side ** 2 / (side + 2 * m) ** 2
+            features = max(seconds["featuresAndIO"] - io, 0.0)
+            label = "rows" if strategy == "rows" else f"tiles {tile}"
+            print(f"{precision:15s} {label:>10s} {seconds['total'] / mpx:12.2f} {seconds['network'] / seconds['total']:8.0%} "
+                  f"{features / seconds['total']:9.0%} {io / seconds['total']:6.0%} {bare} "
+                  f"{seconds['network'] / ideal:24.2f} {overlap:14.0%}")
+            best.setdefault(precision, []).append((seconds["total"] / mpx, label))
+    for precision, results in best.items():
+        speed, label = min(results)
+        print(f"fastest for {precision}: {label} ({speed:.2f} s/Mpx)")
 
 
 def main(command: Command, arguments: list[str]) -> int:
@@ -123,69 +230,47 @@ def main(command: Command, arguments: list[str]) -> int:
     work = tempfile.mkdtemp(prefix="kpcn-benchmark-")
     source = os.path.join(work, "render.exr")
     render_frame(source, command.renderSize)
+    if "0" in command.sections:
+        ratios(command, source, work)
+    if not set(command.sections) & {"1", "2", "3"}:
+        return 0
     side = command.costSize
     cost_frame = os.path.join(work, "cost.exr")
     tiled_frame(source, cost_frame, side, side)
-    mpx = side * side / 1e6
-    io = io_seconds(cost_frame, os.path.join(work, "io.exr"))
-    print(f"\n1. cost model, {side}x{side} frame tiled from a {command.renderSize}^2 gallery render at 16 spp; "
-          f"file I/O alone {io / mpx:.2f} s/Mpx")
-    print(f"{'precision':15s} {'tile':>5s} {'total s/Mpx':>12s} {'network':>8s} {'features':>9s} {'I/O':>6s} "
-          f"{'bare convs s/Mpx':>17s} {'network/bare':>13s} {'overlap share':>14s}")
-    precisions = ["mixed_bfloat16", "float32"] if {"amx_bf16", "avx512_bf16"} & flags_of_cpu else ["float32"]
-    best = {}
-    for precision in precisions:
-        model, config = denoiser.load_model(SHIPPED_WEIGHTS, precision)
-        m = config.receptiveRadius
-        for tile in map(int, command.tiles):
-            out = os.path.join(work, "out.exr")
-            options = tiling.EvaluationOptions(tile_size=tile)
-            denoiser.evaluate(cost_frame, out, SHIPPED_WEIGHTS, options=options, loaded=(model, config))  # trace
-            report = denoiser.evaluate(cost_frame, out, SHIPPED_WEIGHTS, options=options, loaded=(model, config))
-            seconds = report["seconds"]
-            tiles = report["tiling"]["tiles"]
-            window = min(tile, side) + 2 * m
-            bare = bare_stack_seconds(model, config, window, tiles)
-            overlap = 1 - min(tile, side) ** 2 / window ** 2
-            features = max(seconds["featuresAndIO"] - io, 0.0)
-            print(f"{precision:15s} {tile:5d} {seconds['total'] / mpx:12.2f} {seconds['network'] / seconds['total']:8.0%} "
-                  f"{features / seconds['total']:9.0%} {io / seconds['total']:6.0%} {bare / mpx:17.2f} "
-                  f"{seconds['network'] / bare:13.2f} {overlap:14.0%}")
-            best.setdefault(precision, []).append((seconds["total"] / mpx, tile))
-    for precision, results in best.items():
-        speed, tile = min(results)
-        print(f"fastest tile for {precision}: {tile} ({speed:.2f} s/Mpx)")
+    if "1" in command.sections:
+        cost_model(command, cost_frame, side, work, flags_of_cpu)
+    if "2" in command.sections:
+        print("\n2. the evaluate command in a fresh process (default settings: auto precision, tile 256)")
+        for megapixels in map(float, command.sizes):
+            width = int(math.sqrt(megapixels * 1e6 * 4 / 3)) // 8 * 8
+            height = int(megapixels * 1e6 / width)
+            frame = os.path.join(work, f"frame_{megapixels:g}.exr")
+            tiled_frame(source, frame, height, width)
+            seconds, peak = peak_of_command([sys.executable, "denoiser.py", f"--input={frame}",
+                                             f"--output={os.path.join(work, 'big_out.exr')}", "--overwrite"])
+            print(f"{width}x{height} ({width * height / 1e6:.1f} Mpx): {seconds:.0f} s = "
+                  f"{seconds / (width * height / 1e6):.2f} s/Mpx including start-up; peak resident memory of the "
+                  f"largest process so far {peak:.2f} GiB")
+            os.remove(frame)
 
-    print("\n2. the evaluate command in a fresh process (default settings: auto precision, tile 256)")
-    for megapixels in map(float, command.sizes):
-        width = int(math.sqrt(megapixels * 1e6 * 4 / 3)) // 8 * 8
-        height = int(megapixels * 1e6 / width)
-        frame = os.path.join(work, f"frame_{megapixels:g}.exr")
-        tiled_frame(source, frame, height, width)
-        seconds, peak = peak_of_command([sys.executable, "denoiser.py", f"--input={frame}",
-                                         f"--output={os.path.join(work, 'big_out.exr')}", "--overwrite"])
-        print(f"{width}x{height} ({width * height / 1e6:.1f} Mpx): {seconds:.0f} s = "
-              f"{seconds / (width * height / 1e6):.2f} s/Mpx including start-up; peak resident memory of the "
-              f"largest process so far {peak:.2f} GiB")
-        os.remove(frame)
+    if "3" in command.sections:
+        print("\n3. a frame whose top half is a constant, noise-free background")
 
-    print("\n3. a frame whose top half is a constant, noise-free background")
-
-    layers = exr.read_buffers(cost_frame).layers
-    half = side // 2
-    for name in ("default", "specular"):
-        layers[name][:half] = 0.7
-    layers["diffuse"][:half] = 0
-    for name in ("defaultVariance", "diffuseVariance", "specularVariance"):
-        layers[name][:half] = 0
-    exr.write_buffers(os.path.join(work, "sky.exr"), layers)
-    model, config = denoiser.load_model(SHIPPED_WEIGHTS, "auto")
-    for passthrough in (False, True):
-        report = denoiser.evaluate(os.path.join(work, "sky.exr"), os.path.join(work, "sky_out.exr"), SHIPPED_WEIGHTS,
-                                   options=tiling.EvaluationOptions(converged_passthrough=passthrough),
-                                   loaded=(model, config))
-        print(f"convergedPassthrough={passthrough}: {report['seconds']['total']:.1f} s, tiles run {report['tilesRun']} "
-              f"of {report['tiling']['tiles']}")
+        layers = exr.read_buffers(cost_frame).layers
+        half = side // 2
+        for name in ("default", "specular"):
+            layers[name][:half] = 0.7
+        layers["diffuse"][:half] = 0
+        for name in ("defaultVariance", "diffuseVariance", "specularVariance"):
+            layers[name][:half] = 0
+        exr.write_buffers(os.path.join(work, "sky.exr"), layers)
+        model, config = denoiser.load_model(SHIPPED_WEIGHTS, "auto")
+        for passthrough in (False, True):
+            report = denoiser.evaluate(os.path.join(work, "sky.exr"), os.path.join(work, "sky_out.exr"), SHIPPED_WEIGHTS,
+                                       options=tiling.EvaluationOptions(converged_passthrough=passthrough),
+                                       loaded=(model, config))
+            print(f"convergedPassthrough={passthrough}: {report['seconds']['total']:.1f} s, tiles run {report['tilesRun']} "
+                  f"of {report['tiling']['tiles']}")
     return 0
 
 

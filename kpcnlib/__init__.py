@@ -16,7 +16,8 @@ does and each with its `__all__`:
 | `distribute` | the training run's tf.distribute strategy |
 | `callbacks` | what a training loop does around its steps: progress, TensorBoard, validation, checkpoints |
 | `validation` | the validation metrics that decide shipping (per patch, then reduced) |
-| `tiling` | whole-image evaluation tile by tile (`denoise_image`), exact for any image size |
+| `tiling` | whole-image evaluation (`denoise_image`), exact for any image size: down the rows as a stream, or tile by tile |
+| `streaming` | a component network run down a frame's rows, every convolution computed once (no tile overlap) |
 | `export` | a SavedModel that loads without this repository |
 | `frames` | many frames with one model: inputs, outputs, what an output was made from |
 

@@ -67,15 +67,20 @@ class BufferBands:
 
     def rows(self, y0: int, y1: int, layers: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         height, width = y1 - y0, self.shape[1]
+        wanted = layers or self.layers
+        names = [name for layer in wanted for name in self._layers[layer]]
+        try:
+            # every channel in one call: OpenEXR decompresses each chunk of lines once for all of
+            # them (one call per channel decompressed it once per channel: 22x the time, measured)
+            data = self._file.channels(names, Imath.PixelType(Imath.PixelType.FLOAT),
+                                       self._y0 + y0, self._y0 + y1 - 1)
+        except Exception as e:  # a truncated or damaged file fails here, band by band
+            raise BufferFileError(f"{self.path}: cannot read lines {y0}-{y1 - 1} of "
+                                  f"{', '.join(repr(layer) for layer in wanted)} ({e})") from e
+        planes_of = dict(zip(names, (np.frombuffer(d, np.float32).reshape(height, width) for d in data)))
         out = {}
-        for layer in layers or self.layers:
-            try:
-                planes = [np.frombuffer(self._file.channel(name, Imath.PixelType(Imath.PixelType.FLOAT),
-                                                           self._y0 + y0, self._y0 + y1 - 1),
-                                        np.float32).reshape(height, width) for name in self._layers[layer]]
-            except Exception as e:  # a truncated or damaged file fails here, band by band
-                raise BufferFileError(f"{self.path}: cannot read lines {y0}-{y1 - 1} of '{layer}' ({e})") from e
-            out[layer], bad = assemble_layer(layer, planes)
+        for layer in wanted:
+            out[layer], bad = assemble_layer(layer, [planes_of[name] for name in self._layers[layer]])
             if bad.any():
                 if layer not in self.nonfinite:
                     warn_nonfinite(self.path, layer, bad, y0, " in this band, maybe more below")

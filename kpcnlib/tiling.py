@@ -28,12 +28,15 @@ from kpcnlib.export import ExportedDenoiser
 from kpcnlib.exposure import ExposedSource, exposure_of
 from kpcnlib.exr import REQUIRED_NOISY_LAYERS
 from kpcnlib.numeric import to_float32
+from kpcnlib.streaming import ComponentStream
 
 __all__ = ["EXPOSURES", "WINDOW_BYTES_PER_PIXEL", "TILE_OVERHEAD_BYTES", "resident_bytes", "tile_for_memory",
            "EvaluationOptions", "BandSink", "ArraySink", "FileSink", "PREVIEW_PIXELS", "reflect_index",
-           "converged_pixels", "passthrough_applies", "image_depth_scale", "exposure_factor", "denoise_image"]
+           "converged_pixels", "passthrough_applies", "image_depth_scale", "exposure_factor", "denoise_image",
+           "STRATEGIES", "choose_strategy", "strip_rows"]
 
 EXPOSURES = ("auto", "none")
+STRATEGIES = ("auto", "rows", "tiles")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -45,7 +48,8 @@ class EvaluationOptions:
         instead, the largest tile whose evaluation fits in this many MB for the whole process
         (tile_for_memory). precision: the dtype policy of a model loaded for the evaluation.
     converged_passthrough: converged pixels keep their noisy value (converged_pixels); off at 1 spp.
-    exposure: 'auto', 'none' or a factor (exposure_factor). progress: a tqdm bar over the tiles."""
+    exposure: 'auto', 'none' or a factor (exposure_factor). progress: a tqdm bar over the tiles.
+    strategy: 'rows', 'tiles' or 'auto' (denoise_image, choose_strategy; `--evaluation`)."""
 
     tile_size: int | None = None
     max_memory_mb: int | None = None
@@ -53,12 +57,15 @@ class EvaluationOptions:
     converged_passthrough: bool = True
     exposure: str | float = "auto"
     progress: bool = False
+    strategy: str = "auto"
 
     def __post_init__(self):
         if self.tile_size is not None and self.tile_size < 1:
             raise ValueError(f"tile_size must be at least 1 (got {self.tile_size})")
         if self.max_memory_mb is not None and self.max_memory_mb < 1:
             raise ValueError(f"max_memory_mb must be at least 1 (got {self.max_memory_mb})")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES} (got {self.strategy!r})")
         if isinstance(self.exposure, str) and self.exposure not in EXPOSURES:
             raise ValueError(f"exposure must be one of {EXPOSURES} or a number (got {self.exposure!r})")
 
@@ -251,8 +258,10 @@ def _recombine(out: dict[str, np.ndarray], albedo: np.ndarray, noisy: np.ndarray
 
 def denoise_image(denoiser, config: Config, layers, tile_size: int | None = None, progress: bool = False,
                   skip_empty: bool = True, converged_passthrough: bool = False, sink: BandSink | None = None,
-                  exposure: str | float = 1.0) -> dict:
-    """Denoise a whole image of any size, tile by tile, a row of tiles at a time.
+                  exposure: str | float = 1.0, strategy: str = "tiles") -> dict:
+    """Denoise a whole image of any size, tile by tile, a row of tiles at a time (strategy 'tiles'),
+    or down its rows as a stream with no overlap (strategy 'rows': _denoise_rows; 'auto': rows
+    where they apply, see choose_strategy).
 
     layers: the noisy buffer file's layers (read_buffers), or a band source of them
     (kpcnlib.bands.BufferBands: read from the file as needed). The image is extended on every side
@@ -286,7 +295,11 @@ def denoise_image(denoiser, config: Config, layers, tile_size: int | None = None
     factor = exposure_factor(source, exposure)
     if factor != 1.0:
         source = ExposedSource(source, factor)
-    grid = _Grid.of(source.shape, tile_size or config.tileSize, config.receptiveRadius)
+    tile_size = tile_size or config.tileSize
+    if choose_strategy(strategy, denoiser, source.shape, tile_size) == "rows":
+        return _denoise_rows(denoiser, config, source, factor, tile_size, progress, skip_empty,
+                             converged_passthrough, sink)
+    grid = _Grid.of(source.shape, tile_size, config.receptiveRadius)
     m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
     own_sink = sink is None
     sink = ArraySink(grid.height, grid.width, c) if own_sink else sink
@@ -342,9 +355,164 @@ def denoise_image(denoiser, config: Config, layers, tile_size: int | None = None
             start = time.perf_counter()
             sink.write(y, _recombine(out, albedo, band["default"][output_rows], converged, factor))
             feature_seconds += time.perf_counter() - start
-    result = {"exposure": factor, "skipped": [name for name in networks if not tiles_run[name]],
+    result = {"exposure": factor, "strategy": "tiles", "skipped": [name for name in networks if not tiles_run[name]],
               "tilesRun": tiles_run, "tilesSkipped": {name: grid.tiles - n for name, n in tiles_run.items()},
               "convergedPixels": converged_count, "tiles": grid.tiles, "tileShape": grid.window_shape,
+              "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
+    return (sink.arrays | result) if own_sink else result
+
+
+
+def choose_strategy(strategy: str, denoiser, shape: tuple[int, int], tile_size: int) -> str:
+    """'rows' or 'tiles' for a frame of `shape` (H, W). 'auto' streams the rows of a frame larger
+    than one tile through a keras model; a frame that fits in one tile is one window either way
+    (a stream would compute its m rows of lag again), and an exported model is a traced function
+    of whole windows, so it takes tiles."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES} (got {strategy!r})")
+    if isinstance(denoiser, ExportedDenoiser):
+        if strategy == "rows":
+            raise ValueError("an exported model evaluates by tiles only (strategy 'tiles' or 'auto')")
+        return "tiles"
+    if strategy == "auto":
+        return "rows" if max(shape) > tile_size else "tiles"
+    return strategy
+
+
+def strip_rows(config: Config, width: int, tile_size: int) -> int:
+    """The rows of a stream's strip for a frame `width` pixels wide: the strip of the extended
+    width whose convolution input (strip + 2 halo rows) is about the window of a tile of
+    `tile_size` ((t + 2m)^2 pixels), so --tileSize and --maxMemoryMB bound its memory alike;
+    a multiple of 8, at least 8."""
+    m, halo = config.receptiveRadius, config.kernelSize // 2
+    rows = (tile_size + 2 * m) ** 2 // (width + 2 * m) - 2 * halo
+    return max(8, rows // 8 * 8)
+
+
+class _ExtendedRows:
+    """The network inputs of a frame extended by m on every side (reflect_index), computed once per
+    strip of `strip` extended rows at the full extended width We = W + 2m, and kept while needed.
+    Extended row e is frame row e - m, extended column c frame column c - m. Each strip's features
+    come from utilities.make_network_inputs on its rows and columns cut one larger at the top and
+    left (the gradients), with the whole frame's depth scale: the values tiles get."""
+
+    def __init__(self, source: BandSource, config: Config, strip: int, depth_scale: float,
+                 converged_passthrough: bool):
+        self.source, self.config, self.strip = source, config, strip
+        self.height, self.width = source.shape
+        self.m = config.receptiveRadius
+        self.depth_scale, self.converged_passthrough = depth_scale, converged_passthrough
+        self.cols = reflect_index(np.arange(-self.m - 1, self.width + self.m), self.width)
+        self.strips: dict[int, dict[str, np.ndarray]] = {}
+
+    def _compute(self, k: int) -> dict[str, np.ndarray]:
+        e0 = k * self.strip
+        rows = reflect_index(np.arange(e0 - self.m - 1, e0 + self.strip - self.m), self.height)
+        top = int(rows.min())
+        band = self.source.rows(top, int(rows.max()) + 1)
+        local = rows - top
+        names = REQUIRED_NOISY_LAYERS + (("defaultVariance",) if "defaultVariance" in band else ())
+        window = {name: band[name][np.ix_(local, self.cols)] for name in names}
+        features = utilities.make_network_inputs(window, self.config.specularVarianceMode,
+                                                 depth_scale=self.depth_scale,
+                                                 decomposition=self.config.decomposition)
+        out = {key: features[key][1:, 1:] for key in ("diffInput", "specInput", "albedo", "finalInput")}
+        out["converged"] = (converged_pixels({k_: v[local[1:]] for k_, v in band.items()})[:, self.cols[1:]]
+                            if self.converged_passthrough else np.zeros(out["albedo"].shape[:2], bool))
+        return out
+
+    def rows(self, e0: int, e1: int, key: str) -> np.ndarray:
+        """Extended rows [e0, e1) of one input ('diffInput', 'specInput', 'albedo', 'finalInput',
+        'converged'), We wide."""
+        first, last = e0 // self.strip, (e1 - 1) // self.strip
+        for k in range(first, last + 1):
+            if k not in self.strips:
+                self.strips[k] = self._compute(k)
+        joined = np.concatenate([self.strips[k][key] for k in range(first, last + 1)])
+        return joined[e0 - first * self.strip:e1 - first * self.strip]
+
+    def release_before(self, e: int) -> None:
+        for k in [k for k in self.strips if (k + 1) * self.strip <= e]:
+            del self.strips[k]
+
+
+def _denoise_rows(denoiser, config: Config, source: BandSource, factor: float, tile_size: int, progress: bool,
+                  skip_empty: bool, converged_passthrough: bool, sink: BandSink | None) -> dict:
+    """denoise_image's 'rows' strategy: each component network streams down the extended frame
+    (kpcnlib.streaming.ComponentStream), a strip of s rows at a time, at the full width, so every
+    convolution is computed once; the frame's output comes a strip of s lines at a time.
+
+    What a frame does not need is still not computed, a strip at a time: a component whose
+    transformed colour is zero over the strip grown by k // 2 (KPCN, skip_empty) or whose strip is
+    all converged pixels (converged_passthrough) does not run there; its stream starts again m rows
+    above its next strip that runs (the m rows a new stream needs, as a tile's margin)."""
+    height, width = source.shape
+    m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
+    strip = strip_rows(config, width, tile_size)
+    own_sink = sink is None
+    sink = ArraySink(height, width, c) if own_sink else sink
+    extended = _ExtendedRows(source, config, strip, image_depth_scale(source), converged_passthrough)
+    keys = {"diffuse": "diffInput", "specular": "specInput"}
+    streams = {name: ComponentStream(getattr(denoiser, f"{name}Network"), config, strip, width + 2 * m)
+               for name in keys}
+    skip_empty = skip_empty and config.model == "KPCN"
+    # per component: the extended row its stream reads next (None: no stream running) and its
+    # outputs so far, {first frame row: strip x W x c}
+    position: dict[str, int | None] = dict.fromkeys(keys)
+    outputs: dict[str, dict[int, np.ndarray]] = {name: {} for name in keys}
+    strips = math.ceil(height / strip)
+    strips_run = dict.fromkeys(keys, 0)
+    converged_count = 0
+    feature_seconds = network_seconds = 0.0
+    with tqdm(total=strips, desc="strips", unit="strip", leave=False, disable=not progress or strips < 2) as bar:
+        for y in range(0, height, strip):
+            h = min(strip, height - y)
+            start = time.perf_counter()
+            converged = extended.rows(y + m, y + m + h, "converged")[:, m:m + width]
+            converged_count += int(converged.sum())
+            out = {name: np.zeros((h, width, c), np.float32) for name in keys}
+            feature_seconds += time.perf_counter() - start
+            for name, key in keys.items():
+                start = time.perf_counter()
+                colour = extended.rows(y + m, y + m + h, key)[:, m:m + width, :c]
+                # the colour every output pixel's kernel reads: the strip grown by k // 2
+                support = extended.rows(y + m - half, y + m + h + half, key)[:, m - half:m + width + half, :c]
+                runs = not ((skip_empty and not np.any(support)) or converged.all())
+                feature_seconds += time.perf_counter() - start
+                if not runs:
+                    position[name] = None
+                    out[name] = np.where(converged[..., None], colour, 0).astype(np.float32)
+                    continue
+                start, network_before = time.perf_counter(), network_seconds
+                if position[name] is None:          # a new stream: its inputs from m rows above the strip's
+                    streams[name].reset()
+                    position[name], outputs[name] = y, {}
+                done = outputs[name]
+                while position[name] - 2 * m < y + h:   # its outputs so far end at frame row position - 2m
+                    e = position[name]
+                    rows = extended.rows(e, e + strip, key)
+                    network_start = time.perf_counter()
+                    step = streams[name].step(tf.constant(rows[None])).numpy()[0]
+                    network_seconds += time.perf_counter() - network_start
+                    done[e - 2 * m] = step[:, m - half:m - half + width]   # frame rows [e - 2m, e - 2m + strip)
+                    position[name] = e + strip
+                firsts = sorted(f for f in done if y - strip < f < y + h)
+                joined = np.concatenate([done[f] for f in firsts])[y - firsts[0]:y - firsts[0] + h]
+                for f in [f for f in done if f + strip <= y + strip]:   # no later strip reads them
+                    del done[f]
+                out[name] = np.where(converged[..., None], colour, joined)
+                strips_run[name] += 1
+                feature_seconds += time.perf_counter() - start - (network_seconds - network_before)
+            start = time.perf_counter()
+            albedo = extended.rows(y + m, y + m + h, "albedo")[:, m:m + width]
+            noisy = extended.rows(y + m, y + m + h, "finalInput")[:, m:m + width]
+            sink.write(y, _recombine(out, albedo, noisy, converged, factor))
+            extended.release_before(min([p for p in position.values() if p is not None] + [y + strip]))
+            feature_seconds += time.perf_counter() - start
+            bar.update(1)
+    result = {"exposure": factor, "strategy": "rows", "skipped": [name for name in keys if not strips_run[name]],
+              "tilesRun": strips_run, "tilesSkipped": {name: strips - n for name, n in strips_run.items()},
+              "convergedPixels": converged_count, "tiles": strips, "tileShape": (strip, width + 2 * m),
               "featureSeconds": feature_seconds, "networkSeconds": network_seconds}
     return (sink.arrays | result) if own_sink else result
 

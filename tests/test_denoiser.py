@@ -686,7 +686,7 @@ def test_max_memory_chooses_the_largest_tile_that_fits(tiny_model, tmp_path):
     write_buffers(f"{tmp_path}/noisy.exr", random_layers(40, 30, seed=3))
     budget = int(tiling.resident_bytes() / 2 ** 20) + 80   # about 16 MB for the window: a tile of 32
     report = denoiser.evaluate(f"{tmp_path}/noisy.exr", f"{tmp_path}/den.exr", weights,
-                               options=EvaluationOptions(max_memory_mb=budget, precision="float32"))
+                               options=EvaluationOptions(max_memory_mb=budget, precision="float32", strategy="tiles"))
     assert 16 <= report["tiling"]["tileSize"] <= 48 and report["tiling"]["tiles"] > 1 and report["peakMemoryMB"] > 0
     with pytest.raises(errors.KpcnError, match=r"--maxMemoryMB=1 is too little for .*noisy.exr"):
         denoiser.evaluate(f"{tmp_path}/noisy.exr", f"{tmp_path}/den2.exr", weights,
@@ -706,7 +706,8 @@ def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, t
     saved = json.load(open(f"{tmp_path}/out/den.json"))
     assert saved["skippedComponents"] == ["specular"] == report["skippedComponents"]
     assert set(saved["seconds"]) == {"featuresAndIO", "network", "total"}
-    assert saved["tiling"] == {"tileSize": 16, "overlap": 5, "tiles": 4, "tileInputShape": [26, 26]}
+    # a frame larger than one tile streams down its rows (strips of 8 rows of the 30 + 2 x 5 extended width)
+    assert saved["tiling"] == {"strategy": "rows", "tileSize": 16, "overlap": 5, "tiles": 3, "tileInputShape": [8, 40]}
     out = read_buffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
     assert out.shape == (24, 30) and not np.any(out.layers["specular"])
     np.testing.assert_allclose(out.layers["default"], out.layers["diffuse"], rtol=1e-6)

@@ -1,0 +1,98 @@
+"""A component network run down a frame's rows as a stream: every convolution computed once.
+
+Tiles pay for their overlap: a tile's window is the tile grown by the receptive radius m (28 px)
+on each side, so at 256-px tiles a third of the network's work is on pixels another tile also
+computes (1 - t^2 / (t + 2m)^2). A stream has no such overlap. The frame, extended by m on every
+side (kpcnlib.tiling's reflection), goes through the network a strip of s rows at a time at its
+full width. Each 5x5 convolution (halo h = 2) is VALID in the rows and SAME in the columns, and
+keeps the last 2h rows of its input from the strip before as its `tail`, so it computes each output
+row once: s input rows in, s output rows out, h rows later. The kernel application (eq. 2-3,
+model.ApplyKernel) does the same with 2 * (k // 2) rows of logits and a delay line of the noisy
+colour. A stream's outputs lag its inputs by exactly m rows.
+
+Exactness: the tails start as zeros, as if the frame began with zero rows above the stream's first
+row. That changes only the first m output rows of a stream (2 rows per convolution, k // 2 for the
+kernel), which are discarded: a stream started at extended row a gives every output row from a + m
+on equal to one untiled pass (tests/test_streaming.py). A stream that starts at the top of the
+extended frame (a = 0) thus gives the frame from its first row, as tiles do.
+
+Shapes are NHWC: strips [1, s, We, 27] in, [1, s, We - 2 (k // 2), 3] float32 out (We: the
+extended width W + 2m).
+"""
+
+from __future__ import annotations
+
+import keras
+import tensorflow as tf
+
+import model as kpcn
+from initialize import Config
+
+__all__ = ["ComponentStream"]
+
+
+class ComponentStream:
+    """One component network (model.FeedForward) and its reconstruction (model.reconstruct_component)
+    on a stream of strips of `strip` rows of an extended frame `width` pixels wide.
+
+    reset() starts a new stream; step(rows) takes the next [1, strip, width, 27] input rows and
+    returns the [1, strip, width - 2 (k // 2), 3] float32 outputs for the rows `config.receptiveRadius`
+    above them (the first of a stream's outputs are of rows before it started: discard them).
+    The step is traced once per (strip, width)."""
+
+    def __init__(self, network: keras.Model, config: Config, strip: int, width: int):
+        self.convolutions = [layer for layer in network.layers if isinstance(layer, keras.layers.Conv2D)]
+        if len(self.convolutions) != config.numLayers or any(
+                layer.kernel_size != (config.kernelSize, config.kernelSize) or layer.strides != (1, 1)
+                for layer in self.convolutions):
+            raise ValueError(f"{network.name}: not a chain of {config.numLayers} {config.kernelSize}x"
+                             f"{config.kernelSize} stride-1 convolutions")
+        self.config, self.strip, self.width = config, strip, width
+        self.halo = config.kernelSize // 2
+        self.kernel_half = config.reconPatchSize // 2
+        self.kpcn = config.model == "KPCN"
+        c = config.outputChannels
+        # the rows each stage keeps from the strip before
+        self._shapes = [(1, 2 * self.halo, width, layer.kernel.shape[2]) for layer in self.convolutions]
+        self._dtypes = [layer.compute_dtype for layer in self.convolutions]
+        if self.kpcn:
+            self._shapes += [(1, 2 * self.kernel_half, width, config.finalLayerSize),
+                             (1, config.numLayers * self.halo + 2 * self.kernel_half, width, c)]
+            self._dtypes += [self.convolutions[-1].compute_dtype, "float32"]
+        self._step = tf.function(self._step_graph)
+        self.reset()
+
+    def reset(self) -> None:
+        """A new stream: every tail zero."""
+        self.tails = tuple(tf.zeros(shape, dtype) for shape, dtype in zip(self._shapes, self._dtypes))
+
+    def step(self, rows: tf.Tensor) -> tf.Tensor:
+        out, self.tails = self._step(self.tails, rows)
+        return out
+
+    def _convolve(self, layer, tail, x):
+        """One 5x5 convolution on the rows [tail; x]: VALID in the rows (2h fewer), SAME in the
+        columns, as keras' Conv2D computes it (its compute dtype, bias, activation)."""
+        rows = tf.concat([tail, tf.cast(x, tail.dtype)], axis=1)
+        y = tf.nn.conv2d(rows, tf.cast(layer.kernel, rows.dtype), strides=1,
+                         padding=[[0, 0], [0, 0], [self.halo, self.halo], [0, 0]])
+        y = tf.nn.bias_add(y, tf.cast(layer.bias, rows.dtype))
+        return layer.activation(y), rows[:, -2 * self.halo:]
+
+    def _step_graph(self, tails, rows):
+        c = self.config.outputChannels
+        x = tf.clip_by_value(rows, -kpcn.MAX_NETWORK_INPUT, kpcn.MAX_NETWORK_INPUT)   # as FeedForward
+        new_tails = []
+        for layer, tail in zip(self.convolutions, tails):
+            x, kept = self._convolve(layer, tail, x)
+            new_tails.append(kept)
+        half = self.kernel_half
+        if not self.kpcn:
+            # DPCN: the last layer's output is the colour, cropped as crop_to_valid does
+            return tf.cast(x[:, :, half:self.width - half], tf.float32), tuple(new_tails)
+        logit_tail, colour_tail = tails[-2:]
+        logits = tf.concat([logit_tail, x], axis=1)                       # 2 half + s rows
+        colour = tf.concat([colour_tail, rows[..., :c]], axis=1)          # L h + 2 half + s rows
+        out = kpcn.ApplyKernel(logits, colour[:, :2 * half + self.strip])  # [1, s, We - 2 half, c]
+        new_tails += [logits[:, -2 * half:], colour[:, -colour_tail.shape[1]:]]
+        return out, tuple(new_tails)

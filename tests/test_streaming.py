@@ -1,0 +1,133 @@
+"""The 'rows' evaluation strategy (kpcnlib.streaming): each component network streamed down the frame
+equals one untiled pass, for any frame and strip size, with the same skipping of what a frame does
+not need as tiles."""
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+import denoiser
+import model as kpcn
+from helpers import random_layers
+from kpcnlib import tiling
+from kpcnlib.streaming import ComponentStream
+from kpcnlib.tiling import denoise_image, strip_rows
+from test_denoiser import frame_with_empty_regions, tiny_config
+
+KEYS = ("diffuse", "specular", "diffuseLinear", "specularLinear", "default")
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    config = tiny_config(tmp_path, checkpointDir=str(tmp_path / "model"))
+    model = denoiser.Trainer(config).model
+    rng = np.random.default_rng(0)
+    for v in model.weights:   # random biases too: a wrong row alignment or a missed zero shows
+        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+    return model, config
+
+
+def assert_equal_outputs(a, b, rtol=1e-5, atol=1e-6):
+    for key in KEYS:
+        assert a[key].shape == b[key].shape, key
+        np.testing.assert_allclose(a[key], b[key], rtol=rtol, atol=atol, err_msg=key)
+
+
+@pytest.mark.parametrize("size,tile", [((37, 23), 8), ((9, 41), 4), ((1, 30), 8), ((50, 7), 16), ((64, 64), 30)])
+def test_rows_equal_one_untiled_pass(tiny, size, tile):
+    model, config = tiny
+    layers = random_layers(*size, seed=5)
+    layers["depth"][0, 0] = 50.0                       # the depth scale must be the frame's
+    whole = denoise_image(model, config, layers, tile_size=1000)
+    rows = denoise_image(model, config, layers, tile_size=tile, strategy="rows")
+    assert whole["strategy"] == "tiles" and whole["tiles"] == 1
+    assert rows["strategy"] == "rows" and rows["tileShape"] == (strip_rows(config, size[1], tile),
+                                                              size[1] + 2 * config.receptiveRadius)
+    assert_equal_outputs(rows, whole)
+    assert np.all(np.isfinite(rows["default"]))
+
+
+def test_a_stream_has_no_overlap_and_lags_by_the_receptive_radius(tiny):
+    """Fed the extended frame strip by strip, a stream computes each row once and gives, m rows
+    later, what the network gives on the whole extended frame."""
+    model, config = tiny
+    m, half = config.receptiveRadius, config.reconPatchSize // 2
+    x = np.random.default_rng(1).normal(size=(1, 40, 19, config.inputChannels)).astype(np.float32)
+    network = model.diffuseNetwork
+    # the whole pass: SAME convolutions, then the kernel cropped by k // 2: row i is row i + half
+    whole = kpcn.reconstruct_component(network(x), x[..., :3], config).numpy()[0]
+    stream = ComponentStream(network, config, strip=8, width=19)
+    streamed = np.concatenate([stream.step(tf.constant(x[:, i:i + 8])).numpy()[0] for i in range(0, 40, 8)])
+    assert streamed.shape == (40, 19 - 2 * half, 3)   # row j: row j - m of the input
+    # exact from row m of the input on (the zero tails reach m rows), up to the whole pass's own
+    # bottom margin of m rows
+    np.testing.assert_allclose(streamed[2 * m:40], whole[m - half:40 - m - half], rtol=1e-5, atol=1e-6)
+    stream.reset()   # a new stream is the same stream again
+    again = np.concatenate([stream.step(tf.constant(x[:, i:i + 8])).numpy()[0] for i in range(0, 40, 8)])
+    np.testing.assert_allclose(again, streamed, rtol=1e-6, atol=1e-7)
+
+
+def test_empty_and_converged_strips_are_skipped_exactly(tiny):
+    model, config = tiny
+    layers = frame_with_empty_regions()
+    for name, value in (("default", 3.0), ("specular", 3.0), ("diffuse", 0.0)):
+        layers[name][:9] = value
+        layers[f"{name}Variance"][:9] = 0
+    layers["default"][9:] = layers["diffuse"][9:] + layers["specular"][9:]
+    kw = dict(tile_size=4, strategy="rows", converged_passthrough=True)
+    skipped = denoise_image(model, config, layers, **kw)
+    every = denoise_image(model, config, layers, **kw | dict(skip_empty=False))
+    tiles = denoise_image(model, config, layers, tile_size=8, converged_passthrough=True)
+    assert_equal_outputs(skipped, every)
+    assert_equal_outputs(skipped, tiles)
+    strip = skipped["tileShape"][0]
+    assert skipped["tilesRun"]["specular"] < every["tilesRun"]["specular"] <= skipped["tiles"]
+    # naive count: the specular strip runs when its colour over the strip grown by k // 2 is not zero
+    # and not all its pixels are converged
+    half = config.reconPatchSize // 2
+    padded = np.pad(layers["specular"], ((half, half), (0, 0), (0, 0)), mode="symmetric")
+    converged = tiling.converged_pixels(layers)
+    runs = sum(bool(np.any(padded[y:y + strip + 2 * half])) and not converged[y:y + strip].all()
+               for y in range(0, 40, strip))
+    assert skipped["tilesRun"]["specular"] == runs
+    assert skipped["convergedPixels"] == converged.sum() > 0
+
+
+def test_dpcn_and_one_component_stream_as_tiles(tmp_path):
+    for overrides in (dict(model="DPCN"), dict(decomposition="none")):
+        config = tiny_config(tmp_path, checkpointDir=str(tmp_path / "m"), **overrides)
+        model = denoiser.Trainer(config).model
+        layers = random_layers(33, 21, seed=9)
+        assert_equal_outputs(denoise_image(model, config, layers, tile_size=6, strategy="rows"),
+                             denoise_image(model, config, layers, tile_size=1000))
+
+
+def test_auto_streams_frames_larger_than_a_tile(tiny):
+    model, config = tiny
+    assert tiling.choose_strategy("auto", model, (20, 40), 32) == "rows"
+    assert tiling.choose_strategy("auto", model, (20, 30), 32) == "tiles"
+    with pytest.raises(ValueError, match="strategy must be one of"):
+        tiling.choose_strategy("columns", model, (20, 30), 32)
+
+
+def test_rows_in_mixed_bfloat16_as_tiles():
+    """Under mixed_bfloat16 the stream keeps each layer's compute dtype (its tails too): the same
+    outputs as tiles up to bfloat16's rounding (8 significant bits; see test_model's tolerance)."""
+    from initialize import Config
+    from test_model import TINY
+    reference = kpcn.Denoiser(Config.defaults(**TINY))
+    config = Config.defaults(**{**TINY, "precision": "mixed_bfloat16"})
+    mixed = kpcn.Denoiser(config)
+    layers = random_layers(30, 22, seed=3)
+    denoise_image(reference, Config.defaults(**TINY), layers, tile_size=1000)   # builds the weights
+    denoise_image(mixed, config, layers, tile_size=1000)
+    mixed.set_weights(reference.get_weights())
+    assert ComponentStream(mixed.diffuseNetwork, config, 8, 30).convolutions[0].compute_dtype == "bfloat16"
+    rows = denoise_image(mixed, config, layers, tile_size=6, strategy="rows")
+    tiles = denoise_image(mixed, config, layers, tile_size=1000)
+    exact = denoise_image(reference, Config.defaults(**TINY), layers, tile_size=1000)
+    for key in ("diffuse", "specular", "default"):
+        error = np.abs(rows[key] - tiles[key])
+        assert error.mean() < 0.015 * np.abs(tiles[key]).mean(), key
+        assert np.percentile(error, 99) < 0.02 * np.abs(tiles[key]).max(), key
+    assert np.abs(rows["default"] - exact["default"]).max() > 0   # it did compute in bfloat16
