@@ -379,14 +379,17 @@ def choose_strategy(strategy: str, denoiser, shape: tuple[int, int], tile_size: 
     return strategy
 
 
-def strip_rows(config: Config, width: int, tile_size: int) -> int:
-    """The rows of a stream's strip for a frame `width` pixels wide: the strip of the extended
+def strip_rows(config: Config, shape: tuple[int, int], tile_size: int) -> int:
+    """The rows of a stream's strip for a frame of `shape` (H, W): at most the strip of the extended
     width whose convolution input (strip + 2 halo rows) is about the window of a tile of
-    `tile_size` ((t + 2m)^2 pixels), so --tileSize and --maxMemoryMB bound its memory alike;
-    a multiple of 8, at least 8."""
+    `tile_size` ((t + 2m)^2 pixels), so --tileSize and --maxMemoryMB bound its memory alike, and at
+    least 8; of those, the one that needs the fewest steps for the H + 2m rows a stream computes
+    and, for that many steps, the fewest rows past them (the last step's rows beyond are waste)."""
+    height, width = shape
     m, halo = config.receptiveRadius, config.kernelSize // 2
-    rows = (tile_size + 2 * m) ** 2 // (width + 2 * m) - 2 * halo
-    return max(8, rows // 8 * 8)
+    largest = max(8, (tile_size + 2 * m) ** 2 // (width + 2 * m) - 2 * halo)
+    steps = math.ceil((height + 2 * m) / largest)
+    return max(8, math.ceil((height + 2 * m) / steps))
 
 
 class _ExtendedRows:
@@ -448,7 +451,7 @@ def _denoise_rows(denoiser, config: Config, source: BandSource, factor: float, t
     above its next strip that runs (the m rows a new stream needs, as a tile's margin)."""
     height, width = source.shape
     m, half, c = config.receptiveRadius, config.reconPatchSize // 2, config.outputChannels
-    strip = strip_rows(config, width, tile_size)
+    strip = strip_rows(config, (height, width), tile_size)
     own_sink = sink is None
     sink = ArraySink(height, width, c) if own_sink else sink
     extended = _ExtendedRows(source, config, strip, image_depth_scale(source), converged_passthrough)

@@ -706,8 +706,8 @@ def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, t
     saved = json.load(open(f"{tmp_path}/out/den.json"))
     assert saved["skippedComponents"] == ["specular"] == report["skippedComponents"]
     assert set(saved["seconds"]) == {"featuresAndIO", "network", "total"}
-    # a frame larger than one tile streams down its rows (strips of 8 rows of the 30 + 2 x 5 extended width)
-    assert saved["tiling"] == {"strategy": "rows", "tileSize": 16, "overlap": 5, "tiles": 3, "tileInputShape": [8, 40]}
+    # a frame larger than one tile streams down its rows (strips of 12 rows of the 30 + 2 x 5 extended width: 34 rows in 3 steps)
+    assert saved["tiling"] == {"strategy": "rows", "tileSize": 16, "overlap": 5, "tiles": 2, "tileInputShape": [12, 40]}
     out = read_buffers(f"{tmp_path}/out/den.exr", required=("default", "diffuse", "specular"))
     assert out.shape == (24, 30) and not np.any(out.layers["specular"])
     np.testing.assert_allclose(out.layers["default"], out.layers["diffuse"], rtol=1e-6)

@@ -41,7 +41,7 @@ def test_rows_equal_one_untiled_pass(tiny, size, tile):
     whole = denoise_image(model, config, layers, tile_size=1000)
     rows = denoise_image(model, config, layers, tile_size=tile, strategy="rows")
     assert whole["strategy"] == "tiles" and whole["tiles"] == 1
-    assert rows["strategy"] == "rows" and rows["tileShape"] == (strip_rows(config, size[1], tile),
+    assert rows["strategy"] == "rows" and rows["tileShape"] == (strip_rows(config, size, tile),
                                                               size[1] + 2 * config.receptiveRadius)
     assert_equal_outputs(rows, whole)
     assert np.all(np.isfinite(rows["default"]))
@@ -100,6 +100,18 @@ def test_dpcn_and_one_component_stream_as_tiles(tmp_path):
         layers = random_layers(33, 21, seed=9)
         assert_equal_outputs(denoise_image(model, config, layers, tile_size=6, strategy="rows"),
                              denoise_image(model, config, layers, tile_size=1000))
+
+
+def test_strips_bounded_by_the_tile_and_sized_to_the_frame(tiny):
+    _, config = tiny
+    m = config.receptiveRadius
+    for shape, tile in [((1224, 1632), 256), ((512, 768), 256), ((37, 23), 8), ((5000, 300), 64), ((3, 4000), 16)]:
+        strip = strip_rows(config, shape, tile)
+        largest = max(8, (tile + 2 * m) ** 2 // (shape[1] + 2 * m) - 2 * (config.kernelSize // 2))
+        steps = -(-(shape[0] + 2 * m) // strip)
+        assert 8 <= strip and (strip <= largest or strip == 8), (shape, tile)
+        assert steps == -(-(shape[0] + 2 * m) // largest) or strip == 8      # no more steps than needed
+        assert steps * strip - (shape[0] + 2 * m) < steps or strip == 8      # under a row of waste a step
 
 
 def test_auto_streams_frames_larger_than_a_tile(tiny):
