@@ -59,6 +59,8 @@ class ComponentStream:
             self._shapes += [(1, 2 * self.kernel_half, width, config.finalLayerSize),
                              (1, config.numLayers * self.halo + 2 * self.kernel_half, width, c)]
             self._dtypes += [self.convolutions[-1].compute_dtype, "float32"]
+        # eager at its first step, traced from the second (tiling.TracedFromTheSecondCall's reason)
+        self._steps = 0
         self._step = tf.function(self._step_graph)
         self.reset()
 
@@ -67,7 +69,8 @@ class ComponentStream:
         self.tails = tuple(tf.zeros(shape, dtype) for shape, dtype in zip(self._shapes, self._dtypes))
 
     def step(self, rows: tf.Tensor) -> tf.Tensor:
-        out, self.tails = self._step(self.tails, rows)
+        self._steps += 1
+        out, self.tails = (self._step_graph if self._steps == 1 else self._step)(self.tails, rows)
         return out
 
     def _convolve(self, layer, tail, x):

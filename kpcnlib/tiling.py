@@ -33,7 +33,7 @@ from kpcnlib.streaming import ComponentStream
 __all__ = ["EXPOSURES", "WINDOW_BYTES_PER_PIXEL", "TILE_OVERHEAD_BYTES", "resident_bytes", "tile_for_memory",
            "EvaluationOptions", "BandSink", "ArraySink", "FileSink", "PREVIEW_PIXELS", "reflect_index",
            "converged_pixels", "passthrough_applies", "image_depth_scale", "exposure_factor", "denoise_image",
-           "STRATEGIES", "choose_strategy", "strip_rows"]
+           "STRATEGIES", "choose_strategy", "strip_rows", "TracedFromTheSecondCall"]
 
 EXPOSURES = ("auto", "none")
 STRATEGIES = ("auto", "rows", "tiles")
@@ -456,8 +456,7 @@ def _denoise_rows(denoiser, config: Config, source: BandSource, factor: float, t
     sink = ArraySink(height, width, c) if own_sink else sink
     extended = _ExtendedRows(source, config, strip, image_depth_scale(source), converged_passthrough)
     keys = {"diffuse": "diffInput", "specular": "specInput"}
-    streams = {name: ComponentStream(getattr(denoiser, f"{name}Network"), config, strip, width + 2 * m)
-               for name in keys}
+    streams = {name: _stream(getattr(denoiser, f"{name}Network"), config, strip, width + 2 * m) for name in keys}
     skip_empty = skip_empty and config.model == "KPCN"
     # per component: the extended row its stream reads next (None: no stream running) and its
     # outputs so far, {first frame row: strip x W x c}
@@ -532,12 +531,39 @@ def _tile_function(network, config: Config):
     if settings not in functions:
         network_ref = weakref.ref(network)
 
-        @tf.function(reduce_retracing=True)
         def run(window):
             colour = window[..., :config.outputChannels]
             return kpcn.reconstruct_component(network_ref()(window, training=False), colour, config)
-        functions[settings] = run
+        functions[settings] = TracedFromTheSecondCall(run, reduce_retracing=True)
     return functions[settings]
+
+
+def _stream(network, config: Config, strip: int, width: int) -> ComponentStream:
+    """The network's ComponentStream for strips of `strip` x `width` (kept with the traced tile
+    functions, so a batch of frames of one size traces its step once)."""
+    settings = ("stream", config.model, config.reconPatchSize, config.outputChannels, strip, width)
+    functions = TILE_FUNCTIONS.setdefault(network, {})
+    if settings not in functions:
+        functions[settings] = ComponentStream(network, config, strip, width)
+    return functions[settings]
+
+
+class TracedFromTheSecondCall:
+    """A function run eagerly on its first call and through its tf.function from the second on.
+
+    Tracing both networks costs more than a 256^2 frame's whole computation on a fast CPU (1.2 s a
+    component measured here, against ~0.25 s of convolutions on AMX), and eager execution gives
+    the same values with the same kernels. A traced graph is faster per call (the convolution, bias
+    and ReLU fused), so a frame of several windows, or a batch of frames, traces it once, at its
+    second call."""
+
+    def __init__(self, function, **tf_function_options):
+        self.eager, self.traced = function, tf.function(function, **tf_function_options)
+        self.calls = 0
+
+    def __call__(self, *arguments):
+        self.calls += 1
+        return (self.eager if self.calls == 1 else self.traced)(*arguments)
 
 
 def _component_function(denoiser, name: str, config: Config):

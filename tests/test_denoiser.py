@@ -593,7 +593,12 @@ def test_a_model_no_longer_used_is_freed_with_its_traced_functions(tmp_path):
     first = denoise_image(model, config, layers)["default"]
     # the second call reuses the traced functions (equal up to oneDNN's threaded summation order)
     np.testing.assert_allclose(denoise_image(model, config, layers)["default"], first, rtol=1e-5, atol=1e-6)
+    # and so does a stream (its step kept beside them)
+    for _ in range(2):
+        np.testing.assert_allclose(denoise_image(model, config, layers, tile_size=4, strategy="rows")["default"],
+                                   first, rtol=1e-5, atol=1e-6)
     assert model.diffuseNetwork in TILE_FUNCTIONS
+    gc.collect()   # other tests' models no longer used, so that only this one's entries go below
     network, before = weakref.ref(model.diffuseNetwork), len(TILE_FUNCTIONS)
     del model
     gc.collect()
