@@ -28,7 +28,25 @@ import tensorflow as tf
 import model as kpcn
 from initialize import Config
 
-__all__ = ["ComponentStream"]
+__all__ = ["ComponentStream", "TracedFromTheSecondCall"]
+
+
+class TracedFromTheSecondCall:
+    """A function run eagerly on its first call and through its tf.function from the second on.
+
+    Tracing both networks costs more than a 256^2 frame's whole computation on a fast CPU (1.2 s a
+    component measured here, against ~0.25 s of convolutions on AMX), and eager execution gives
+    the same values with the same kernels. A traced graph is faster per call (the convolution, bias
+    and ReLU fused), so a frame of several windows, or a batch of frames, traces it once, at its
+    second call."""
+
+    def __init__(self, function, **tf_function_options):
+        self.eager, self.traced = function, tf.function(function, **tf_function_options)
+        self.calls = 0
+
+    def __call__(self, *arguments):
+        self.calls += 1
+        return (self.eager if self.calls == 1 else self.traced)(*arguments)
 
 
 class ComponentStream:
@@ -59,9 +77,7 @@ class ComponentStream:
             self._shapes += [(1, 2 * self.kernel_half, width, config.finalLayerSize),
                              (1, config.numLayers * self.halo + 2 * self.kernel_half, width, c)]
             self._dtypes += [self.convolutions[-1].compute_dtype, "float32"]
-        # eager at its first step, traced from the second (tiling.TracedFromTheSecondCall's reason)
-        self._steps = 0
-        self._step = tf.function(self._step_graph)
+        self._step = TracedFromTheSecondCall(self._step_graph)
         self.reset()
 
     def reset(self) -> None:
@@ -69,8 +85,7 @@ class ComponentStream:
         self.tails = tuple(tf.zeros(shape, dtype) for shape, dtype in zip(self._shapes, self._dtypes))
 
     def step(self, rows: tf.Tensor) -> tf.Tensor:
-        self._steps += 1
-        out, self.tails = (self._step_graph if self._steps == 1 else self._step)(self.tails, rows)
+        out, self.tails = self._step(self.tails, rows)
         return out
 
     def _convolve(self, layer, tail, x):

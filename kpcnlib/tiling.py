@@ -28,7 +28,7 @@ from kpcnlib.export import ExportedDenoiser
 from kpcnlib.exposure import ExposedSource, exposure_of
 from kpcnlib.exr import REQUIRED_NOISY_LAYERS
 from kpcnlib.numeric import to_float32
-from kpcnlib.streaming import ComponentStream
+from kpcnlib.streaming import ComponentStream, TracedFromTheSecondCall
 
 __all__ = ["EXPOSURES", "WINDOW_BYTES_PER_PIXEL", "TILE_OVERHEAD_BYTES", "resident_bytes", "tile_for_memory",
            "EvaluationOptions", "BandSink", "ArraySink", "FileSink", "PREVIEW_PIXELS", "reflect_index",
@@ -414,11 +414,7 @@ class _ExtendedRows:
         top = int(rows.min())
         band = self.source.rows(top, int(rows.max()) + 1)
         local = rows - top
-        names = REQUIRED_NOISY_LAYERS + (("defaultVariance",) if "defaultVariance" in band else ())
-        window = {name: band[name][np.ix_(local, self.cols)] for name in names}
-        features = utilities.make_network_inputs(window, self.config.specularVarianceMode,
-                                                 depth_scale=self.depth_scale,
-                                                 decomposition=self.config.decomposition)
+        features = _tile_features(band, local, self.cols, self.depth_scale, self.config)
         out = {key: features[key][1:, 1:] for key in ("diffInput", "specInput", "albedo", "finalInput")}
         out["converged"] = (converged_pixels({k_: v[local[1:]] for k_, v in band.items()})[:, self.cols[1:]]
                             if self.converged_passthrough else np.zeros(out["albedo"].shape[:2], bool))
@@ -476,9 +472,9 @@ def _denoise_rows(denoiser, config: Config, source: BandSource, factor: float, t
             feature_seconds += time.perf_counter() - start
             for name, key in keys.items():
                 start = time.perf_counter()
-                colour = extended.rows(y + m, y + m + h, key)[:, m:m + width, :c]
                 # the colour every output pixel's kernel reads: the strip grown by k // 2
                 support = extended.rows(y + m - half, y + m + h + half, key)[:, m - half:m + width + half, :c]
+                colour = support[half:half + h, half:half + width]
                 runs = not ((skip_empty and not np.any(support)) or converged.all())
                 feature_seconds += time.perf_counter() - start
                 if not runs:
@@ -546,24 +542,6 @@ def _stream(network, config: Config, strip: int, width: int) -> ComponentStream:
     if settings not in functions:
         functions[settings] = ComponentStream(network, config, strip, width)
     return functions[settings]
-
-
-class TracedFromTheSecondCall:
-    """A function run eagerly on its first call and through its tf.function from the second on.
-
-    Tracing both networks costs more than a 256^2 frame's whole computation on a fast CPU (1.2 s a
-    component measured here, against ~0.25 s of convolutions on AMX), and eager execution gives
-    the same values with the same kernels. A traced graph is faster per call (the convolution, bias
-    and ReLU fused), so a frame of several windows, or a batch of frames, traces it once, at its
-    second call."""
-
-    def __init__(self, function, **tf_function_options):
-        self.eager, self.traced = function, tf.function(function, **tf_function_options)
-        self.calls = 0
-
-    def __call__(self, *arguments):
-        self.calls += 1
-        return (self.eager if self.calls == 1 else self.traced)(*arguments)
 
 
 def _component_function(denoiser, name: str, config: Config):
