@@ -28,12 +28,13 @@ native: $(STAMP)
 test: $(STAMP) llvm native
 	$(PY) -m pytest -q tests
 
-# The network's speed, the renderer's, and the evaluate command against the bare two-network stack
-# (issue 31's ratios, medians of 3, with where the time goes).
+# The network's speed, the renderer's, the evaluate command against the bare two-network stack and
+# training against the bare forward + backward (issue 31's ratios, medians of 3, with where the time goes).
 benchmark: $(STAMP) llvm native
 	$(PY) benchmarks/benchmark_network.py
 	$(PY) benchmarks/benchmark_renderer.py
 	$(PY) benchmarks/benchmark_evaluation.py --sections=0,1
+	$(PY) benchmarks/benchmark_training.py --steps=20 --evalTiles=none
 
 benchmark-renderer: $(STAMP) llvm
 	$(PY) benchmarks/benchmark_renderer.py

@@ -3,13 +3,17 @@
 Training: the full KPCN (two 9-layer networks, k = 21, 65x65 patches, batch 5) in the precision
 given, fed by the real pipeline (GZIP TFRecords -> parse -> shuffle -> batch -> prefetch) made from
 synthetic buffer files; prints patches/s through both networks per phase and the share of time
-spent waiting for data. Target (issue 5, 2-core CPU, mixed_bfloat16): >= 7 patches/s.
+spent waiting for data. Target (issue 5, 2-core CPU, mixed_bfloat16): >= 7 patches/s. Beside it,
+the bare forward + backward of the two networks on the same batch (their convolution stacks on one
+constant batch of network inputs, the gradient of a sum of their outputs, no kernel application,
+loss, optimiser or data): training's patches/s over the bare figure is issue 31's training ratio
+(target >= 0.9).
 
 Evaluation: denoise_image on a synthetic image at the default tile size; prints seconds and the
 peak resident memory of the process (target: < 4 GB for any image size; tiles bound it).
 
-Usage: python benchmarks/benchmark_training.py [--steps=40] [--precision=mixed_bfloat16] [--evalSize=1024]
-       [--evalTiles=256,512]
+Usage: python benchmarks/benchmark_training.py [--steps=40] [--precision=auto] [--evalSize=1024]
+       [--evalTiles=256,512]   (--evalTiles=none: no evaluation figure)
 """
 
 import os
@@ -24,10 +28,14 @@ if __name__ == "__main__":   # a script: the repository on the path, TensorFlow'
 
     initialize.quiet_start(sys.argv)
 
+import numpy as np  # noqa: E402
+import tensorflow as tf  # noqa: E402
+
 import denoiser  # noqa: E402
 import model as kpcn  # noqa: E402
 import utilities  # noqa: E402
-from initialize import Command, Config  # noqa: E402
+from benchmarks.benchmark_network import cpu_model  # noqa: E402
+from initialize import Command, Config, resolve_precision  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from reports.stability import synthetic_frame  # noqa: E402
 
@@ -42,15 +50,45 @@ def peak_rss_gb() -> float:
 
 COMMAND = Command("python benchmarks/benchmark_training.py", __doc__)
 COMMAND.flag("integer", "steps", 40, "Measured steps per phase (after 5 warm-up steps).", lower_bound=1)
-COMMAND.flag("enum", "precision", "mixed_bfloat16", ["float32", "mixed_bfloat16"], "Keras dtype policy.")
+COMMAND.flag("enum", "precision", "auto", ["auto", "float32", "mixed_bfloat16"],
+             "Keras dtype policy (auto: what this CPU runs fast, initialize.resolve_precision).")
 COMMAND.flag("integer", "evalSize", 1024, "Side of the evaluated image.", lower_bound=1)
 COMMAND.flag("list", "evalTiles", ["256", "512"], "Tile sizes of the evaluation figures (one process each).")
 COMMAND.flag("integer", "evalTile", 256, "Internal: the tile size of an --evalOnly run.", lower_bound=1)
 COMMAND.flag("boolean", "evalOnly", False, "Internal: only the evaluation figure, in this process.")
 
+def bare_forward_backward_seconds(model, config: Config, steps: int, repeats: int = 3) -> float:
+    """Seconds per step of the two networks' forward and backward passes alone: each FeedForward
+    network on one constant batch of patch inputs [trainBatchSize, 65, 65, inputChannels] (the
+    training patch), the gradient of the sum of its output with respect to its weights. What a
+    training step cannot go below on this machine; the median of `repeats` runs of `steps`."""
+    patch = config.patchSize
+    x = tf.random.uniform([config.trainBatchSize, patch, patch, config.inputChannels])
+    networks = (model.diffuseNetwork, model.specularNetwork)
+
+    @tf.function
+    def step(x):
+        norms = []
+        for network in networks:
+            with tf.GradientTape() as tape:
+                total = tf.reduce_sum(tf.cast(network(x, training=True), tf.float32))
+            norms.append(tf.linalg.global_norm(tape.gradient(total, network.trainable_variables)))
+        return norms
+
+    [n.numpy() for n in step(x)]   # trace
+    runs = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            [n.numpy() for n in step(x)]
+        runs.append((time.perf_counter() - start) / steps)
+    return float(np.median(runs))
+
+
 def main(command: Command, arguments: list[str]) -> int:
     if command.evalOnly:
         return evaluate_only(command)
+    print(f"CPU: {cpu_model()}; precision {command.precision} -> {resolve_precision(command.precision)}")
 
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(4):
@@ -69,7 +107,10 @@ def main(command: Command, arguments: list[str]) -> int:
         trainer = denoiser.Trainer(config)
         dataset, _ = utilities.InputExr(config.outputDir, config, shuffleBuffer=config.shuffleBuffer)
         print(f"training, full KPCN ({trainer.model.count_params():,} parameters), batch "
-              f"{config.trainBatchSize}, {config.precision}, {trainer.replicas} replica(s)")
+              f"{config.trainBatchSize}, {trainer.model.precision}, {trainer.replicas} replica(s)")
+        bare = bare_forward_backward_seconds(trainer.model, config, max(3, steps // 4))
+        print(f"  bare forward + backward of the two networks on the same batch: {bare * 1000:.0f} ms/step "
+              f"({config.trainBatchSize / bare:.2f} patches/s; median of 3)")
         for phase in ("phase 1 (each network on its loss)", "phase 2 (joint fine-tuning)"):
             trainer.train(dataset, progress=False, stop_after_steps=warm)
             summary = trainer.train(dataset, progress=False, stop_after_steps=steps + 1)
@@ -78,10 +119,11 @@ def main(command: Command, arguments: list[str]) -> int:
             print(f"  {phase}: {steps * config.trainBatchSize / seconds:.2f} patches/s "
                   f"({seconds / steps * 1000:.0f} ms/step), waiting for data "
                   f"{100 * summary['dataWaitSeconds'] / seconds:.1f}% of the time (target >= 7 patches/s; "
-                  f"filling the shuffle buffer first took {summary['dataStartSeconds']:.1f} s)")
+                  f"filling the shuffle buffer first took {summary['dataStartSeconds']:.1f} s); "
+                  f"{bare / (seconds / steps):.2f}x the bare forward + backward's patches/s (target >= 0.9)")
 
     # Evaluation in fresh processes, so the peak memory is that of evaluation alone.
-    for tile in command.evalTiles:
+    for tile in [t for t in command.evalTiles if t != "none"]:
         result = subprocess.run([sys.executable, __file__, "--evalOnly", f"--evalSize={command.evalSize}",
                                  f"--evalTile={tile}", f"--precision={command.precision}"],
                                 capture_output=True, text=True)
