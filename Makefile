@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -133,6 +133,30 @@ train-dpcn: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records2 --validationDir=data/val_records2 \
 		--checkpointDir=runs/dpcn $(DPCN_FLAGS) --maxTrainSeconds=$(TRAIN_SECONDS)
 	$(PY) -m reports.ship --checkpointDir=runs/dpcn --validationDir=data/val_records2 --name=dpcn --note="$(NOTE)"
+
+# --- The third dataset (issues 27 and 28): random scenes (renderer/random_scenes.py) at every sample
+# count from 1 (the families' data is the second dataset's, 4-64 spp, 256x256). 128x128 random
+# frames keep a variant at about a minute on the 2-core CPU, so the 400 variants are some 7 h
+# (resumable: the same command renders what is missing; run it over several sessions, or shard it
+# with --shard/--numShards). Random variants 0-399 train, 900-923 validate (the frames that decide
+# shipping), 1000-1007 are the held-out set's: none is another's. Each 128^2 frame gives
+# RANDOM_PATCHES patches (a 65^2 patch covers a quarter of it; 400 would repeat the same pixels).
+RANDOM_SPP := 1,2,4,8,16,32,64
+RANDOM_VARIANTS ?= 400
+RANDOM_PATCHES := 24
+RANDOM_FLAGS := --families=random --spp=$(RANDOM_SPP) --referenceSpp=4096 --width=128 --height=128
+train-data-3: $(STAMP) llvm
+	$(PY) -m renderer dataset --outputDir=data/train3 $(RANDOM_FLAGS) --variants=$(RANDOM_VARIANTS) --firstVariant=0
+
+val-data-3: $(STAMP) llvm
+	$(PY) -m renderer dataset --outputDir=data/val3 $(RANDOM_FLAGS) --variants=24 --firstVariant=900
+
+# Records in format kpcn-patches/2 (linear radiance: --exposureAugmentation exposes each patch).
+records-3: $(STAMP) train-data-3 val-data-3
+	$(PY) denoiser.py --mode=data --inputDir=data/train3/input --gtDir=data/train3/gt --outputDir=data/records3 \
+		--numPatchSamples=$(RANDOM_PATCHES)
+	$(PY) denoiser.py --mode=data --inputDir=data/val3/input --gtDir=data/val3/gt --outputDir=data/val_records3 \
+		--numPatchSamples=8
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
 # and the exposure report (--exposure=auto against none at stops -6, -3, 0, +3, +6).
