@@ -10,7 +10,8 @@ r"""Training and whole-image evaluation (the release's denoiser.py).
 
 Training follows the paper: phase 1 trains the diffuse and specular networks each on its own loss
 (two Adam optimisers, `learningRate` and `specularLearningRate`), phase 2 fine-tunes both on the loss of the final image
-(eq. 4) at `fineTuneLearningRate`. The run folder holds the resolved config (config.json), the
+(eq. 4) at `fineTuneLearningRate`; beyond the paper, `learningRateSchedule`, `warmupSteps` and
+`clipGradientNorm` (learning_rate). The run folder holds the resolved config (config.json), the
 checkpoints (tf.train.CheckpointManager: weights, optimiser states, step, training seconds),
 TensorBoard logs (logs/) and, at the end, the exported model (model.weights.h5 +
 model.config.json), which evaluation rebuilds the model from.
@@ -72,6 +73,22 @@ def config_path_for_weights(weights: str) -> str:
 # Training
 # ================================================================================================
 
+def learning_rate(rate: float, steps: int, warmup: int = 0, schedule: str = "constant"):
+    """The learning rate of one phase of `steps` steps, as its Adam optimiser takes it (a function
+    of the optimiser's own step count, which starts at 0 with the phase).
+
+    constant without warm-up: `rate` itself (the paper's recipe; a float, as the runs before these
+    flags had). Otherwise Keras's CosineDecay: rate * n / warmup for the first `warmup` steps, then
+    constant: `rate` (alpha = 1), or cosine: rate * (1 + cos(pi * (n - warmup) / (steps - warmup))) / 2
+    for n = warmup ... steps - 1 (alpha = 0; it would reach 0 one step after the phase)."""
+    if schedule == "constant" and warmup == 0:
+        return rate
+    return keras.optimizers.schedules.CosineDecay(
+        initial_learning_rate=0.0 if warmup else rate, decay_steps=max(1, steps - warmup),
+        alpha=1.0 if schedule == "constant" else 0.0,
+        warmup_target=rate if warmup else None, warmup_steps=warmup)
+
+
 class Trainer:
     """The paper's two-phase schedule over a tf.data stream of patch batches, resumable.
 
@@ -94,10 +111,17 @@ class Trainer:
             self.diffuse_vars = self.model.diffuseNetwork.trainable_variables
             self.specular_vars = self.model.specularNetwork.trainable_variables
             self.all_vars = self.diffuse_vars + self.specular_vars
-            self.diffuse_optimizer = keras.optimizers.Adam(config.learningRate, name="diffuse_adam")
-            self.specular_optimizer = keras.optimizers.Adam(config.specularLearningRate or config.learningRate,
-                                                            name="specular_adam")
-            self.fine_tune_optimizer = keras.optimizers.Adam(config.fineTuneLearningRate, name="fine_tune_adam")
+            clip = config.clipGradientNorm or None
+            phase_1, phase_2 = config.numIterations, config.fineTuneIterations
+            self.diffuse_optimizer = keras.optimizers.Adam(
+                learning_rate(config.learningRate, phase_1, config.warmupSteps, config.learningRateSchedule),
+                global_clipnorm=clip, name="diffuse_adam")
+            self.specular_optimizer = keras.optimizers.Adam(
+                learning_rate(config.specularLearningRate or config.learningRate, phase_1, config.warmupSteps,
+                              config.learningRateSchedule), global_clipnorm=clip, name="specular_adam")
+            self.fine_tune_optimizer = keras.optimizers.Adam(
+                learning_rate(config.fineTuneLearningRate, phase_2, 0, config.learningRateSchedule),
+                global_clipnorm=clip, name="fine_tune_adam")
             # Built now, so a checkpoint restores their slots instead of deferring them.
             self.diffuse_optimizer.build(self.diffuse_vars)
             self.specular_optimizer.build(self.specular_vars)

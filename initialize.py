@@ -258,6 +258,12 @@ _define("float", "learningRate", 1e-5, "Adam learning rate of the diffuse networ
         "unless --specularLearningRate is set).")
 _define("float", "specularLearningRate", 0.0, "Adam learning rate of the specular network; 0: --learningRate.")
 _define("float", "fineTuneLearningRate", 1e-6, "Adam learning rate of the joint fine-tuning.")
+_define("enum", "learningRateSchedule", "constant", ["constant", "cosine"], "Learning rate over each phase: "
+        "constant (the paper's), or cosine: after the warm-up, from the phase's rate down to 0 at its last step "
+        "(denoiser.learning_rate).")
+_define("integer", "warmupSteps", 0, "Phase 1: the learning rates rise linearly from 0 over this many steps.")
+_define("float", "clipGradientNorm", 0.0, "Clip each optimiser's gradient to this global norm (phase 1: each "
+        "network's, phase 2: both networks' together); 0: no clipping.")
 _define("integer", "trainBatchSize", 5, "Patches per training step.")
 _define("integer", "seed", 0, "Seed of patch sampling, shuffling and weight initialisation.")
 
@@ -355,6 +361,9 @@ class Config:
     learningRate: float
     specularLearningRate: float
     fineTuneLearningRate: float
+    learningRateSchedule: str
+    warmupSteps: int
+    clipGradientNorm: float
     trainBatchSize: int
     seed: int
     framesPerShard: int
@@ -399,6 +408,8 @@ class Config:
             problems.append("--numIterations, --fineTuneIterations and --maxTrainSeconds must not be negative")
         if self.learningRate <= 0 or self.fineTuneLearningRate <= 0 or self.specularLearningRate < 0:
             problems.append("learning rates must be positive (--specularLearningRate 0: --learningRate)")
+        if self.warmupSteps < 0 or self.clipGradientNorm < 0:
+            problems.append("--warmupSteps and --clipGradientNorm must not be negative")
         if problems:
             raise ConfigError("; ".join(problems))
 

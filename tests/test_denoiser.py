@@ -452,6 +452,59 @@ def test_each_network_trains_at_its_own_learning_rate_and_on_its_own(records):
         == pytest.approx(records.learningRate)
 
 
+@pytest.mark.parametrize("schedule,warmup", [("constant", 3), ("cosine", 0), ("cosine", 3)])
+def test_learning_rate_schedules_follow_their_formulas(schedule, warmup):
+    """denoiser.learning_rate against its docstring's formula, step by step over a 10-step phase."""
+    rate, steps = 2e-4, 10
+    lr = denoiser.learning_rate(rate, steps, warmup, schedule)
+    for n in range(steps):
+        if n < warmup:
+            expected = rate * n / warmup
+        elif schedule == "constant":
+            expected = rate
+        else:
+            expected = rate * (1 + np.cos(np.pi * (n - warmup) / (steps - warmup))) / 2
+        assert float(lr(n)) == pytest.approx(expected, rel=1e-5, abs=1e-12), n
+    assert denoiser.learning_rate(rate, steps) == rate   # the paper's: a plain float, as before
+
+
+def test_a_resumed_run_continues_its_schedule(records):
+    """The optimisers' rates follow the schedule of their own step counts, which checkpoints keep:
+    after 3 steps of a run killed and resumed, the rate is the schedule's at step 3, and phase 2
+    starts its own schedule at step 0."""
+    config = records.replace(numIterations=6, fineTuneIterations=3, learningRateSchedule="cosine",
+                             warmupSteps=2, checkpointEvery=3)
+    denoiser.train(config, progress=False, stop_after_steps=3)
+    resumed = denoiser.Trainer(config)
+    resumed.restore()
+    assert int(resumed.step.numpy()) == 3
+    expected = denoiser.learning_rate(config.learningRate, 6, 2, "cosine")
+    assert float(resumed.diffuse_optimizer.learning_rate) == pytest.approx(float(expected(3)), rel=1e-6)
+    assert float(resumed.specular_optimizer.learning_rate) == pytest.approx(float(expected(3)), rel=1e-6)
+    assert float(resumed.fine_tune_optimizer.learning_rate) == pytest.approx(config.fineTuneLearningRate)
+
+
+def test_gradient_clipping_reaches_the_update(records):
+    """--clipGradientNorm: with the global norm clipped to 1e-9, far below Adam's epsilon (1e-7), the
+    first step moves the weights ~100x less than without (Adam's first step is lr * g / (|g| + eps):
+    unclipped about lr, clipped about lr * |g| / eps); both networks in phase 1, both in phase 2."""
+    dataset, _ = U.InputExr(records.outputDir, records, training=True, shuffleBuffer=records.shuffleBuffer)
+    batch = next(iter(dataset))
+    moved = {}
+    for clip in (0.0, 1e-9):
+        for phase in (1, 2):
+            trainer = denoiser.Trainer(records.replace(clipGradientNorm=clip))
+            before = [w.numpy() for w in trainer.all_vars]
+            (trainer._component_step if phase == 1 else trainer._fine_tune_step)(batch)
+            change = [np.abs(w.numpy() - b).max() for w, b in zip(trainer.all_vars, before)]
+            n = len(trainer.diffuse_vars)
+            moved[clip, phase] = (max(change[:n]), max(change[n:]))
+    for phase in (1, 2):
+        for network in (0, 1):
+            assert moved[0.0, phase][network] > 0.5 * records.learningRate * (1 if phase == 1 else 0.1)
+            assert moved[1e-9, phase][network] < 0.05 * moved[0.0, phase][network]
+
+
 def test_validation_measures_each_network_against_its_noisy_input(records):
     trainer = denoiser.Trainer(records)
     validation, _ = U.InputExr(records.outputDir, records, training=False)
