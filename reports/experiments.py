@@ -1,12 +1,20 @@
 """Experiments: named configurations of the real training code, trained at an equal budget.
 
     python -m reports.experiments [--configs=base,dpcn] [--steps=1000] [--maxSeconds=3600]
+    python -m reports.experiments --configs=base,batch-16,cosine --secondsPerConfig=3600 --seeds=0,1
     python -m reports.experiments --reportOnly        (tables and plots from the runs so far)
 
 Each configuration is the base (the denoiser's defaults) plus overrides of its flags. Every one is
 trained with phase 1 of the schedule only (each network on its own loss) for the same number of
 steps, from the same seeds, on records of the same frames, and validated on the same patches every
-`validationEvery` steps. A configuration that changes how records are made (the specular variance
+`validationEvery` steps. With --secondsPerConfig the budget is wall-clock time instead (issue 28:
+a batch of 16 costs more per step than one of 5): each run's steps are its seconds over its
+seconds per step, measured once on a few steps of a throw-away copy and kept in the run's
+budget.json (so a resumed run, on any CPU, keeps its steps, and a learning-rate schedule its
+horizon). --seeds trains each configuration once per seed (weight initialisation and batch order;
+the records are the same): run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the
+others, and results.md gives each configuration's mean and the spread of its seeds, the noise
+floor of every difference. A configuration that changes how records are made (the specular variance
 mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
 beside the others (data/records-<name>). Runs live in runsDir/<name> and resume like any training
 run; a complete one is not redone. Writes into --output:
@@ -68,6 +76,15 @@ CONFIGURATIONS: dict[str, tuple[str, dict]] = {
     "kernel-5": ("claim: the kernel size (k = 5)", {"reconPatchSize": 5}),
     "no-decomposition": ("claim: the diffuse/specular decomposition and albedo demodulation help",
                          {"decomposition": "none"}),
+    # issue 28's recipe, compared at equal wall-clock time (--secondsPerConfig)
+    "batch-16": ("recipe: batches of 16 patches (the paper's 5 in the base)", {"trainBatchSize": 16}),
+    "batch-32": ("recipe: batches of 32 patches", {"trainBatchSize": 32}),
+    "cosine": ("recipe: 10x the paper's rate after a 200-step warm-up, then cosine decay",
+               {"learningRate": 1e-4, "warmupSteps": 200, "learningRateSchedule": "cosine"}),
+    "clip-1e-4": ("recipe: 10x the paper's rate with gradient-norm clipping (the 1e-4 collapse)",
+                  {"learningRate": 1e-4, "clipGradientNorm": 1.0}),
+    "no-augmentation": ("recipe: every patch at its rendered exposure (the base exposes by up to 4 stops)",
+                        {"exposureAugmentation": 0}),
 }
 # Configurations trained on a share of the training scenes (the first of each family, by name).
 SCENE_SHARES = {"half-data": 0.5}
@@ -86,6 +103,9 @@ COMMAND = Command("python -m reports.experiments", __doc__)
 COMMAND.flag("list", "configs", DEFAULT_CONFIGS, f"Configurations to train, of: {', '.join(CONFIGURATIONS)}.")
 COMMAND.flag("integer", "steps", 1000, "Steps (batches of trainBatchSize patches) per configuration.", lower_bound=1)
 COMMAND.flag("integer", "validationEvery", 100, "Validate every this many steps.", lower_bound=1)
+COMMAND.flag("integer", "secondsPerConfig", 0, "Budget of each run in training seconds instead of --steps (0: "
+             "--steps); its steps are fixed at the first call (budget.json).", lower_bound=0)
+COMMAND.flag("list", "seeds", ["0"], "Seeds: each configuration trained once per seed (run <name>@<seed>).")
 COMMAND.flag("integer", "maxSeconds", 0, "Stop after this many seconds in all (0: no limit); the same command "
              "resumes.", lower_bound=0)
 COMMAND.flag("string", "trainDir", "data/train", "Buffer files of training (input/, gt/), for new record sets.")
@@ -117,17 +137,45 @@ def cpu_description() -> str:
     return f"{model}, {os.cpu_count()} cores" + (f", {' and '.join(extras)}" if extras else ", no AMX")
 
 
-def configuration(name: str, command) -> Config:
-    """The resolved config of one experiment: the defaults, the experiment's overrides, and the
-    budget and folders of this runner."""
+def split_run(run: str) -> tuple[str, int | None]:
+    """A run's configuration and seed: 'kernel-11@1' -> ('kernel-11', 1); 'base' -> ('base', None),
+    the seed of the base (the defaults, or --base's seed=)."""
+    name, at, seed = run.partition("@")
+    if at and not seed.isdigit():
+        raise KpcnError(f"run '{run}': a seed is a whole number (name@seed)")
+    return name, int(seed) if at else None
+
+
+def run_names(command) -> list[str]:
+    """The runs of --configs x --seeds, each configuration's seeds together; seed 0 is the plain name."""
+    seeds = [s.strip() for s in command.seeds if s.strip()]
+    if not seeds or not all(s.isdigit() for s in seeds):
+        raise KpcnError(f"--seeds: whole numbers from 0 (got {','.join(command.seeds)})")
+    names = [n.strip() for n in command.configs if n.strip()]
+    return [name if int(seed) == 0 else f"{name}@{int(seed)}" for name in names for seed in seeds]
+
+
+def run_dir(run: str, command) -> str:
+    name, seed = split_run(run)
+    return os.path.join(command.runsDir, name if seed is None else f"{name}-seed{seed}")
+
+
+def question(run: str) -> str:
+    return CONFIGURATIONS[split_run(run)[0]][0]
+
+
+def configuration(run: str, command, steps: int | None = None) -> Config:
+    """The resolved config of one run: the defaults, the experiment's overrides, its seed, and the
+    budget (`steps`, else --steps) and folders of this runner."""
+    name, seed = split_run(run)
     if name not in CONFIGURATIONS:
         raise KpcnError(f"--configs: unknown configuration '{name}' (known: {', '.join(CONFIGURATIONS)})")
-    overrides = base_overrides(command.base) | CONFIGURATIONS[name][1]
+    overrides = base_overrides(command.base) | CONFIGURATIONS[name][1] | ({} if seed is None else {"seed": seed})
     records, validation = record_dirs(name, command)
-    return Config.defaults(**overrides, numIterations=command.steps, fineTuneIterations=0,
+    return Config.defaults(**overrides, numIterations=steps or command.steps, fineTuneIterations=0,
                            validationEvery=command.validationEvery, summaryEvery=min(25, command.validationEvery),
                            checkpointEvery=command.validationEvery, outputDir=records, validationDir=validation,
-                           checkpointDir=os.path.join(command.runsDir, name))
+                           checkpointDir=run_dir(run, command))
 
 
 def base_overrides(pairs: list[str]) -> dict:
@@ -145,8 +193,10 @@ def base_overrides(pairs: list[str]) -> dict:
 
 
 def record_dirs(name: str, command) -> tuple[str, str]:
-    """Training and validation record folders of a configuration: the base ones, or its own when
-    it changes how records are made (validation too when it changes what a patch holds)."""
+    """Training and validation record folders of a configuration (every seed of it alike): the base
+    ones, or its own when it changes how records are made (validation too when it changes what a
+    patch holds)."""
+    name = split_run(name)[0]
     keys = set(CONFIGURATIONS[name][1])
     own_training = bool(keys & set(RECORD_KEYS + SAMPLING_KEYS)) or name in SCENE_SHARES
     own_validation = bool(keys & set(RECORD_KEYS))
@@ -185,27 +235,69 @@ def ensure_records(name: str, config: Config, command) -> None:
     sets = [(config.outputDir, train_dir, config.numPatchSamples)]
     if config.validationDir != command.validationDir:
         sets.append((config.validationDir, command.testDir, 4))   # as `make records`
+    # the records of every seed are the base seed's: seeds differ in initialisation and batch order only
+    seed = base_overrides(command.base).get("seed", Config.defaults().seed)
     for folder, source, samples in sets:
         data = config.replace(outputDir=folder, inputDir=os.path.join(source, "input"),
-                              gtDir=os.path.join(source, "gt"), numPatchSamples=samples)
+                              gtDir=os.path.join(source, "gt"), numPatchSamples=samples, seed=seed)
         # resumable and quick when complete: only frames not yet in a shard are read
         utilities.GenerateTrainingData(data, framesPerShard=data.framesPerShard, wait=True)
 
 
+CALIBRATION_STEPS = (2, 6)   # steps of the throw-away copy: warm-up (tracing, the shuffle buffer), then timed
+
+
+def seconds_per_step(config: Config) -> float:
+    """A configuration's training seconds per step on this machine: CALIBRATION_STEPS of a copy of
+    the run in a temporary folder (its records, its batch size, its precision), data wait included."""
+    import tempfile   # only here: the calibration's folder
+
+    with tempfile.TemporaryDirectory(prefix="kpcn-calibration-") as folder:
+        copy = config.replace(checkpointDir=folder, validationDir=None, checkpointEvery=10 ** 9)
+        trainer = denoiser.Trainer(copy)
+        dataset, _ = utilities.InputExr(copy.outputDir, copy, training=True, shuffleBuffer=copy.shuffleBuffer)
+        warm, timed = CALIBRATION_STEPS
+        trainer.train(dataset, progress=False, stop_after_steps=warm)
+        summary = trainer.train(dataset, progress=False, stop_after_steps=timed + 1)
+        # the first step of a call refills the shuffle buffer: count the steps after it
+        return (summary["dataWaitSeconds"] + summary["computeSeconds"] * timed / (timed + 1)) / timed
+
+
+def budget_steps(run: str, config: Config, command) -> int:
+    """The steps of a run: --steps, or with --secondsPerConfig its seconds over the seconds per step
+    measured at the run's first call (budget.json keeps the measurement; a new --secondsPerConfig
+    rescales the same measurement)."""
+    if not command.secondsPerConfig:
+        return command.steps
+    path = os.path.join(config.checkpointDir, "budget.json")
+    if os.path.exists(path):
+        measured = json.load(open(path))
+    else:
+        if config.outputDir != command.recordsDir:
+            ensure_records(run, config, command)
+        measured = {"secondsPerStep": seconds_per_step(config), "cpu": cpu_description()}
+    measured |= {"secondsPerConfig": command.secondsPerConfig,
+                 "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
+    make_folder(config.checkpointDir)
+    write_text_atomic(path, json.dumps(measured, indent=2) + "\n")
+    return measured["steps"]
+
+
 def run(name: str, command, seconds_left: float | None) -> bool:
-    """Train one configuration to its budget (or until seconds_left). True when it is complete."""
+    """Train one run to its budget (or until seconds_left). True when it is complete."""
     config = configuration(name, command)
     summary_path = os.path.join(config.checkpointDir, "training.json")
-    if os.path.exists(summary_path):
-        done = json.load(open(summary_path))
-        # complete for this budget; a larger --steps continues the run from its last checkpoint
-        if done.get("complete") and done.get("steps", 0) >= command.steps:
-            return True
+    done = json.load(open(summary_path)) if os.path.exists(summary_path) else {}
+    if done.get("complete") and not command.secondsPerConfig and done.get("steps", 0) >= command.steps:
+        return True   # complete for this budget; a larger --steps continues the run from its last checkpoint
+    config = configuration(name, command, budget_steps(name, config, command))
+    if done.get("complete") and done.get("steps", 0) >= config.numIterations:
+        return True
     if seconds_left is not None:
         config = config.replace(maxTrainSeconds=max(1, int(seconds_left)))
     if config.outputDir != command.recordsDir:
         ensure_records(name, config, command)
-    print(f"== {name}: {CONFIGURATIONS[name][0]}", flush=True)
+    print(f"== {name}: {question(name)} ({config.numIterations} steps)", flush=True)
     summary = denoiser.train(config)
     hardware = os.path.join(config.checkpointDir, "hardware.jsonl")
     with open(hardware, "a") as f:   # one line per call: which CPU trained which steps
@@ -238,7 +330,7 @@ def rows_of_run(name: str, run_dir: str) -> list[dict]:
 
 def write_report(names: list[str], command) -> list[dict]:
     make_folder(command.output)
-    rows = [row for name in names for row in rows_of_run(name, os.path.join(command.runsDir, name))]
+    rows = [row for name in names for row in rows_of_run(name, run_dir(name, command))]
     text = io.StringIO()
     writer = csv.DictWriter(text, CSV_COLUMNS, lineterminator="\n")
     writer.writeheader()
@@ -255,7 +347,7 @@ def write_report(names: list[str], command) -> list[dict]:
 
 def kind_of(name: str) -> str:
     """'claim' for a configuration testing one of the paper's claims, 'suspect' for the others."""
-    return "claim" if CONFIGURATIONS[name][0].startswith("claim") else "suspect"
+    return "claim" if question(name).startswith("claim") else "suspect"
 
 
 def plot(rows: list[dict], path: str) -> None:
@@ -310,6 +402,42 @@ def figures_at(rows: list[dict], step: int) -> dict | None:
     return figures
 
 
+def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[str]:
+    """Each configuration trained with several seeds: the mean of its runs' figures at their last
+    steps and the spread of the seeds, (largest - smallest) / smallest; then each configuration
+    against the base: the relative difference of the means beside the larger of the two spreads (a
+    difference inside it is not a finding)."""
+    groups: dict[str, list[dict]] = {}
+    for run, step in last_steps.items():
+        figures = figures_at(runs[run], step)
+        if figures is not None:
+            groups.setdefault(split_run(run)[0], []).append(figures)
+    groups = {name: group for name, group in groups.items() if len(group) > 1}
+    if not groups:
+        return []
+    keys = (("diffuse", "diffuse L1"), ("specular", "specular L1"), ("relMSE", "relMSE"))
+    summary = {name: {key: (float(np.mean([f[key] for f in group])),
+                            (max(f[key] for f in group) - min(f[key] for f in group)) / min(f[key] for f in group))
+                      for key, _ in keys} for name, group in groups.items()}
+    lines = ["## Seeds: each configuration's mean and the spread of its seeds", "",
+             "At each run's last step; spread = (largest - smallest) / smallest over the seeds. Against the base: "
+             "the relative difference of the means, and in brackets the larger of the two configurations' "
+             "spreads; a difference inside its bracket does not separate the two.", "",
+             "| config | seeds | " + " | ".join(f"{label} mean (spread)" for _, label in keys) + " | "
+             + " | ".join(f"{label} vs base" for _, label in keys) + " |",
+             "|---|---|" + "---|" * (2 * len(keys))]
+    for name, figures in summary.items():
+        cells = [f"{figures[key][0]:.4f} ({figures[key][1]:.0%})" for key, _ in keys]
+        if "base" in summary and name != "base":
+            base = summary["base"]
+            cells += [f"{figures[key][0] / base[key][0] - 1:+.0%} ({max(figures[key][1], base[key][1]):.0%})"
+                      for key, _ in keys]
+        else:
+            cells += [""] * len(keys)
+        lines.append(f"| {name} | {len(groups[name])} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def replicate_lines(runs: dict[str, list[dict]]) -> list[str]:
     """The run-to-run spread: each REPLICATES pair's validation L1 at the steps both reached."""
     lines = ["## Run-to-run spread", "",
@@ -356,16 +484,17 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
         for name in names:
             figures = figures_at(runs[name], at_step(name)) if name in last_steps else None
             if figures is None:
-                lines.append(f"| {name} | {CONFIGURATIONS[name][0]} | not run | | | | |")
+                lines.append(f"| {name} | {question(name)} | not run | | | | |")
                 continue
-            lines.append(f"| {name} | {CONFIGURATIONS[name][0]} | {at_step(name)} | {figures['seconds']:.0f} | "
+            lines.append(f"| {name} | {question(name)} | {at_step(name)} | {figures['seconds']:.0f} | "
                          f"{figures['diffuse']:.4f} ({figures['diffuse_noisy']:.4f}) | "
                          f"{figures['specular']:.4f} ({figures['specular_noisy']:.4f}) | {figures['relMSE']:.4f} |")
         lines.append("")
+    lines += seed_lines(runs, last_steps)
     lines += replicate_lines(runs)
     lines += ["Hardware (per training call):", ""]
     for name in names:
-        path = os.path.join(command.runsDir, name, "hardware.jsonl")
+        path = os.path.join(run_dir(name, command), "hardware.jsonl")
         if os.path.exists(path):
             calls = [json.loads(line) for line in open(path) if line.strip()]
             cpus = sorted({c["cpu"] for c in calls})
@@ -390,7 +519,7 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         if result is None:
             continue
         errors[name] = result
-        summary = json.load(open(os.path.join(command.runsDir, name, "training.json")))
+        summary = json.load(open(os.path.join(run_dir(name, command), "training.json")))
         geometric = {}
         for n in NETWORKS + ("final",):
             error, noisy = np.array(result[n]), np.array(result[n + "Noisy"])
@@ -425,7 +554,7 @@ def absolute_errors(name: str, command) -> dict | None:
     "diffuseNoisy", "specularNoisy", "final", "finalNoisy"}, lists of the patch's family, the mean
     absolute errors of each network and of its noisy input, and the relMSE of the final image and
     of the noisy one (kpcnlib.validation.patch_errors); None when the run has no weights yet."""
-    weights = os.path.join(command.runsDir, name, denoiser.WEIGHTS_NAME)
+    weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
     if not os.path.exists(weights):
         return None
     model, config = denoiser.load_model(weights)
@@ -454,7 +583,7 @@ def background_check(command) -> str:
     with and without the converged passthrough; reported: the relMSE, at those pixels, of the output
     against the noisy value (which is the exact value there), and the largest relative change."""
     name = command.backgroundOf
-    weights = os.path.join(command.runsDir, name, denoiser.WEIGHTS_NAME)
+    weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
     if not os.path.exists(weights):
         return f"(no noise-free background check: {weights} does not exist yet)\n"
     model, config = denoiser.load_model(weights)
@@ -486,7 +615,7 @@ def background_check(command) -> str:
 def main(command: Command, arguments: list[str]) -> int:
     if arguments:
         raise KpcnError(f"unexpected arguments {arguments}")
-    names = [n.strip() for n in command.configs if n.strip()]
+    names = run_names(command)
     for name in names:
         configuration(name, command)   # unknown names fail before anything runs
     if not command.reportOnly:

@@ -4,6 +4,7 @@ import csv
 import json
 import os
 
+import numpy as np
 import pytest
 
 import denoiser
@@ -113,3 +114,48 @@ def test_half_the_scenes_of_each_family(tmp_path):
     assert os.path.realpath(f"{folder}/gt/studio_0001.exr") == str(tmp_path / "train" / "gt" / "studio_0001.exr")
     experiments.scene_subset(str(tmp_path / "train"), 0.5, str(tmp_path / "half"))   # again: nothing changes
     assert len(os.listdir(f"{folder}/input")) == 8
+
+
+def test_seeds_train_each_configuration_again_on_the_same_records(data):
+    """--seeds=0,1: run `base` (seed 0) and `base@1` (folder base-seed1, seed 1) on the same records;
+    other initial weights; results.md has the seeds' mean and spread."""
+    assert run_experiments(data, "--configs=base", "--seeds=0,1") == 0
+    first = json.load(open(data / "runs" / "base" / "config.json"))["flags"]
+    second = json.load(open(data / "runs" / "base-seed1" / "config.json"))["flags"]
+    assert (first["seed"], second["seed"]) == (0, 1) and first["outputDir"] == second["outputDir"]
+    rows = list(csv.DictReader(open(data / "report" / "runs.csv")))
+    assert {r["config"] for r in rows} == {"base", "base@1"}
+    a, b = (denoiser.load_model(str(data / "runs" / run / denoiser.WEIGHTS_NAME))[0] for run in ("base", "base-seed1"))
+    assert any(abs(x - y).max() > 1e-3 for x, y in zip(a.get_weights(), b.get_weights()))
+    table = open(data / "report" / "results.md").read()
+    seeds = table.split("## Seeds")[1].split("##")[0]
+    row = next(line for line in seeds.splitlines() if line.startswith("| base | 2 |"))
+    # each run's figure: the median of its validations up to step 4 (steps 2 and 4); then mean and spread
+    l1 = [np.median([float(r["validation_L1"]) for r in rows if r["config"] == run and r["network"] == "diffuse"])
+          for run in ("base", "base@1")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == f"{np.mean(l1):.4f} ({(max(l1) - min(l1)) / min(l1):.0%})"
+    assert run_experiments(data, "--configs=base", "--seeds=0,x") == 1
+
+
+def test_a_seconds_budget_fixes_each_runs_steps_from_its_measured_step_time(data, monkeypatch):
+    """--secondsPerConfig: steps = seconds / the seconds per step measured at the first call, kept in
+    budget.json; a larger budget rescales the same measurement and continues the run."""
+    measured = experiments.seconds_per_step(experiments.configuration("base", parsed(data)))
+    assert 0 < measured < 60
+    monkeypatch.setattr(experiments, "seconds_per_step", lambda config: 0.25 if config.trainBatchSize == 2 else 0.5)
+    assert run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1") == 0
+    budget = json.load(open(data / "runs" / "base" / "budget.json"))
+    assert budget["steps"] == 4 and budget["secondsPerStep"] == 0.25 and "cores" in budget["cpu"]
+    assert json.load(open(data / "runs" / "batch-16" / "budget.json"))["steps"] == 2   # 16 patches a step: 0.5 s
+    assert json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 4
+    monkeypatch.setattr(experiments, "seconds_per_step", lambda config: pytest.fail("measured again"))
+    assert run_experiments(data, "--configs=base", "--secondsPerConfig=2") == 0
+    assert json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 8
+
+
+def parsed(data):
+    command = experiments.COMMAND
+    command.parse(["experiments", f"--base={','.join(TINY_BASE)}", f"--recordsDir={data}/records",
+                   f"--validationDir={data}/val", f"--runsDir={data}/runs", "--steps=4"])
+    return command
