@@ -21,7 +21,7 @@ from kpcnlib.exr import (ALL_LAYERS, REQUIRED_NOISY_LAYERS, assemble_layer, chec
                          warn_nonfinite)
 from kpcnlib.files import atomic_output
 
-__all__ = ["BandSource", "BufferBands", "ArraySource", "band_writer"]
+__all__ = ["BandSource", "layer_bands", "BufferBands", "ArraySource", "band_writer"]
 
 
 class BandSource(Protocol):
@@ -33,6 +33,17 @@ class BandSource(Protocol):
     shape: tuple[int, int]
 
     def rows(self, y0: int, y1: int, layers: tuple[str, ...] | None = None) -> dict[str, np.ndarray]: ...
+
+
+LAYER_BAND = 256   # lines read at a time by layer_bands
+
+
+def layer_bands(source: BandSource, layer: str, band: int = LAYER_BAND):
+    """One layer of a source, `band` lines at a time from the top: (<= band) x W x C float32 arrays.
+    What a statistic of a whole frame (its exposure, its depth scale) reads without holding it."""
+    height = source.shape[0]
+    for y in range(0, height, band):
+        yield source.rows(y, min(height, y + band), (layer,))[layer]
 
 
 class BufferBands:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kpcnlib.bands import BandSource
+from kpcnlib.bands import BandSource, layer_bands
 from kpcnlib.numeric import FLOAT32_MAX, finite
 
 __all__ = ["EXPOSURE_PERCENTILE", "EXPOSURE_TARGET", "EXPOSURE_LIMIT", "RADIANCE_LAYERS", "RADIANCE_VARIANCES",
@@ -80,13 +80,10 @@ class ExposedSource:
         return expose(self.source.rows(y0, y1, layers), self.factor)
 
 
-EXPOSURE_BAND = 256   # lines read at a time to measure a source's exposure
 
 
 def exposure_of(source: BandSource) -> float:
     """The exposure rule (exposure_for) on a source's noisy colour, read band by band (one float32
     luminance per pixel in memory)."""
-    height = source.shape[0]
-    values = [luminance(source.rows(y, min(height, y + EXPOSURE_BAND), ("default",))["default"]).astype(np.float32)
-              for y in range(0, height, EXPOSURE_BAND)]
+    values = [luminance(band).astype(np.float32) for band in layer_bands(source, "default")]
     return exposure_from_luminance(np.concatenate(values))

@@ -23,7 +23,7 @@ from tqdm import tqdm
 import model as kpcn
 import utilities
 from initialize import Config
-from kpcnlib.bands import ArraySource, BandSource
+from kpcnlib.bands import ArraySource, BandSource, layer_bands
 from kpcnlib.export import ExportedDenoiser
 from kpcnlib.exposure import ExposedSource, exposure_of
 from kpcnlib.exr import REQUIRED_NOISY_LAYERS
@@ -179,14 +179,9 @@ def passthrough_applies(requested: bool, spp) -> bool:
     return bool(requested) and spp > 1
 
 
-DEPTH_BAND = 256   # lines read at a time to find a source's depth scale
-
-
 def image_depth_scale(source: BandSource) -> float:
     """utilities.depth_scale of the whole image's depth, read band by band."""
-    height = source.shape[0]
-    return max(utilities.depth_scale(source.rows(y, min(y + DEPTH_BAND, height), ("depth",))["depth"])
-               for y in range(0, height, DEPTH_BAND))
+    return max(utilities.depth_scale(band) for band in layer_bands(source, "depth"))
 
 
 def exposure_factor(source: BandSource, exposure: str | float) -> float:

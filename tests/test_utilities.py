@@ -9,7 +9,7 @@ import pytest
 
 import utilities as U
 from helpers import random_layers
-from kpcnlib.bands import BufferBands, band_writer
+from kpcnlib.bands import ArraySource, BufferBands, band_writer, layer_bands
 from kpcnlib import errors, tiling
 from kpcnlib.exr import ALL_LAYERS, REQUIRED_REFERENCE_LAYERS, read_buffers, write_buffers
 from kpcnlib.files import write_text_atomic
@@ -391,6 +391,23 @@ def test_bands_of_a_buffer_file_are_the_slices_of_the_whole(tmp_path):
         BufferBands(str(tmp_path / "b.exr"))
     with pytest.raises(errors.BufferFileError, match="c.exr: no such file"):
         BufferBands(str(tmp_path / "c.exr"))
+
+
+def test_layer_bands_cover_a_layer_top_to_bottom_reading_only_it():
+    layers = random_layers(600, 7, seed=2)
+    asked = []
+
+    class Recording(ArraySource):
+        def rows(self, y0, y1, names=None):
+            asked.append((y0, y1, names))
+            return super().rows(y0, y1, names)
+
+    source = Recording(layers)
+    parts = list(layer_bands(source, "depth", band=256))
+    assert [p.shape[0] for p in parts] == [256, 256, 88]
+    np.testing.assert_array_equal(np.concatenate(parts), layers["depth"])
+    assert asked == [(0, 256, ("depth",)), (256, 512, ("depth",)), (512, 600, ("depth",))]
+    assert tiling.image_depth_scale(source) == U.depth_scale(layers["depth"])
 
 
 def test_band_writer_writes_what_write_buffers_writes_or_nothing(tmp_path):
