@@ -151,24 +151,31 @@ class Trainer:
 
     def _component_replica_step(self, batch):
         """Phase 1: each network on its own loss. Per-replica mean losses, scaled so that the sum
-        of the replicas' gradients is the gradient of the global mean."""
+        of the replicas' gradients is the gradient of the global mean. Returns the three losses and
+        the global norms of the diffuse and the specular network's gradients before clipping (with
+        several replicas, the mean of each replica's share)."""
         with tf.GradientTape(persistent=True) as tape:
             diffuse, specular, final = self._losses(batch)
             scale = 1.0 / self.replicas
             scaled_diffuse, scaled_specular = diffuse * scale, specular * scale
-        self.diffuse_optimizer.apply_gradients(zip(tape.gradient(scaled_diffuse, self.diffuse_vars), self.diffuse_vars))
-        self.specular_optimizer.apply_gradients(zip(tape.gradient(scaled_specular, self.specular_vars),
-                                                    self.specular_vars))
+        diffuse_gradients = tape.gradient(scaled_diffuse, self.diffuse_vars)
+        specular_gradients = tape.gradient(scaled_specular, self.specular_vars)
         del tape
-        return diffuse, specular, final
+        self.diffuse_optimizer.apply_gradients(zip(diffuse_gradients, self.diffuse_vars))
+        self.specular_optimizer.apply_gradients(zip(specular_gradients, self.specular_vars))
+        return (diffuse, specular, final, tf.linalg.global_norm(diffuse_gradients),
+                tf.linalg.global_norm(specular_gradients))
 
     def _fine_tune_replica_step(self, batch):
-        """Phase 2: both networks on the loss of the final image (eq. 4)."""
+        """Phase 2: both networks on the loss of the final image (eq. 4). Returns the three losses
+        and the norms of the gradient's diffuse and specular parts (as phase 1)."""
         with tf.GradientTape() as tape:
             diffuse, specular, final = self._losses(batch)
             scaled = final / self.replicas
-        self.fine_tune_optimizer.apply_gradients(zip(tape.gradient(scaled, self.all_vars), self.all_vars))
-        return diffuse, specular, final
+        gradients = tape.gradient(scaled, self.all_vars)
+        self.fine_tune_optimizer.apply_gradients(zip(gradients, self.all_vars))
+        n = len(self.diffuse_vars)
+        return diffuse, specular, final, tf.linalg.global_norm(gradients[:n]), tf.linalg.global_norm(gradients[n:])
 
     def _reduce(self, per_replica):
         return [self.strategy.reduce(tf.distribute.ReduceOp.MEAN, x, axis=None) for x in per_replica]
@@ -278,8 +285,9 @@ class Trainer:
                                               config.validationEvery, total, progress))
         return steps + [callbacks.Checkpoints(self.save, config.checkpointEvery, total, start_step), bar]
 
-    def _one_step(self, iterator, times: callbacks.StepTimes, first: bool) -> tuple[float, float, float]:
-        """Read the next batch and train on it (phase 1 or 2 by the step); the three losses."""
+    def _one_step(self, iterator, times: callbacks.StepTimes, first: bool) -> tuple[float, ...]:
+        """Read the next batch and train on it (phase 1 or 2 by the step); the three losses (diffuse,
+        specular, final) and the two networks' gradient norms."""
         config, step = self.config, int(self.step.numpy())
         t0 = time.perf_counter()
         try:
@@ -301,9 +309,9 @@ class Trainer:
         times.compute += t2 - t1
         if not all(math.isfinite(x) for x in losses):
             raise TrainingError(
-                f"non-finite loss at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
-                f"{losses[2]}); stopped without saving, the last good checkpoint is "
-                f"{self.last_good_checkpoint()}")
+                f"non-finite loss or gradient at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
+                f"{losses[2]}; gradient norms {losses[3]}, {losses[4]}); stopped without saving, the last good "
+                f"checkpoint is {self.last_good_checkpoint()}")
         return losses
 
     def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> dict:

@@ -3,7 +3,7 @@
 denoiser.Trainer.train runs the paper's schedule one step at a time and hands every step to its
 callbacks, in the order given: each callback does one thing every so many steps. `on_step(step,
 losses)` comes after step `step` (1-based: the number of batches consumed so far) with its three
-losses (diffuse, specular, final); `on_end(step)` once the loop has stopped without an error;
+losses (diffuse, specular, final) and its two networks' gradient norms; `on_end(step)` once the loop has stopped without an error;
 `close()` always, error or not.
 """
 
@@ -37,7 +37,7 @@ class StepTimes:
 class TrainingCallback:
     """A no-op: subclasses override what they need."""
 
-    def on_step(self, step: int, losses: tuple[float, float, float]) -> None:
+    def on_step(self, step: int, losses: tuple[float, ...]) -> None:
         pass
 
     def on_end(self, step: int) -> None:
@@ -76,11 +76,11 @@ class Summaries(TrainingCallback):
         self._restart()
 
     def _restart(self) -> None:
-        self.window_start, self.window_steps, self.window_losses = time.perf_counter(), 0, np.zeros(3)
+        self.window_start, self.window_steps, self.window_losses = time.perf_counter(), 0, 0.0
 
     def on_step(self, step, losses):
         self.window_steps += 1
-        self.window_losses += losses
+        self.window_losses = self.window_losses + np.asarray(losses, np.float64)
         if step % self.every and step != self.total:
             return
         elapsed = time.perf_counter() - self.window_start
@@ -90,6 +90,9 @@ class Summaries(TrainingCallback):
             tf.summary.scalar("loss/diffuse", mean[0])
             tf.summary.scalar("loss/specular", mean[1])
             tf.summary.scalar("loss/final", mean[2])
+            if len(mean) == 5:   # each network's gradient norm before clipping (--clipGradientNorm)
+                tf.summary.scalar("gradient/diffuse_norm", mean[3])
+                tf.summary.scalar("gradient/specular_norm", mean[4])
             tf.summary.scalar("speed/patches_per_second", rate)
             tf.summary.scalar("speed/data_wait_fraction", self.times.wait_fraction)
             # training seconds so far (across resumed calls): curves against time

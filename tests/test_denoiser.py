@@ -353,6 +353,9 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     scalars = plot_training.read_scalars(f"{records.checkpointDir}/logs")
     assert [step for step, _ in scalars["loss/final"]] == [2, 4, 6, 8, 9]     # summaryEvery=2, and the end
     assert all(value > 0 for _, value in scalars["speed/patches_per_second"])
+    for network in ("diffuse", "specular"):
+        assert [step for step, _ in scalars[f"gradient/{network}_norm"]] == [2, 4, 6, 8, 9]
+        assert all(value > 0 for _, value in scalars[f"gradient/{network}_norm"])
     plot_training.plot(f"{records.checkpointDir}/logs", f"{records.checkpointDir}/curves.png", 6)
     assert os.path.getsize(f"{records.checkpointDir}/curves.png") > 1000
     config = Config.load(f"{records.checkpointDir}/model.config.json")
@@ -484,6 +487,27 @@ def test_a_resumed_run_continues_its_schedule(records):
     assert float(resumed.fine_tune_optimizer.learning_rate) == pytest.approx(config.fineTuneLearningRate)
 
 
+def test_a_step_reports_each_networks_gradient_norm_before_clipping(records):
+    """The steps' last two values: the global norm of each network's gradient (phase 1: of its own
+    loss; phase 2: of the final loss), as a tape on the same weights and batch gives it, clipping or not."""
+    dataset, _ = U.InputExr(records.outputDir, records, training=True, shuffleBuffer=records.shuffleBuffer)
+    batch = next(iter(dataset))
+    for phase in (1, 2):
+        trainer = denoiser.Trainer(records.replace(clipGradientNorm=1e-9))
+        with tf.GradientTape(persistent=True) as tape:
+            diffuse, specular, final = trainer._losses(batch)
+        if phase == 1:
+            expected = (tf.linalg.global_norm(tape.gradient(diffuse, trainer.diffuse_vars)),
+                        tf.linalg.global_norm(tape.gradient(specular, trainer.specular_vars)))
+        else:
+            expected = (tf.linalg.global_norm(tape.gradient(final, trainer.diffuse_vars)),
+                        tf.linalg.global_norm(tape.gradient(final, trainer.specular_vars)))
+        values = (trainer._component_step if phase == 1 else trainer._fine_tune_step)(batch)
+        assert len(values) == 5
+        for got, want in zip(values[3:], expected):
+            assert float(got) == pytest.approx(float(want), rel=1e-4) and float(want) > 1e-6
+
+
 def test_gradient_clipping_reaches_the_update(records):
     """--clipGradientNorm: with the global norm clipped to 1e-9, far below Adam's epsilon (1e-7), the
     first step moves the weights ~100x less than without (Adam's first step is lr * g / (|g| + eps):
@@ -564,7 +588,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     trainer.train(dataset, progress=False, stop_after_steps=3)
     good = trainer.manager.latest_checkpoint
     poisoned = dataset.map(lambda b: {**b, "diffGt": b["diffGt"] * np.float32(np.nan)})
-    with pytest.raises(errors.TrainingError, match=r"non-finite loss at step 3 .* last good checkpoint is .*ckpt-3"):
+    with pytest.raises(errors.TrainingError, match=r"non-finite loss or gradient at step 3 .* last good checkpoint is .*ckpt-3"):
         trainer.train(poisoned, progress=False)
     assert trainer.manager.latest_checkpoint == good
 
