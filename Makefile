@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table heldout-exposure experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -164,7 +164,7 @@ results: $(STAMP) llvm native test-data-2
 	$(PY) -m reports.compare --mode=table --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
 		--imageSpp=16 --output=docs/results
 	$(PY) -m reports.compare --mode=timing --scene=gallery --variant=0 --maxSpp=64 --output=docs/timing
-	$(PY) -m reports.compare --mode=exposure --inputDir=data/test2/input --gtDir=data/test2/gt --spp=16 \
+	$(PY) -m reports.compare --mode=exposure --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
 		--output=docs/exposure
 
 # --- The held-out set (issue 27 item 4, issue 30 item 2), rendered once with what every method needs:
@@ -201,6 +201,12 @@ heldout-data: $(STAMP) llvm
 heldout-table: $(STAMP) llvm native heldout-data
 	$(PY) -m reports.compare --mode=table --inputDir=data/heldout/input --gtDir=data/heldout/gt \
 		--spp=$(HELDOUT_SPP) --imageSpp=4 --output=docs/heldout
+
+# Issue 26's exposure sweep on the held-out set: each frame at 1, 4, 16 and 64 spp made 2^-4 ... 2^4
+# times brighter, --exposure=none, scored after scaling back; auto as rendered (docs/heldout_exposure/).
+heldout-exposure: $(STAMP) llvm native heldout-data
+	$(PY) -m reports.compare --mode=exposure --inputDir=data/heldout/input --gtDir=data/heldout/gt \
+		--spp=1,4,16,64 --output=docs/heldout_exposure
 
 # The teaching notebook, executed, as HTML (out/notebook/kpcn_walkthrough.html).
 notebook: $(STAMP) llvm native

@@ -13,8 +13,9 @@ references above 5e-4, seconds per frame), all metrics from metrics.py; per scen
 a PNG with the images, a zoomed inset and per-pixel error maps. The methods (--methods): KPCN,
 DPCN, Open Image Denoise, and NFOR (Bitterli et al. 2016, baselines/nfor.py) on the frames that
 carry the two half buffers (format §1; none at 1 spp).
-exposure: the frames at one spp made 2^stop times brighter, denoised with --exposure=auto and
-=none (exposure.md: the geometric mean of relMSE per stop and mode).
+exposure: issue 26's sweep: the frames at each --spp made 2^stop times brighter (--stops, -4 ... +4),
+denoised with --exposure=none, scaled back and scored against the reference, and with auto as
+rendered (exposure.md: geometric means per stop, per frame its best and worst stop, the targets).
 timing: renders the scene at spp = 1, 2, 4, ..., maxSpp (exposed by the datasets' rule), denoises
 each with KPCN (warm, and with --coldCommandLine also one image through `denoiser.py` in a new
 process), OIDN (albedo and normal as auxiliary images) and, from 2 spp, NFOR (the renders carry
@@ -44,6 +45,7 @@ import numpy as np  # noqa: E402
 import pyoidn  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 import denoiser  # noqa: E402
 import metrics  # noqa: E402
@@ -374,41 +376,95 @@ def markdown_table(rows: list[dict], cpu: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def exposure_robustness(input_dir: str, gt_dir: str, spp: int, weights: str, output_dir: str,
-                        stops: tuple[int, ...] = (-6, -3, 0, 3, 6)) -> list[dict]:
-    """The test frames at `spp` made 2^stop times brighter (kpcnlib.exposure.expose, reference alike),
-    denoised with --exposure=auto and =none: relMSE per frame, stop and mode; exposure.csv and
-    exposure.md (the geometric mean over the frames per stop and mode). With auto the networks
-    see every stop alike, so its row is flat; none shows what the networks do to a frame at a
-    brightness they were not trained at."""
+EXPOSURE_STOPS = tuple(range(-4, 5))   # issue 26's sweep: -4 ... +4 stops
+EXPOSURE_SPREAD_TARGET = 1.25          # a frame's worst stop within 1.25x of its best (--exposure=none)
+EXPOSURE_AUTO_TARGET = 1.02            # the default rule as rendered at most 2% worse than none
+
+
+def exposure_robustness(input_dir: str, gt_dir: str, spp: int | list[int], weights: str, output_dir: str,
+                        stops: tuple[int, ...] = EXPOSURE_STOPS) -> list[dict]:
+    """Issue 26's sweep: every frame at each of `spp`, its radiance made s = 2^stop times brighter
+    (kpcnlib.exposure.expose: radiance x s, variances x s^2), denoised with --exposure=none (the
+    networks see that brightness), the output divided by s and scored against the reference as
+    rendered; at stop 0 also with --exposure=auto (the default rule: its factor is a power of two
+    chosen from the frame, so 2^stop changes only that factor and auto gives every stop the stop-0
+    result; it is run once). relMSE per frame, spp, stop and mode in exposure.csv; exposure.md: per
+    spp the geometric mean over the frames per stop, then per frame the best and worst stop, their
+    ratio (target <= 1.25), whether any stop is worse than the noisy input, and auto against none
+    as rendered (target <= 1.02), with how many frames meet each target."""
     model, config = denoiser.load_model(weights, "auto")
-    frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{spp}spp.exr")]
-    if not frames:
-        raise BufferFileError(f"{input_dir}: no files ending in _{spp}spp.exr")
+    spps = [spp] if isinstance(spp, int) else list(spp)
     rows = []
-    for noisy_path, reference_path in frames:
-        scene = os.path.basename(noisy_path)[:-len(f"_{spp}spp.exr")]
-        noisy = exr.read_buffers(noisy_path)
-        reference, _ = read_reference(reference_path)
-        passthrough = tiling.passthrough_applies(True, noisy.attributes)
-        for stop in stops:
-            layers = expose(noisy.layers, 2.0 ** stop)
-            for mode in ("auto", "none"):
-                image = tiling.denoise_image(model, config, layers, converged_passthrough=passthrough,
-                                               exposure=mode)["default"]
-                rows.append({"scene": scene, "stop": stop, "exposure": mode,
-                             "relMSE": metrics.relmse(image, reference * 2.0 ** stop),
-                             "noisyRelMSE": metrics.relmse(layers["default"], reference * 2.0 ** stop)})
+    for count in spps:
+        frames = [(n, r) for n, r in utilities.list_frames(input_dir, gt_dir) if n.endswith(f"_{count}spp.exr")]
+        if not frames:
+            raise BufferFileError(f"{input_dir}: no files ending in _{count}spp.exr")
+        for noisy_path, reference_path in tqdm(frames, desc=f"exposure sweep, {count} spp", unit="frame"):
+            scene = os.path.basename(noisy_path)[:-len(f"_{count}spp.exr")]
+            noisy = exr.read_buffers(noisy_path)
+            reference, _ = read_reference(reference_path)
+            passthrough = tiling.passthrough_applies(True, noisy.attributes)
+            noisy_error = metrics.relmse(noisy.layers["default"], reference)
+            for stop in stops:
+                factor = 2.0 ** stop
+                layers = expose(noisy.layers, factor)
+                for mode in ("none", "auto") if stop == 0 else ("none",):
+                    image = tiling.denoise_image(model, config, layers, converged_passthrough=passthrough,
+                                                 exposure=mode)["default"]
+                    rows.append({"scene": scene, "spp": count, "stop": stop, "exposure": mode,
+                                 "relMSE": metrics.relmse(image / factor, reference), "noisyRelMSE": noisy_error})
     make_folder(output_dir)
     _write_csv(os.path.join(output_dir, "exposure.csv"), rows)
-    lines = [f"Geometric mean of relMSE over {len(frames)} frames at {spp} spp, each made 2^stop times brighter",
-             "", "| --exposure | " + " | ".join(f"stop {s:+d}" for s in stops) + " |", "|---" * (1 + len(stops)) + "|"]
-    for mode in ("auto", "none", "noisy input"):
-        key, pick = ("noisyRelMSE", "auto") if mode == "noisy input" else ("relMSE", mode)
-        cells = [geometric_mean([r[key] for r in rows if r["stop"] == s and r["exposure"] == pick]) for s in stops]
-        lines.append(f"| {mode} | " + " | ".join(f"{c:.5f}" for c in cells) + " |")
-    write_text_atomic(os.path.join(output_dir, "exposure.md"), "\n".join(lines) + "\n")
+    write_text_atomic(os.path.join(output_dir, "exposure.md"), exposure_markdown(rows, stops))
     return rows
+
+
+def exposure_markdown(rows: list[dict], stops: tuple[int, ...]) -> str:
+    """exposure.md of exposure_robustness's rows."""
+    spps = sorted({r["spp"] for r in rows})
+    lines = ["# The same frames at other exposures", "",
+             "Each frame's radiance made 2^stop times brighter (variances 4^stop), denoised with `--exposure=none`, "
+             "the output scaled back and scored against the reference as rendered (`python -m reports.compare "
+             "--mode=exposure`). `auto`, the default, is run as rendered (stop 0): at any stop it gives the same "
+             "result, its factor being a power of two chosen from the frame.", "",
+             "## Geometric mean of relMSE over the frames", "",
+             "| spp | frames | " + " | ".join(f"{s:+d}" for s in stops) + " | auto | noisy |",
+             "|---|---|" + "---|" * (len(stops) + 2)]
+    per_frame = []
+    for count in spps:
+        mine = [r for r in rows if r["spp"] == count]
+        scenes = sorted({r["scene"] for r in mine})
+        cells = [geometric_mean([r["relMSE"] for r in mine if r["stop"] == s and r["exposure"] == "none"])
+                 for s in stops]
+        auto = geometric_mean([r["relMSE"] for r in mine if r["exposure"] == "auto"])
+        noisy = geometric_mean([r["noisyRelMSE"] for r in mine if r["exposure"] == "auto"])
+        lines.append(f"| {count} | {len(scenes)} | " + " | ".join(f"{c:.4g}" for c in cells)
+                     + f" | {auto:.4g} | {noisy:.4g} |")
+        for scene in scenes:
+            none = {r["stop"]: r["relMSE"] for r in mine if r["scene"] == scene and r["exposure"] == "none"}
+            auto_error = next(r["relMSE"] for r in mine if r["scene"] == scene and r["exposure"] == "auto")
+            noisy_error = next(r["noisyRelMSE"] for r in mine if r["scene"] == scene)
+            best, worst = min(none, key=none.get), max(none, key=none.get)
+            per_frame.append({"scene": scene, "spp": count, "best": best, "worst": worst,
+                              "spread": none[worst] / none[best], "bestRelMSE": none[best],
+                              "worstRelMSE": none[worst], "worseThanNoisy": [s for s in stops if none[s] > noisy_error],
+                              "autoOverNone": auto_error / none[0]})
+    spread_ok = sum(f["spread"] <= EXPOSURE_SPREAD_TARGET for f in per_frame)
+    noisy_ok = sum(not f["worseThanNoisy"] for f in per_frame)
+    auto_ok = sum(f["autoOverNone"] <= EXPOSURE_AUTO_TARGET for f in per_frame)
+    n = len(per_frame)
+    lines += ["", "## Targets (issue 26)", "",
+              f"- worst stop within {EXPOSURE_SPREAD_TARGET}x of the best stop: **{spread_ok} of {n}** frames",
+              f"- no stop worse than the noisy input: **{noisy_ok} of {n}**",
+              f"- `auto` as rendered at most {EXPOSURE_AUTO_TARGET - 1:.0%} worse than `none`: **{auto_ok} of {n}**",
+              "", "## Per frame", "",
+              "| frame | spp | best stop (relMSE) | worst stop (relMSE) | worst / best | stops worse than noisy | "
+              "auto / none |", "|---|---|---|---|---|---|---|"]
+    for f in per_frame:
+        lines.append(f"| {f['scene']} | {f['spp']} | {f['best']:+d} ({f['bestRelMSE']:.4g}) | {f['worst']:+d} "
+                     f"({f['worstRelMSE']:.4g}) | {f['spread']:.2f} | "
+                     f"{', '.join(f'{s:+d}' for s in f['worseThanNoisy']) or 'none'} | {f['autoOverNone']:.3f} |")
+    return "\n".join(lines) + "\n"
 
 
 COLD_METHOD = "KPCN, one image from the command line"
@@ -521,7 +577,7 @@ def _timing_plot(path: str, rows: list[dict], label: str, cpu: str = "") -> None
 
 COMMAND = Command("python -m reports.compare", __doc__)
 COMMAND.flag("enum", "mode", "table", ["table", "timing", "exposure"], "table: metrics per test file; timing: "
-             "error against time; exposure: the test frames at other brightnesses, --exposure auto and none.")
+             "error against time; exposure: the frames at other brightnesses (issue 26's sweep).")
 COMMAND.flag("string", "inputDir", "data/test/input", "table: noisy buffer files.")
 COMMAND.flag("string", "gtDir", "data/test/gt", "table: reference buffer files.")
 COMMAND.flag("list", "spp", ["16"], "table: the sample counts of the files to compare (4,16,64).")
@@ -531,6 +587,7 @@ COMMAND.flag("string", "dpcnWeights", "auto", "table: DPCN weights as a fourth m
 COMMAND.flag("list", "methods", ["all"], "table: the methods, of " + ",".join(METHODS) + " ('all': every one "
              "available, DPCN where --dpcnWeights gives weights; the noisy input is always in). NFOR needs the half "
              "buffers (render with --halfBuffers) and 2 spp or more; other frames get none.")
+COMMAND.flag("list", "stops", [str(s) for s in EXPOSURE_STOPS], "exposure: the stops of the sweep (radiance x 2^stop).")
 COMMAND.flag("string", "scene", "gallery", "timing: scene family or XML file.")
 COMMAND.flag("integer", "variant", 0, "timing: variant of the family.")
 COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).")
@@ -561,7 +618,11 @@ def main(command: Command, arguments: list[str]) -> int:
                              image_spp=f.imageSpp or None, methods=methods)
         print(markdown_table(rows, cpu_description()))
     elif f.mode == "exposure":
-        exposure_robustness(f.inputDir, f.gtDir, int(f.spp[0]), f.weights, f.output)
+        try:
+            spp, stops = [int(v) for v in f.spp], tuple(int(v) for v in f.stops)
+        except ValueError:
+            raise UsageError(f"--spp={','.join(f.spp)} --stops={','.join(f.stops)}: whole numbers") from None
+        exposure_robustness(f.inputDir, f.gtDir, spp, f.weights, f.output, stops)
         print(open(os.path.join(f.output, "exposure.md")).read())
     else:
         rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp,

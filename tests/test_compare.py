@@ -13,6 +13,7 @@ import metrics
 from helpers import random_layers
 from initialize import Config
 from kpcnlib import errors, exr, tiling
+from kpcnlib.exposure import expose
 
 TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3, patchSize=13, precision="float32")
 
@@ -121,23 +122,35 @@ def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp
     assert seconds > (time.perf_counter() - start) / 2   # a process start costs more than a warm call
 
 
-def test_exposure_robustness_is_flat_with_auto_exposure(tmp_path, tiny_weights):
+def test_the_exposure_sweep_scores_each_stop_scaled_back_and_auto_as_rendered(tmp_path, tiny_weights):
+    """Issue 26's sweep: --exposure=none at each stop, the output divided by 2^stop and scored against
+    the reference as rendered; auto once, as rendered; the per-frame targets counted in exposure.md."""
     for name in ("a_0001", "b_0002"):
-        layers = random_layers(20, 24, seed=ord(name[0]))
-        exr.write_buffers(f"{tmp_path}/input/{name}_16spp.exr", layers)
+        for spp in (4, 16):
+            layers = random_layers(20, 24, seed=ord(name[0]) + spp)
+            exr.write_buffers(f"{tmp_path}/input/{name}_{spp}spp.exr", layers)
         exr.write_buffers(f"{tmp_path}/gt/{name}.exr", {k: v * 0.9 for k, v in layers.items()})
-    rows = compare.exposure_robustness(f"{tmp_path}/input", f"{tmp_path}/gt", 16, tiny_weights, str(tmp_path),
-                                       stops=(-4, 0, 4))
-    assert len(rows) == 2 * 3 * 2
-    auto = {(r["scene"], r["stop"]): r["relMSE"] for r in rows if r["exposure"] == "auto"}
-    none = {(r["scene"], r["stop"]): r["relMSE"] for r in rows if r["exposure"] == "none"}
-    # under auto every stop's result is the stop-0 result scaled: its relMSE follows from it
+    rows = compare.exposure_robustness(f"{tmp_path}/input", f"{tmp_path}/gt", [4, 16], tiny_weights,
+                                       str(tmp_path / "out"), stops=(-4, 0, 4))
+    assert len(rows) == 2 * 2 * (3 + 1)   # frames x spp x (three stops with none, auto once)
     model, config = denoiser.load_model(tiny_weights, "auto")
     noisy = exr.read_buffers(f"{tmp_path}/input/a_0001_16spp.exr").layers
     reference = exr.read_buffers(f"{tmp_path}/gt/a_0001.exr", exr.REQUIRED_REFERENCE_LAYERS).layers["default"]
-    out = tiling.denoise_image(model, config, noisy, converged_passthrough=True, exposure="auto")["default"]
-    for stop in (-4, 0, 4):
-        assert auto[("a_0001", stop)] == pytest.approx(metrics.relmse(out * 2.0 ** stop, reference * 2.0 ** stop),
-                                                       rel=1e-4)
-    assert any(abs(none[k] - auto[k]) > 1e-4 * auto[k] for k in auto)   # without it, the stop matters
-    assert "| auto |" in open(tmp_path / "exposure.md").read()
+    got = {(r["stop"], r["exposure"]): r["relMSE"] for r in rows if r["scene"] == "a_0001" and r["spp"] == 16}
+    assert set(got) == {(-4, "none"), (0, "none"), (4, "none"), (0, "auto")}
+    for stop in (-4, 4):
+        out = tiling.denoise_image(model, config, expose(noisy, 2.0 ** stop), converged_passthrough=True,
+                                   exposure="none")["default"]
+        assert got[stop, "none"] == pytest.approx(metrics.relmse(out / 2.0 ** stop, reference), rel=1e-4)
+    auto = tiling.denoise_image(model, config, noisy, converged_passthrough=True, exposure="auto")["default"]
+    assert got[0, "auto"] == pytest.approx(metrics.relmse(auto, reference), rel=1e-4)
+    # auto at another stop would give the stop-0 result: its factor absorbs the power of two
+    brighter = tiling.denoise_image(model, config, expose(noisy, 16.0), converged_passthrough=True,
+                                    exposure="auto")["default"]
+    np.testing.assert_allclose(brighter / 16, auto, rtol=1e-5, atol=1e-6)
+    assert len({round(got[s, "none"], 8) for s in (-4, 0, 4)}) == 3   # without it, the stop matters
+    text = open(tmp_path / "out" / "exposure.md").read()
+    spread = max(got[s, "none"] for s in (-4, 0, 4)) / min(got[s, "none"] for s in (-4, 0, 4))
+    row = next(line for line in text.splitlines() if line.startswith("| a_0001 | 16 |"))
+    assert f"| {spread:.2f} |" in row and row.endswith(f"| {got[0, 'auto'] / got[0, 'none']:.3f} |")
+    assert "of 4** frames" in text
