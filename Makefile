@@ -159,7 +159,7 @@ records-3: $(STAMP) train-data-3 val-data-3
 		--numPatchSamples=8
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
-# and the exposure report (--exposure=auto against none at stops -6, -3, 0, +3, +6).
+# and the exposure sweep (issue 26: -4 ... +4 stops with --exposure=none, auto as rendered).
 results: $(STAMP) llvm native test-data-2
 	$(PY) -m reports.compare --mode=table --inputDir=data/test2/input --gtDir=data/test2/gt --spp=4,16,64 \
 		--imageSpp=16 --output=docs/results
