@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table heldout-exposure experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table heldout-exposure experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -157,6 +157,20 @@ records-3: $(STAMP) train-data-3 val-data-3
 		--numPatchSamples=$(RANDOM_PATCHES)
 	$(PY) denoiser.py --mode=data --inputDir=data/val3/input --gtDir=data/val3/gt --outputDir=data/val_records3 \
 		--numPatchSamples=8
+
+# Issue 26 item 3 / issue 28: from the shipped weights on the random scenes, every patch exposed by
+# up to +-4 stops (--exposureAugmentation, the default), in calls of TRAIN_SECONDS (the same command
+# resumes); TRAIN_FLAGS_3 takes the recipe the experiments choose. `make ship-3` ships the run's
+# weights only when they validate better on data/val_records3 (reports/ship.py), recording it either way.
+TRAIN_FLAGS_3 ?= --numIterations=20000 --fineTuneIterations=2000 --validationEvery=500 --checkpointEvery=250 \
+	--summaryEvery=25
+train-3: $(STAMP) native
+	$(PY) denoiser.py --mode=train --outputDir=data/records3 --validationDir=data/val_records3 \
+		--checkpointDir=runs/kpcn-random --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS_3) \
+		--maxTrainSeconds=$(TRAIN_SECONDS)
+
+ship-3: $(STAMP)
+	$(PY) -m reports.ship --checkpointDir=runs/kpcn-random --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)"
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
 # and the exposure sweep (issue 26: -4 ... +4 stops with --exposure=none, auto as rendered).
