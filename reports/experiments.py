@@ -81,8 +81,10 @@ CONFIGURATIONS: dict[str, tuple[str, dict]] = {
     "batch-32": ("recipe: batches of 32 patches", {"trainBatchSize": 32}),
     "cosine": ("recipe: 10x the paper's rate after a 200-step warm-up, then cosine decay",
                {"learningRate": 1e-4, "warmupSteps": 200, "learningRateSchedule": "cosine"}),
-    "clip-1e-4": ("recipe: 10x the paper's rate with gradient-norm clipping (the 1e-4 collapse)",
-                  {"learningRate": 1e-4, "clipGradientNorm": 1.0}),
+    # gradient norms of the shipped weights at 1e-4 (12 steps on held-out patches): diffuse 0.04-17
+    # (median 1.3), specular 0.02-0.4 (median 0.1); 0.1 bounds the specular network's spikes
+    "clip-1e-4": ("recipe: 10x the paper's rate with gradient-norm clipping at 0.1 (the 1e-4 collapse)",
+                  {"learningRate": 1e-4, "clipGradientNorm": 0.1}),
     "no-augmentation": ("recipe: every patch at its rendered exposure (the base exposes by up to 4 stops)",
                         {"exposureAugmentation": 0}),
 }
