@@ -53,12 +53,13 @@ import utilities  # noqa: E402
 from baselines.nfor import halves_from_layers, nfor  # noqa: E402
 from initialize import SHIPPED_WEIGHTS, Command, UsageError  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
-from kpcnlib.errors import BufferFileError, KpcnError  # noqa: E402
+from kpcnlib.errors import BufferFileError  # noqa: E402
 from kpcnlib.exposure import expose, exposure_for  # noqa: E402
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic  # noqa: E402
 from kpcnlib.numeric import finite  # noqa: E402
 from renderer import render, scenes  # noqa: E402
 from reports.experiments import cpu_description  # noqa: E402
+from reports.ship import family_of, training_families  # noqa: E402
 
 SHIPPED_DPCN = os.path.join(os.path.dirname(SHIPPED_WEIGHTS), "dpcn.weights.h5")
 METHODS = ("noisy", "KPCN", "DPCN", "OIDN", "NFOR")   # the table's, in its order
@@ -179,30 +180,6 @@ def read_reference(path: str) -> tuple[np.ndarray, float | None]:
     return colour, own
 
 
-def family_of(scene: str) -> str:
-    """The family of a frame's scene name: 'cornell_0100' -> 'cornell', 'tabletop_0000' -> 'tabletop'."""
-    return scene.rsplit("_", 1)[0]
-
-
-def training_families(config) -> list[str] | None:
-    """The scene families a model was trained on: those of the frames its training records were made
-    from (the sidecar of config.outputDir, format §7), else of the dataset.json beside
-    config.inputDir's parent; None when neither is there."""
-    try:
-        sidecar = utilities.load_sidecar(config.outputDir, config.dataName, config)
-        names = [f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]]
-        return sorted({family_of(os.path.basename(n).rsplit("_", 1)[0]) for n in names})
-    except (KpcnError, OSError, KeyError, ValueError):
-        pass
-    path = os.path.join(os.path.dirname(os.path.normpath(config.inputDir)), "dataset.json")
-    try:
-        with open(path) as f:
-            families = json.load(f)["families"]
-    except (OSError, ValueError, KeyError):
-        return None
-    return sorted(os.path.splitext(os.path.basename(f))[0] for f in families)
-
-
 def nfor_denoise(layers: dict[str, np.ndarray]) -> tuple[np.ndarray, float] | None:
     """NFOR (Bitterli et al. 2016, baselines/nfor.py) of a frame from its two half buffers (format
     §1: `<layer>A`, `<layer>B`, read with extra=exr.HALF_BUFFER_LAYERS): (image H x W x 3, seconds),
@@ -243,7 +220,7 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
     if "DPCN" in methods:
         models["DPCN"] = denoiser.load_model(dpcn_weights, "auto")
     if seen_families is None and "KPCN" in models:
-        seen_families = training_families(models["KPCN"][1])
+        seen_families = training_families(models["KPCN"][1], weights)
     extra = exr.HALF_BUFFER_LAYERS if "NFOR" in methods else ()
     rows, warm = [], set()
     make_folder(output_dir)
@@ -301,7 +278,11 @@ TABLE_METRICS = (("relMSE", "relMSE", ".4f"), ("edgeRelMSE", "edge relMSE", ".4f
 
 
 def _cell(value, spec: str) -> str:
-    return MISSING if value is None else format(value, spec)
+    """A table value in `spec`, or in 3 significant digits where fixed point would be unreadable
+    (a diverged denoiser's relMSE of 1e76 has 77 digits)."""
+    if value is None:
+        return MISSING
+    return format(value, ".3g") if abs(value) >= 1e4 else format(value, spec)
 
 
 def markdown_table(rows: list[dict], cpu: str = "") -> str:
@@ -343,7 +324,7 @@ def markdown_table(rows: list[dict], cpu: str = "") -> str:
     def summary(per, scenes, key="relMSE"):
         if not scenes or any(s not in per for s in scenes):
             return MISSING if scenes else "-"
-        return f"{geometric_mean([per[s][key] for s in scenes]):.5f}"
+        return _cell(geometric_mean([per[s][key] for s in scenes]), ".5f")
 
     for spp in sorted({r["spp"] for r in rows}):
         at = [r for r in rows if r["spp"] == spp]
@@ -362,6 +343,23 @@ def markdown_table(rows: list[dict], cpu: str = "") -> str:
     lines += ["", f"References whose own relMSE is above {REFERENCE_TARGET:g} (render them with more samples): "
               + (", ".join(above) or "none")
               + (f"; without a variance layer (not measured): {', '.join(unknown)}" if unknown else "") + "."]
+    converged = sorted(s for s, e in own.items() if e is not None and e <= REFERENCE_TARGET)
+    if above and converged:   # the figures a reader can trust: frames whose reference is converged
+        lines += ["", f"**On the {len(converged)} frames whose references are converged** (own relMSE <= "
+                  f"{REFERENCE_TARGET:g}): geometric mean of relMSE, and each denoiser over OIDN", "",
+                  "| spp | " + " | ".join(methods) + " | " + " | ".join(f"{m} / OIDN" for m in methods
+                                                                  if m not in ("noisy", "OIDN")) + " |",
+                  "|---" * (1 + len(methods) + len([m for m in methods if m not in ("noisy", "OIDN")])) + "|"]
+        for spp in sorted({r["spp"] for r in rows}):
+            per = {m: {r["scene"]: r for r in rows if r["spp"] == spp and r["method"] == m} for m in methods}
+            cells = [summary(per[m], converged) for m in methods]
+            oidn = summary(per.get("OIDN", {}), converged) if "OIDN" in methods else MISSING
+            for m in methods:
+                if m in ("noisy", "OIDN"):
+                    continue
+                mine = summary(per[m], converged)
+                cells.append(_cell(float(mine) / float(oidn), ".2f") if MISSING not in (mine, oidn) else MISSING)
+            lines.append(f"| {spp} | " + " | ".join(cells) + " |")
     lines += ["", f"**Seconds per frame** (denoising only, the mean over the frames; s/Mpx in brackets; "
               f"{cpu or 'this CPU'})", "", "| spp | " + " | ".join(m for m in methods if m != "noisy") + " |",
               "|---" * len(methods) + "|"]

@@ -29,6 +29,7 @@ if __name__ == "__main__":   # a command: TensorFlow loaded with its start-up li
     initialize.quiet_start(sys.argv)
 
 import denoiser  # noqa: E402
+import utilities  # noqa: E402
 from initialize import Command, Config  # noqa: E402
 from kpcnlib import files  # noqa: E402
 from kpcnlib.errors import KpcnError  # noqa: E402
@@ -52,6 +53,44 @@ def _load_json(path: str) -> dict:
         raise ShipError(f"{path}: missing (has the run stopped once?)") from None
     except json.JSONDecodeError as e:
         raise ShipError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+
+
+def family_of(scene: str) -> str:
+    """The family of a frame's scene name: 'cornell_0100' -> 'cornell', 'tabletop_0000' -> 'tabletop'."""
+    return scene.rsplit("_", 1)[0]
+
+
+def record_families(config: Config) -> list[str] | None:
+    """The scene families of the frames a run's training records were made from (the sidecar of
+    config.outputDir, format §7), else of the dataset.json beside config.inputDir's parent; None
+    when neither is on this machine."""
+    try:
+        sidecar = utilities.load_sidecar(config.outputDir, config.dataName, config)
+        names = [f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]]
+        return sorted({family_of(os.path.basename(n).rsplit("_", 1)[0]) for n in names})
+    except (KpcnError, OSError, KeyError, ValueError):
+        pass
+    path = os.path.join(os.path.dirname(os.path.normpath(config.inputDir)), "dataset.json")
+    try:
+        with open(path) as f:
+            families = json.load(f)["families"]
+    except (OSError, ValueError, KeyError):
+        return None
+    return sorted(os.path.splitext(os.path.basename(f))[0] for f in families)
+
+
+def training_families(config: Config, weights: str | None = None) -> list[str] | None:
+    """The scene families a model was trained on: its weights record's "trainingFamilies"
+    (<name>.training.json beside the weights, written by ship), else record_families(config)."""
+    if weights:
+        base = weights[:-len(".weights.h5")] if weights.endswith(".weights.h5") else os.path.splitext(weights)[0]
+        path = base + ".training.json"
+        try:
+            with open(path) as f:
+                return sorted(json.load(f)["trainingFamilies"])
+        except (OSError, ValueError, KeyError):
+            pass
+    return record_families(config)
 
 
 def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_run: bool = False,
@@ -111,6 +150,11 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
         top = {k: v for k, v in summary.items() if k != "weights"}
         top["weights"] = os.path.relpath(shipped, os.path.dirname(weights_dir))
         top["fromRun"] = run
+        # the families these weights have seen: the run's records', and those of the weights it started from
+        inherited = record.get("trainingFamilies", []) if per_network_before else []
+        families = record_families(run_config)
+        if families is not None:
+            top["trainingFamilies"] = sorted(set(families) | set(inherited))
         top["validation"] = validation["run"] | {"validationDir": validation_dir}
         per_network = {}
         for network in ("diffuse", "specular"):

@@ -154,3 +154,19 @@ def test_the_exposure_sweep_scores_each_stop_scaled_back_and_auto_as_rendered(tm
     row = next(line for line in text.splitlines() if line.startswith("| a_0001 | 16 |"))
     assert f"| {spread:.2f} |" in row and row.endswith(f"| {got[0, 'auto'] / got[0, 'none']:.3f} |")
     assert "of 4** frames" in text
+
+
+def test_the_table_summarises_the_frames_with_converged_references_apart(tmp_path):
+    """Beside the means over every frame: the geometric means over the frames whose reference's own
+    relMSE is at most 5e-4, with each denoiser over OIDN; a diverged value is printed in 3 digits."""
+    rows = []
+    for scene, own, kpcn in (("a_0000", 1e-4, 0.02), ("b_0000", 1e-4, 0.08), ("c_0000", 0.15, 1e50)):
+        for method, value in (("noisy", 1.0), ("KPCN", kpcn), ("OIDN", 0.04)):
+            rows.append({"scene": scene, "family": scene[0], "seenInTraining": False, "spp": 4, "method": method,
+                         "relMSE": value, "edgeRelMSE": value, "MSE": 0.1, "PSNR": 20.0, "SSIM": 0.5,
+                         "denoiseSeconds": 1.0, "pixels": 100, "referenceRelMSE": own})
+    text = compare.markdown_table(rows)
+    assert "c_0000 (0.15000)" in text and "| 1e+50 |" in text
+    converged = text.split("**On the 2 frames whose references are converged**")[1]
+    row = next(line for line in converged.splitlines() if line.startswith("| 4 |"))
+    assert [c.strip() for c in row.strip("|").split("|")] == ["4", "1.00000", "0.04000", "0.04000", "1.00"]

@@ -35,6 +35,12 @@ def test_the_first_run_ships_and_its_record_describes_it(trained_run, tmp_path):
     record = json.load(open(weights_dir / "tiny.training.json"))
     assert record["perNetwork"]["diffuse"]["steps"] == record["steps"] == 9
     assert record["validation"]["relMSERatio"] == pytest.approx(first["validation"]["run"]["relMSERatio"])
+    # the families the weights have seen are kept with them, for reports on a machine without the records
+    frames = ["frame0", "frame1", "frame2"]
+    assert record["trainingFamilies"] == frames
+    elsewhere = trained_run.replace(outputDir=str(tmp_path / "gone"), inputDir=str(tmp_path / "gone" / "input"))
+    assert ship.training_families(elsewhere, str(shipped)) == frames
+    assert ship.training_families(elsewhere) is None and ship.training_families(trained_run) == frames
     # the shipped weights load with their config and validate as the run's did
     again = denoiser.validate_weights(str(shipped), trained_run.outputDir)
     assert again["relMSERatio"] == pytest.approx(first["validation"]["run"]["relMSERatio"], rel=1e-6)
@@ -66,8 +72,12 @@ def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run
                                                                           denoiser.WEIGHTS_NAME)): 0.6}
     monkeypatch.setattr(denoiser, "validate_weights",
                         lambda w, d: figures | {"relMSERatio": ratios[os.path.abspath(w)]})
+    record_path = weights_dir / "tiny.training.json"
+    record_path.write_text(json.dumps(json.load(open(record_path)) | {"trainingFamilies": ["earlier"]}))
     entry = ship.ship(follow.checkpointDir, follow.outputDir, "tiny", weights_dir=str(weights_dir))
     assert entry["shipped"] and entry["improvement"] == pytest.approx(0.25)
+    # started from the shipped weights: it has seen their families too
+    assert json.load(open(record_path))["trainingFamilies"] == ["earlier", "frame0", "frame1", "frame2"]
     assert files.file_digest(shipped) == files.file_digest(os.path.join(follow.checkpointDir,
                                                                               denoiser.WEIGHTS_NAME))
     record = json.load(open(weights_dir / "tiny.training.json"))
