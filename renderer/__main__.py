@@ -2,13 +2,15 @@
 
     render         render one scene (a family variant or an XML file) into a buffer file
     dataset        noisy/reference buffer-file pairs of scene variants (resumable, shardable)
+    refine         more samples for some of a dataset's references, added to theirs
     contact-sheet  every layer of some buffer files as one PNG
 """
 
 import importlib
 import sys
 
-COMMANDS = {"render": "renderer.render", "dataset": "renderer.dataset", "contact-sheet": "renderer.contact_sheet"}
+COMMANDS = {"render": "renderer.render", "dataset": "renderer.dataset", "refine": "renderer.refine",
+            "contact-sheet": "renderer.contact_sheet"}
 
 
 def main(argv: list[str]) -> int:

@@ -110,3 +110,41 @@ def test_the_methods_flag_chooses_the_columns(heldout, capsys):
     assert compare.COMMAND.run(compare.main, common + ["--methods=NFOR,BM3D"]) == 2
     assert compare.COMMAND.run(compare.main, common + ["--methods=DPCN", "--dpcnWeights="]) == 2
     assert "--methods=DPCN" in capsys.readouterr().err
+
+
+def test_combining_two_estimates_weighs_means_by_samples_and_variances_by_their_square():
+    from renderer.refine import combine
+    old = {"default": np.full((1, 1, 3), 2.0, np.float32), "defaultVariance": np.full((1, 1, 1), 0.4, np.float32)}
+    new = {"default": np.full((1, 1, 3), 5.0, np.float32), "defaultVariance": np.full((1, 1, 1), 0.1, np.float32)}
+    out = combine(old, 1, new, 3)
+    assert out["default"][0, 0, 0] == pytest.approx((2 + 3 * 5) / 4)
+    assert out["defaultVariance"][0, 0, 0] == pytest.approx((0.4 + 9 * 0.1) / 16)
+
+
+def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
+    """renderer refine on a real render: 16 -> 48 -> 64 spp, the exposure kept, the variance of the
+    mean falling as 1/N, nothing done a second time; the combined mean is the weighted mean of
+    the old file and the new samples (as refine documents: the stream named by N)."""
+    from renderer import refine, render
+    dataset.make_dataset(str(tmp_path), [SCENE], 1, 0, [4], 0, 16, 16, 16, progress=False)
+    path = f"{tmp_path}/gt/tabletop_0000.exr"
+    before = exr.read_buffers(path)
+    result = refine.refine(str(tmp_path), "tabletop_0000", 48)
+    assert (result["before"], result["after"]) == (16, 48)
+    after = exr.read_buffers(path)
+    assert after.attributes["kpcn.spp"] == 48 and after.attributes["kpcn.refinements"] == "16+32"
+    assert after.attributes["kpcn.exposure"] == before.attributes["kpcn.exposure"]
+    scene, camera, _ = refine.scenes.load(SCENE)
+    extra = render.render_layers(scene, camera, 16, 16, 32, 0, render.stream_seed(SCENE, 0, "reference", 16))
+    extra = refine.expose(extra, before.attributes["kpcn.exposure"])
+    expected = (16 * before.layers["default"].astype(np.float64) + 32 * extra["default"]) / 48
+    np.testing.assert_allclose(after.layers["default"], expected, rtol=1e-5, atol=1e-6)
+    ratio = after.layers["defaultVariance"].mean() / before.layers["defaultVariance"].mean()
+    assert 0.2 < ratio < 0.5   # 16 / 48 = 1/3 in expectation
+    assert refine.refine(str(tmp_path), "tabletop_0000", 48)["after"] == 48   # already there: skipped
+    refine.refine(str(tmp_path), "tabletop_0000", 64)
+    assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"
+    with pytest.raises(refine.UsageError, match="no family 'hallway'"):
+        refine.scene_of("hallway_0000", {"families": [SCENE]})
+    with pytest.raises(refine.UsageError, match="gt/random_0001.exr: no such reference"):
+        refine.refine(str(tmp_path), "random_0001", 64)
