@@ -154,13 +154,14 @@ class Trainer:
         of the replicas' gradients is the gradient of the global mean. Returns the three losses and
         the global norms of the diffuse and the specular network's gradients before clipping (with
         several replicas, the mean of each replica's share)."""
-        with tf.GradientTape(persistent=True) as tape:
+        with tf.GradientTape() as tape:
             diffuse, specular, final = self._losses(batch)
-            scale = 1.0 / self.replicas
-            scaled_diffuse, scaled_specular = diffuse * scale, specular * scale
-        diffuse_gradients = tape.gradient(scaled_diffuse, self.diffuse_vars)
-        specular_gradients = tape.gradient(scaled_specular, self.specular_vars)
-        del tape
+            # one backward pass: the diffuse loss depends on the diffuse network alone and the
+            # specular loss on the specular one, so the sum's gradient holds each loss's own
+            scaled = (diffuse + specular) / self.replicas
+        gradients = tape.gradient(scaled, self.all_vars)
+        n = len(self.diffuse_vars)
+        diffuse_gradients, specular_gradients = gradients[:n], gradients[n:]
         self.diffuse_optimizer.apply_gradients(zip(diffuse_gradients, self.diffuse_vars))
         self.specular_optimizer.apply_gradients(zip(specular_gradients, self.specular_vars))
         return (diffuse, specular, final, tf.linalg.global_norm(diffuse_gradients),
