@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-table heldout-exposure experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -208,11 +208,19 @@ heldout-data: $(STAMP) llvm
 	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=gallery --variants=3 --firstVariant=0
 	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=$(HELDOUT_XML) --variants=1 --firstVariant=0
 
+# References the table measured above 5e-4 at their first count, given the samples 1/N says they
+# need (renderer refine adds them to the ones there; measured at 128x128). narrow_opening (0.016 at
+# 16,384) and random_1000 (0.15 at 4,096: fireflies) would need 32x and more: not refined.
+HELDOUT_REFINE := random_1003=8192,random_1004=8192,random_1006=16384,random_1007=16384,hallway_0000=32768,\
+	glass_over_light_0000=32768
+heldout-refine: $(STAMP) llvm heldout-data
+	$(PY) -m renderer refine --outputDir=data/heldout --references=$(subst $(space),,$(HELDOUT_REFINE))
+
 # The held-out table in docs/heldout/ (results.md, results.csv, a PNG per scene at 4 spp): noisy,
 # KPCN, DPCN (where weights/dpcn.weights.h5 exists), OIDN and NFOR (from 2 spp) with today's
 # weights, relMSE, edge relMSE, SSIM, PSNR and seconds. NFOR is the slow one: about 100 s a
 # 256x256 frame on the 2-core CPU (baselines/nfor.py), some 2 h for its 68 frames.
-heldout-table: $(STAMP) llvm native heldout-data
+heldout-table: $(STAMP) llvm native heldout-refine
 	$(PY) -m reports.compare --mode=table --inputDir=data/heldout/input --gtDir=data/heldout/gt \
 		--spp=$(HELDOUT_SPP) --imageSpp=4 --output=docs/heldout
 
