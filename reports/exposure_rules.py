@@ -47,7 +47,7 @@ from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.exposure import (EXPOSURE_LIMIT, EXPOSURE_PERCENTILE, EXPOSURE_TARGET, expose,  # noqa: E402
                               exposure_for, exposure_from_luminance, luminance)
 from kpcnlib.files import make_folder, write_text_atomic  # noqa: E402
-from reports.compare import _write_csv, geometric_mean, read_reference  # noqa: E402
+from reports.compare import _write_csv, geometric_mean  # noqa: E402
 
 GEOMETRIC_MEAN_BLOCK = 16
 GEOMETRIC_MEAN_FLOOR = 1e-8
