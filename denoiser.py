@@ -64,9 +64,13 @@ ARCHITECTURE_KEYS = ("model", "numLayers", "numKernels", "kernelSize", "reconPat
 WEIGHTS_NAME = "model.weights.h5"
 
 
+def weights_stem(weights: str) -> str:
+    """weights/kpcn.weights.h5 -> weights/kpcn: the name its config and training record share."""
+    return weights[:-len(".weights.h5")] if weights.endswith(".weights.h5") else os.path.splitext(weights)[0]
+
+
 def config_path_for_weights(weights: str) -> str:
-    base = weights[:-len(".weights.h5")] if weights.endswith(".weights.h5") else os.path.splitext(weights)[0]
-    return base + ".config.json"
+    return weights_stem(weights) + ".config.json"
 
 
 # ================================================================================================

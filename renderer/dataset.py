@@ -158,6 +158,17 @@ def variance_method(spp: int, passes: int) -> str:
     return "passes" if passes == render.AUTO or (spp % passes == 0 and spp >= passes) else "moments"
 
 
+def load_scene(family, variant, settings, assets_dir, output_dir=None):
+    """(scene, camera, label) of a dataset's variant: the `random` family's from its XML in the
+    dataset folder (drawn and written there first), the others' from their family or file."""
+    if family != scenes.random_scenes.FAMILY:
+        return scenes.load(family, variant=variant, assets_dir=assets_dir)
+    if output_dir is None:
+        raise render.RenderError("the random family's renders need the dataset folder for their XML")
+    return scenes.load(family, variant=variant, assets_dir=assets_dir,
+                       scene_path=scene_path(output_dir, family, variant), seed=settings.get("sceneSeed", 0))
+
+
 def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_dir=None):
     """Render one job: (layers, header attributes, seconds). With settings["exposure"] 'auto' a
     reference sets the variant's exposure and a noisy render takes it from the reference's file
@@ -165,14 +176,7 @@ def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_d
     key = (family, variant)
     if key not in scene_cache:
         scene_cache.clear()
-        if family == scenes.random_scenes.FAMILY:   # drawn, written as XML, rendered from the file
-            if output_dir is None:
-                raise render.RenderError("the random family's renders need the dataset folder for their XML")
-            scene_cache[key] = scenes.load(family, variant=variant, assets_dir=assets_dir,
-                                           scene_path=scene_path(output_dir, family, variant),
-                                           seed=settings.get("sceneSeed", 0))
-        else:
-            scene_cache[key] = scenes.load(family, variant=variant, assets_dir=assets_dir)
+        scene_cache[key] = load_scene(family, variant, settings, assets_dir, output_dir)
     scene, camera, label = scene_cache[key]
     is_reference = spp is None
     if spp is None:

@@ -28,7 +28,7 @@ import numpy as np
 from initialize import Command, UsageError
 from kpcnlib import exr
 from kpcnlib.exposure import expose
-from renderer import dataset, render, scenes
+from renderer import dataset, render
 
 COMMAND = Command("python -m renderer refine", __doc__)
 COMMAND.flag("string", "outputDir", "data/heldout", "The dataset folder (its gt/ and dataset.json).")
@@ -91,12 +91,7 @@ def refine(output_dir: str, name: str, target: int, assets_dir: str | None = Non
         return {"name": name, "before": n, "after": n, "seconds": 0.0}
     family, variant = scene_of(name, settings)
     render.mitsuba()
-    if family == scenes.random_scenes.FAMILY:
-        scene, camera, label = scenes.load(family, variant=variant, assets_dir=assets_dir,
-                                           scene_path=dataset.scene_path(output_dir, family, variant),
-                                           seed=settings.get("sceneSeed", 0))
-    else:
-        scene, camera, label = scenes.load(family, variant=variant, assets_dir=assets_dir)
+    scene, camera, _ = dataset.load_scene(family, variant, settings, assets_dir, output_dir)
     m = target - n
     passes, seed = settings["passes"], render.stream_seed(family, variant, "reference", n)
     method = dataset.variance_method(m, passes)

@@ -274,9 +274,7 @@ def budget_steps(run: str, config: Config, command) -> int:
     path = os.path.join(config.checkpointDir, "budget.json")
     if os.path.exists(path):
         measured = json.load(open(path))
-    else:
-        if config.outputDir != command.recordsDir:
-            ensure_records(run, config, command)
+    else:   # run() has made the configuration's records
         measured = {"secondsPerStep": seconds_per_step(config), "cpu": cpu_description()}
     measured |= {"secondsPerConfig": command.secondsPerConfig,
                  "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
@@ -292,13 +290,13 @@ def run(name: str, command, seconds_left: float | None) -> bool:
     done = json.load(open(summary_path)) if os.path.exists(summary_path) else {}
     if done.get("complete") and not command.secondsPerConfig and done.get("steps", 0) >= command.steps:
         return True   # complete for this budget; a larger --steps continues the run from its last checkpoint
+    if config.outputDir != command.recordsDir:
+        ensure_records(name, config, command)
     config = configuration(name, command, budget_steps(name, config, command))
     if done.get("complete") and done.get("steps", 0) >= config.numIterations:
         return True
     if seconds_left is not None:
         config = config.replace(maxTrainSeconds=max(1, int(seconds_left)))
-    if config.outputDir != command.recordsDir:
-        ensure_records(name, config, command)
     print(f"== {name}: {question(name)} ({config.numIterations} steps)", flush=True)
     summary = denoiser.train(config)
     hardware = os.path.join(config.checkpointDir, "hardware.jsonl")

@@ -83,10 +83,8 @@ def training_families(config: Config, weights: str | None = None) -> list[str] |
     """The scene families a model was trained on: its weights record's "trainingFamilies"
     (<name>.training.json beside the weights, written by ship), else record_families(config)."""
     if weights:
-        base = weights[:-len(".weights.h5")] if weights.endswith(".weights.h5") else os.path.splitext(weights)[0]
-        path = base + ".training.json"
         try:
-            with open(path) as f:
+            with open(denoiser.weights_stem(weights) + ".training.json") as f:
                 return sorted(json.load(f)["trainingFamilies"])
         except (OSError, ValueError, KeyError):
             pass

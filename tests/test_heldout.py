@@ -125,7 +125,7 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     """renderer refine on a real render: 16 -> 48 -> 64 spp, the exposure kept, the variance of the
     mean falling as 1/N, nothing done a second time; the combined mean is the weighted mean of
     the old file and the new samples (as refine documents: the stream named by N)."""
-    from renderer import refine, render
+    from renderer import refine, render, scenes
     dataset.make_dataset(str(tmp_path), [SCENE], 1, 0, [4], 0, 16, 16, 16, progress=False)
     path = f"{tmp_path}/gt/tabletop_0000.exr"
     before = exr.read_buffers(path)
@@ -134,7 +134,7 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     after = exr.read_buffers(path)
     assert after.attributes["kpcn.spp"] == 48 and after.attributes["kpcn.refinements"] == "16+32"
     assert after.attributes["kpcn.exposure"] == before.attributes["kpcn.exposure"]
-    scene, camera, _ = refine.scenes.load(SCENE)
+    scene, camera, _ = scenes.load(SCENE)
     extra = render.render_layers(scene, camera, 16, 16, 32, 0, render.stream_seed(SCENE, 0, "reference", 16))
     extra = refine.expose(extra, before.attributes["kpcn.exposure"])
     expected = (16 * before.layers["default"].astype(np.float64) + 32 * extra["default"]) / 48
