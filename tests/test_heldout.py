@@ -94,7 +94,9 @@ def test_the_edge_relmse_is_reported_and_equals_a_direct_computation(heldout):
     table = open(f"{folder}/table/results.md").read()
     assert "| KPCN edge relMSE |" in table and f"{rows[0]['edgeRelMSE']:.4f}" in table
     # the reference's own relMSE per frame, and this 16-spp one named as above the target
-    assert f"| tabletop_0000 | {rows[0]['referenceRelMSE']:.5f} |" in table
+    # tabletop is none of the shipped weights' training families, so the row names it unseen
+    assert rows[0]["seenInTraining"] is False
+    assert f"| tabletop_0000 (unseen family) | {rows[0]['referenceRelMSE']:.5f} |" in table
     assert rows[0]["referenceRelMSE"] > compare.REFERENCE_TARGET
     assert f"above 0.0005 (render them with more samples): tabletop_0000 ({rows[0]['referenceRelMSE']:.5f})" in table
     assert "**Seconds per frame**" in table and os.path.exists(f"{folder}/table/tabletop_0000.png")
