@@ -8,7 +8,6 @@ gradients, issue 27); PSNR and SSIM are computed on the LDR image clip(x, 0, 1) 
 from __future__ import annotations
 
 import numpy as np
-from skimage.metrics import structural_similarity
 
 from kpcnlib.exposure import luminance
 from kpcnlib.numeric import ldr  # the display image, beside the other numeric clean-ups
@@ -51,6 +50,10 @@ def psnr(x: np.ndarray, r: np.ndarray) -> float:
 
 def ssim(x: np.ndarray, r: np.ndarray) -> float:
     """scikit-image SSIM of the LDR images (channel_axis=-1, data_range=1); needs sides >= 7."""
+    # imported here: scikit-image loads SciPy's ndimage (0.65 s), which a frame denoised without
+    # a reference never needs (issue 31: the command's cost beyond the network)
+    from skimage.metrics import structural_similarity
+
     return float(structural_similarity(ldr(x), ldr(r), channel_axis=-1, data_range=1.0))
 
 
