@@ -267,6 +267,15 @@ class Trainer:
                 "seconds": float(self.seconds.numpy()), "losses": losses,
                 "dataWaitSeconds": times.wait, "dataStartSeconds": times.start_wait, "computeSeconds": times.compute}
 
+    def seconds_per_step(self, dataset: tf.data.Dataset, warm: int, timed: int) -> tuple[float, dict]:
+        """Training seconds per step on this machine, data wait included: `warm` steps, then a call
+        of timed + 1 steps, whose first step (refilling the shuffle buffer, dataStartSeconds) is not
+        counted. Trains the model (a calibration runs on a copy of a run). Returns the seconds and
+        the timed call's summary."""
+        self.train(dataset, progress=False, stop_after_steps=warm)
+        summary = self.train(dataset, progress=False, stop_after_steps=timed + 1)
+        return (summary["dataWaitSeconds"] + summary["computeSeconds"] * timed / (timed + 1)) / timed, summary
+
     def _batches(self, dataset: tf.data.Dataset, start_step: int):
         """An iterator over the batches from `start_step` on."""
         remaining = dataset.skip(start_step)

@@ -41,12 +41,11 @@ if __name__ == "__main__":   # TensorFlow loaded with its start-up lines hidden 
 
     initialize.quiet_start(sys.argv)
 
-import keras  # noqa: E402  (the imports below load TensorFlow)
 import numpy as np  # noqa: E402
-import tensorflow as tf  # noqa: E402
+import tensorflow as tf  # noqa: E402  (loads TensorFlow)
 
 import denoiser  # noqa: E402
-from benchmarks.benchmark_network import cpu_model  # noqa: E402
+from benchmarks.benchmark_network import bare_stack, cpu_model  # noqa: E402
 from initialize import SHIPPED_WEIGHTS, Command, cpu_flags, resolve_precision  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.bands import BufferBands, band_writer  # noqa: E402
@@ -81,25 +80,14 @@ def tiled_frame(source: str, path: str, height: int, width: int) -> None:
 
 
 def bare_stack_seconds(model, config, window: int, tiles: int) -> float:
-    """The two networks' convolutions alone on `tiles` windows of window^2 pixels."""
+    """The two networks' convolutions alone (benchmark_network.bare_stack) on `tiles` windows of
+    window^2 pixels."""
     x = tf.random.uniform([1, window, window, config.inputChannels])
-    stacks = [[layer for layer in net.layers if isinstance(layer, keras.layers.Conv2D)]
-              for net in (model.diffuseNetwork, model.specularNetwork)]
-
-    @tf.function
-    def run(x):
-        outs = []
-        for stack in stacks:
-            y = x
-            for layer in stack:
-                y = layer(y)
-            outs.append(tf.reduce_sum(y[:1, :1, :1, :1]))
-        return outs
-
-    [o.numpy() for o in run(x)]   # trace
+    run = bare_stack(model)
+    [o.numpy() for o in run(x, x)]   # trace
     start = time.perf_counter()
     for _ in range(tiles):
-        [o.numpy() for o in run(x)]
+        [o.numpy() for o in run(x, x)]
     return time.perf_counter() - start
 
 

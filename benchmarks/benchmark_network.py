@@ -109,6 +109,26 @@ def measure_kernel(size, which, implementation):
     return {"seconds": seconds, "peak_above_inputs": memory.above, "weights_bytes": weights_bytes}
 
 
+def bare_stack(model):
+    """The two networks' Conv2D layers alone, traced: (diffuse input, specular input), each
+    [B, H, W, 27], -> one value of each output (so nothing is left out, and nothing but the
+    convolutions with their bias and ReLU is computed: no input clamp, kernel application, crop or
+    cast). What the networks cannot go below on this machine."""
+    stacks = [[layer for layer in net.layers if isinstance(layer, keras.layers.Conv2D)]
+              for net in (model.diffuseNetwork, model.specularNetwork)]
+
+    @tf.function
+    def run(*inputs):
+        outs = []
+        for stack, x in zip(stacks, inputs):
+            for layer in stack:
+                x = layer(x)
+            outs.append(tf.reduce_sum(x[:1, :1, :1, :1]))
+        return outs
+
+    return run
+
+
 def forward_timings(size, precision, repeats):
     config = Config.defaults(precision=precision)
     denoiser = M.Denoiser(config)
@@ -116,22 +136,9 @@ def forward_timings(size, precision, repeats):
     data = {"diffInput": tf.random.uniform([1, pad, pad, 27]), "specInput": tf.random.uniform([1, pad, pad, 27]),
             "albedo": tf.random.uniform([1, pad, pad, 3])}
     full = tf.function(lambda d: denoiser(d)["final"])
-    # The bare stack: the same Conv2D layers, without the output cast or anything after them.
-    convs = [[layer for layer in net.layers if isinstance(layer, keras.layers.Conv2D)]
-             for net in (denoiser.diffuseNetwork, denoiser.specularNetwork)]
-
-    def bare_fn(d):
-        outs = []
-        for stack, key in zip(convs, ("diffInput", "specInput")):
-            x = d[key]
-            for layer in stack:
-                x = layer(x)
-            outs.append(tf.reduce_sum(x[:1, :1, :1, :1]))
-        return outs
-
-    bare = tf.function(bare_fn)
+    bare = bare_stack(denoiser)
     full_s, _ = best_time(lambda: full(data).numpy(), repeats)
-    bare_s, _ = best_time(lambda: [o.numpy() for o in bare(data)], repeats)
+    bare_s, _ = best_time(lambda: [o.numpy() for o in bare(data["diffInput"], data["specInput"])], repeats)
     mpx = size * size / 1e6
     return {"size": size, "full_s_per_mpx": full_s / mpx, "bare_s_per_mpx": bare_s / mpx,
             "overhead_fraction": (full_s - bare_s) / full_s}

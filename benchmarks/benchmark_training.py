@@ -112,10 +112,8 @@ def main(command: Command, arguments: list[str]) -> int:
         print(f"  bare forward + backward of the two networks on the same batch: {bare * 1000:.0f} ms/step "
               f"({config.trainBatchSize / bare:.2f} patches/s; median of 3)")
         for phase in ("phase 1 (each network on its loss)", "phase 2 (joint fine-tuning)"):
-            trainer.train(dataset, progress=False, stop_after_steps=warm)
-            summary = trainer.train(dataset, progress=False, stop_after_steps=steps + 1)
-            # The first step of a call waits for the shuffle buffer to fill; count steps after it.
-            seconds = summary["dataWaitSeconds"] + summary["computeSeconds"] * steps / (steps + 1)
+            per_step, summary = trainer.seconds_per_step(dataset, warm, steps)
+            seconds = per_step * steps
             print(f"  {phase}: {steps * config.trainBatchSize / seconds:.2f} patches/s "
                   f"({seconds / steps * 1000:.0f} ms/step), waiting for data "
                   f"{100 * summary['dataWaitSeconds'] / seconds:.1f}% of the time (target >= 7 patches/s; "

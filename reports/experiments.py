@@ -258,11 +258,7 @@ def seconds_per_step(config: Config) -> float:
         copy = config.replace(checkpointDir=folder, validationDir=None, checkpointEvery=10 ** 9)
         trainer = denoiser.Trainer(copy)
         dataset, _ = utilities.InputExr(copy.outputDir, copy, training=True, shuffleBuffer=copy.shuffleBuffer)
-        warm, timed = CALIBRATION_STEPS
-        trainer.train(dataset, progress=False, stop_after_steps=warm)
-        summary = trainer.train(dataset, progress=False, stop_after_steps=timed + 1)
-        # the first step of a call refills the shuffle buffer: count the steps after it
-        return (summary["dataWaitSeconds"] + summary["computeSeconds"] * timed / (timed + 1)) / timed
+        return trainer.seconds_per_step(dataset, *CALIBRATION_STEPS)[0]
 
 
 def budget_steps(run: str, config: Config, command) -> int:
