@@ -364,8 +364,9 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     dataset, sidecar = utilities.InputExr(config.outputDir, config, training=True,
                                           shuffleBuffer=config.shuffleBuffer)
     validation = None
-    if config.validationDir:
-        validation, _ = utilities.InputExr(config.validationDir, config, training=False)
+    if config.validationDir:   # its patches may be of another size than the training ones
+        validation, _ = utilities.InputExr(config.validationDir,
+                                           utilities.config_for_records(config.validationDir, config), training=False)
     if is_chief(strategy):   # before the Trainer: a run folder of another architecture is refused untouched
         prepare_run_folder(config)
     trainer = Trainer(config, strategy)
@@ -438,7 +439,8 @@ def load_model(weights: str, precision: str | None = None) -> tuple[kpcn.Denoise
 def validate_weights(weights: str, validation_dir: str, per_patch: bool = False) -> dict:
     """validate() of a weights file (its config beside it) on a folder of validation records."""
     model, config = load_model(weights)
-    dataset, _ = utilities.InputExr(validation_dir, config, training=False)
+    dataset, _ = utilities.InputExr(validation_dir, utilities.config_for_records(validation_dir, config),
+                                    training=False)
     return validate(model, config, dataset, per_patch=per_patch)
 
 

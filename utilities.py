@@ -561,6 +561,21 @@ def load_sidecar(records_dir: str, data_name: str, config, keys=RECORD_CONFIG_KE
     return sidecar
 
 
+def config_for_records(records_dir: str, config, data_name: str | None = None):
+    """`config` with the patch size of the records in records_dir (read from their sidecar): the
+    networks are fully convolutional and the loss covers each patch less the kernel's margin, so
+    a model trained on one patch size validates on patches of another (issue 28: larger training
+    patches, validated on the same patches as the base). Every other setting must still match
+    (load_sidecar refuses the records otherwise); a missing or unreadable sidecar leaves `config`
+    as it is, for load_sidecar to name."""
+    try:
+        with open(sidecar_path(records_dir, data_name or config.dataName)) as f:
+            size = json.load(f)["config"]["patchSize"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return config
+    return config if size == config.patchSize else config.replace(patchSize=size)
+
+
 @contextlib.contextmanager
 def _sole_writer(records_dir: str, data_name: str, wait: bool):
     """Hold an exclusive lock on a record folder while writing it: two writers would each resume

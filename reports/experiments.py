@@ -87,6 +87,9 @@ CONFIGURATIONS: dict[str, tuple[str, dict]] = {
                   {"learningRate": 1e-4, "clipGradientNorm": 0.1}),
     "no-augmentation": ("recipe: every patch at its rendered exposure (the base exposes by up to 4 stops)",
                         {"exposureAugmentation": 0}),
+    # the loss sees the patch less the kernel's margin: 45^2 of 65^2 (48% of the convolutions' pixels)
+    # at the paper's size, 77^2 of 97^2 (63%) here (records of its own; 32 positions a side in a 128^2 frame)
+    "patch-97": ("recipe: patches of 97x97 (the paper's 65x65 in the base)", {"patchSize": 97}),
 }
 # Configurations trained on a share of the training scenes (the first of each family, by name).
 SCENE_SHARES = {"half-data": 0.5}
@@ -94,9 +97,11 @@ DEFAULT_CONFIGS = ("base,float32-logits,frame-order,lr-1e-4,lr-split,delta-varia
                    "no-decomposition,kernel-11,kernel-5")
 # Flags that change what a patch holds: a configuration changing one gets training and validation
 # records of its own (validation patches at the same positions: sampling reads the noisy layers).
-RECORD_KEYS = ("patchSize", "reconPatchSize", "specularVarianceMode", "decomposition")
-# Flags that change only which patches are drawn: own training records, the base's validation patches.
-SAMPLING_KEYS = ("patchSampling",)
+RECORD_KEYS = ("reconPatchSize", "specularVarianceMode", "decomposition")
+# Flags that change only which patches are drawn, or their size: own training records, the base's
+# validation patches (a fully convolutional network validates on patches of any size,
+# utilities.config_for_records).
+SAMPLING_KEYS = ("patchSampling", "patchSize")
 NETWORKS = ("diffuse", "specular")
 CSV_COLUMNS = ("config", "network", "step", "seconds", "train_loss", "validation_L1", "noisy_input_L1",
                "validation_relMSE")
@@ -555,6 +560,7 @@ def absolute_errors(name: str, command) -> dict | None:
         return None
     model, config = denoiser.load_model(weights)
     validation = record_dirs(name, command)[1]
+    config = utilities.config_for_records(validation, config)   # patch-97 validates on the base's patches
     sidecar = utilities.load_sidecar(validation, config.dataName, config)
     frames = {f["id"]: f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]}
     dataset, _ = utilities.InputExr(validation, config, training=False)

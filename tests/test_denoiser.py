@@ -552,6 +552,25 @@ def test_validation_measures_each_network_against_its_noisy_input(records):
     assert values["relMSE"] > 0
 
 
+def test_a_model_validates_on_patches_of_another_size(tmp_path, records):
+    """Trained on 13^2 patches, validated on 17^2 ones (the networks are fully convolutional and the
+    loss covers each patch less the kernel's margin): train() with such a validationDir, and
+    validate_weights, give what validating with the 17^2 config gives; records made with another
+    kernel size are still refused."""
+    larger = records.replace(outputDir=f"{tmp_path}/val17", patchSize=17)
+    U.GenerateTrainingData(larger, framesPerShard=2, progress=False)
+    summary = denoiser.train(records.replace(validationDir=larger.outputDir), progress=False)
+    assert summary["complete"]
+    values = denoiser.validate_weights(summary["weights"], larger.outputDir)
+    model, _ = denoiser.load_model(summary["weights"])
+    direct, _ = U.InputExr(larger.outputDir, larger, training=False)
+    assert values == pytest.approx(validate(model, larger, direct), rel=1e-6)
+    other_kernel = records.replace(outputDir=f"{tmp_path}/val_k3", reconPatchSize=3)
+    U.GenerateTrainingData(other_kernel, framesPerShard=2, progress=False)
+    with pytest.raises(errors.RecordsError, match="reconPatchSize"):
+        denoiser.validate_weights(summary["weights"], other_kernel.outputDir)
+
+
 def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_numpy(records):
     """Both networks as identity kernels return the noisy image: every patch's relMSE equals the noisy
     one's (a NumPy relMSE of eq. 4 on the noisy components), and the geometric-mean ratio is 1."""
