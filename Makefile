@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments recipe claims export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -244,6 +244,23 @@ export: $(STAMP)
 experiments: $(STAMP) native records
 	$(PY) -m reports.experiments $(EXPERIMENT_FLAGS)
 
+
+# The same runner on the random scenes' records (make records-3), each configuration twice (seeds 0, 1):
+# issue 28's recipe, its levers at equal wall-clock time (RECIPE_SECONDS of training a run; the steps
+# follow from each configuration's step time, measured once), and issue 30's claims at the paper's
+# batch of 5 and 3,000 steps. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
+RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
+	--validationDir=data/val_records3 --seeds=0,1
+RECIPE_CONFIGS := base,batch-16,batch-32,cosine,clip-1e-4,no-augmentation,patch-97
+RECIPE_SECONDS ?= 3600
+recipe: $(STAMP) native records-3
+	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --secondsPerConfig=$(RECIPE_SECONDS) \
+		$(RANDOM_EXPERIMENTS) --runsDir=runs/recipe --output=docs/experiments/recipe $(EXPERIMENT_FLAGS)
+
+CLAIM_CONFIGS := base,kernel-11,kernel-5,no-decomposition,dpcn
+claims: $(STAMP) native records-3
+	$(PY) -m reports.experiments --configs=$(CLAIM_CONFIGS) --steps=3000 \
+		$(RANDOM_EXPERIMENTS) --runsDir=runs/claims --output=docs/experiments/claims $(EXPERIMENT_FLAGS)
 
 # 32 variants of the random scene family (renderer/random_scenes.py, issue 27) at 16 spp, their
 # colour, split, albedo, normal and depth layers as one PNG in docs/ (the scenes' XML files are in

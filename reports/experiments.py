@@ -234,14 +234,25 @@ def scene_subset(train_dir: str, share: float, folder: str) -> str:
     return folder
 
 
+def patches_per_frame(records_dir: str, config: Config, fallback: int) -> int:
+    """The numPatchSamples a record set was made with (its sidecar), else `fallback` (4 for
+    validation, as `make records`)."""
+    try:
+        with open(utilities.sidecar_path(records_dir, config.dataName)) as f:
+            return int(json.load(f)["config"]["numPatchSamples"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return fallback
+
+
 def ensure_records(name: str, config: Config, command) -> None:
     """Make the record sets of a configuration that needs its own (resumable, like --mode=data)."""
     train_dir = command.trainDir
     if name in SCENE_SHARES:
         train_dir = scene_subset(command.trainDir, SCENE_SHARES[name], f"{command.trainDir}-{name}")
-    sets = [(config.outputDir, train_dir, config.numPatchSamples)]
+    # as many patches a frame as the base's record sets hold, so a configuration sees as much data
+    sets = [(config.outputDir, train_dir, patches_per_frame(command.recordsDir, config, config.numPatchSamples))]
     if config.validationDir != command.validationDir:
-        sets.append((config.validationDir, command.testDir, 4))   # as `make records`
+        sets.append((config.validationDir, command.testDir, patches_per_frame(command.validationDir, config, 4)))
     # the records of every seed are the base seed's: seeds differ in initialisation and batch order only
     seed = base_overrides(command.base).get("seed", Config.defaults().seed)
     for folder, source, samples in sets:

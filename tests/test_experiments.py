@@ -21,9 +21,9 @@ def data(tmp_path):
         write_frames(tmp_path / name, count=2, seed=0 if name == "train" else 10)
     config = tiny_config(tmp_path)
     U.GenerateTrainingData(config.replace(inputDir=f"{tmp_path}/train/input", gtDir=f"{tmp_path}/train/gt",
-                                          outputDir=f"{tmp_path}/records"), progress=False)
+                                          outputDir=f"{tmp_path}/records", numPatchSamples=5), progress=False)
     U.GenerateTrainingData(config.replace(inputDir=f"{tmp_path}/test/input", gtDir=f"{tmp_path}/test/gt",
-                                          outputDir=f"{tmp_path}/val", numPatchSamples=4), progress=False)
+                                          outputDir=f"{tmp_path}/val", numPatchSamples=3), progress=False)
     return tmp_path
 
 
@@ -52,7 +52,9 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     # a configuration that changes the records gets its own, of the same frames, made with its settings
     sidecar = json.load(open(data / "records-delta-variance" / "TrainData.json"))
     assert sidecar["config"]["specularVarianceMode"] == "delta" and sidecar["counts"]["frames"] == 2
-    assert json.load(open(data / "val-delta-variance" / "TrainData.json"))["config"]["numPatchSamples"] == 4
+    # as many patches a frame as the base's sets (5 and 3 here; the flags' default is another)
+    assert sidecar["config"]["numPatchSamples"] == 5
+    assert json.load(open(data / "val-delta-variance" / "TrainData.json"))["config"]["numPatchSamples"] == 3
     # the validation inputs are the same patches: the noisy input's diffuse L1 is the same in both
     noisy = {r["config"]: r["noisy_input_L1"] for r in rows if r["network"] == "diffuse"}
     assert noisy["base"] == noisy["delta-variance"]
