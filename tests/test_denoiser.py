@@ -903,14 +903,17 @@ def test_an_output_never_replaces_an_input_and_an_existing_one_is_kept(tiny_mode
 
 def test_ctrl_c_in_a_batch_ends_in_one_line_and_leaves_no_partial_file(tiny_model, tmp_path):
     _, _, weights = tiny_model
-    for i in range(30):
-        write_buffers(f"{tmp_path}/in/frame{i:02d}.exr", random_layers(40, 40, seed=i))
+    # frames of ~0.1 s each: enough that the interrupt lands midway even when this process waits
+    # seconds for the CPU (30 were all done before it came once, on two cores shared with a render)
+    frames_count = 120
+    for i in range(frames_count):
+        write_buffers(f"{tmp_path}/in/frame{i:03d}.exr", random_layers(40, 40, seed=i))
     process = subprocess.Popen([sys.executable, "denoiser.py", f"--input={tmp_path}/in", f"--output={tmp_path}/out/",
                                 f"--weights={weights}", "--tileSize=16"], cwd=ROOT, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
-    while not os.path.exists(f"{tmp_path}/out/frame00.json") and time.time() < deadline:
-        time.sleep(0.2)
+    while not os.path.exists(f"{tmp_path}/out/frame000.json") and time.time() < deadline:
+        time.sleep(0.05)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130, stderr[-2000:]
@@ -918,7 +921,7 @@ def test_ctrl_c_in_a_batch_ends_in_one_line_and_leaves_no_partial_file(tiny_mode
     assert last == "python denoiser.py: interrupted" and "Traceback" not in stderr, stderr[-500:]
     left = os.listdir(f"{tmp_path}/out")
     assert not [name for name in left if name.startswith(".")]   # no temporary left behind
-    assert 0 < len([n for n in left if n.endswith(".json") and n != "summary.json"]) < 30   # stopped midway
+    assert 0 < len([n for n in left if n.endswith(".json") and n != "summary.json"]) < frames_count   # stopped midway
     assert all(read_buffers(f"{tmp_path}/out/{n}", ("default",)).shape == (40, 40) for n in left if n.endswith(".exr"))
 
 
