@@ -140,10 +140,11 @@ train-dpcn: $(STAMP) native
 # (resumable: the same command renders what is missing; run it over several sessions, or shard it
 # with --shard/--numShards). Random variants 0-399 train, 900-923 validate (the frames that decide
 # shipping), 1000-1007 are the held-out set's: none is another's. Each 128^2 frame gives
-# RANDOM_PATCHES patches (a 65^2 patch covers a quarter of it; 400 would repeat the same pixels).
+# RANDOM_PATCHES patches of 65^2: the most that keep each pixel in at most MAX_PATCH_OVERLAP = 4 patches
+# on average (utilities.patch_count, format §6: 4 x 128^2 / 65^2 = 15; 97^2 patches get 6).
 RANDOM_SPP := 1,2,4,8,16,32,64
 RANDOM_VARIANTS ?= 400
-RANDOM_PATCHES := 24
+RANDOM_PATCHES := 15
 RANDOM_FLAGS := --families=random --spp=$(RANDOM_SPP) --referenceSpp=4096 --width=128 --height=128
 train-data-3: $(STAMP) llvm
 	$(PY) -m renderer dataset --outputDir=data/train3 $(RANDOM_FLAGS) --variants=$(RANDOM_VARIANTS) --firstVariant=0
