@@ -561,6 +561,16 @@ def load_sidecar(records_dir: str, data_name: str, config, keys=RECORD_CONFIG_KE
     return sidecar
 
 
+def records_setting(records_dir: str, data_name: str, key: str):
+    """The value of `key` a record set was made with (its sidecar's config), None where the
+    sidecar is missing, unreadable or lacks it (load_sidecar names what is wrong)."""
+    try:
+        with open(sidecar_path(records_dir, data_name)) as f:
+            return json.load(f)["config"][key]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def config_for_records(records_dir: str, config, data_name: str | None = None):
     """`config` with the patch size of the records in records_dir (read from their sidecar): the
     networks are fully convolutional and the loss covers each patch less the kernel's margin, so
@@ -568,12 +578,8 @@ def config_for_records(records_dir: str, config, data_name: str | None = None):
     patches, validated on the same patches as the base). Every other setting must still match
     (load_sidecar refuses the records otherwise); a missing or unreadable sidecar leaves `config`
     as it is, for load_sidecar to name."""
-    try:
-        with open(sidecar_path(records_dir, data_name or config.dataName)) as f:
-            size = json.load(f)["config"]["patchSize"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return config
-    return config if size == config.patchSize else config.replace(patchSize=size)
+    size = records_setting(records_dir, data_name or config.dataName, "patchSize")
+    return config if size in (None, config.patchSize) else config.replace(patchSize=size)
 
 
 @contextlib.contextmanager

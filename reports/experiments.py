@@ -237,11 +237,8 @@ def scene_subset(train_dir: str, share: float, folder: str) -> str:
 def patches_per_frame(records_dir: str, config: Config, fallback: int) -> int:
     """The numPatchSamples a record set was made with (its sidecar), else `fallback` (4 for
     validation, as `make records`)."""
-    try:
-        with open(utilities.sidecar_path(records_dir, config.dataName)) as f:
-            return int(json.load(f)["config"]["numPatchSamples"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return fallback
+    samples = utilities.records_setting(records_dir, config.dataName, "numPatchSamples")
+    return fallback if samples is None else int(samples)
 
 
 def ensure_records(name: str, config: Config, command) -> None:
