@@ -427,7 +427,7 @@ def load_model(weights: str, precision: str | None = None) -> tuple[kpcn.Denoise
     config = Config.load(config_path)
     if precision:
         config = config.replace(precision=precision)
-    denoiser = kpcn.Denoiser(config)
+    denoiser = kpcn.Denoiser(config, initialise=False)   # every variable is read from the file next
     try:
         denoiser.load_weights(weights)
     except Exception as e:  # h5py / Keras raise several types for a file of another architecture

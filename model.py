@@ -29,12 +29,13 @@ MAX_LOG_SPECULAR = 88.0
 MAX_NETWORK_INPUT = 1e10
 
 
-def FeedForward(config: Config, name: str) -> keras.Model:
+def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Model:
     """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (format §4).
 
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
-    reproducible) and zero biases. [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
+    reproducible) and zero biases; with initialise=False every weight is zero, for a model whose
+    weights are loaded next (drawing 2.4 M random numbers is half of building the two networks). [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
     compute dtype (bfloat16 under mixed_bfloat16, whose variables stay float32), or float32 with
     config.logitsPrecision = 'float32'.
     """
@@ -50,7 +51,8 @@ def FeedForward(config: Config, name: str) -> keras.Model:
         dtype = "float32" if last and config.logitsPrecision == "float32" else policy
         x = keras.layers.Conv2D(width, config.kernelSize, padding="same",
                                 activation=None if last else "relu",
-                                kernel_initializer=keras.initializers.GlorotUniform(seed=network_seed + index),
+                                kernel_initializer=(keras.initializers.GlorotUniform(seed=network_seed + index)
+                                                    if initialise else "zeros"),
                                 bias_initializer="zeros",
                                 dtype=dtype, name=f"{name}_conv{index + 1}")(x)
     # Otherwise the logits stay in the compute dtype (bfloat16 under mixed precision): ApplyKernel
@@ -139,10 +141,11 @@ class Denoiser(keras.Model):
     """The diffuse and specular networks as one Keras model (one weights file, one checkpoint).
 
     call(data) -> EvaluateNetwork(data, ...) outputs. Built under the dtype policy of config.precision
-    (`precision`: the resolved one, initialize.resolve_precision).
+    (`precision`: the resolved one, initialize.resolve_precision). initialise=False: every weight
+    zero (FeedForward), for a model whose weights are loaded next (denoiser.load_model).
     """
 
-    def __init__(self, config: Config, **kwargs):
+    def __init__(self, config: Config, initialise: bool = True, **kwargs):
         super().__init__(**kwargs)
         self.config = config
         # The dtype policy applies to layers built while it is set; restore the caller's after.
@@ -150,8 +153,8 @@ class Denoiser(keras.Model):
         previous = keras.mixed_precision.dtype_policy()
         keras.mixed_precision.set_dtype_policy(self.precision)
         try:
-            self.diffuseNetwork = FeedForward(config, "diffuse")
-            self.specularNetwork = FeedForward(config, "specular")
+            self.diffuseNetwork = FeedForward(config, "diffuse", initialise)
+            self.specularNetwork = FeedForward(config, "specular", initialise)
         finally:
             keras.mixed_precision.set_dtype_policy(previous)
         self.built = True  # both networks are functional models, built with their inputs

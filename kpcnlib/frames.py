@@ -7,8 +7,8 @@ import glob
 import json
 import os
 
-import imageio.v3 as iio
 import numpy as np
+from PIL import Image
 
 import metrics
 from initialize import UsageError
@@ -20,9 +20,10 @@ __all__ = ["write_png_atomic", "made_from", "resolve_inputs", "is_batch", "outpu
 
 
 def write_png_atomic(path: str, image: np.ndarray) -> None:
-    """The display image (format §5) as an 8-bit PNG (imageio: the denoiser needs no plotting library)."""
+    """The display image (format §5) as an 8-bit PNG (Pillow: the denoiser needs no plotting library;
+    imageio's plugin lookup cost ~0.2 s a process, more than the write)."""
     with atomic_output(path, ".tmp.png") as tmp:
-        iio.imwrite(tmp, np.round(metrics.ldr(image[..., :3]) * 255).astype(np.uint8), extension=".png")
+        Image.fromarray(np.round(metrics.ldr(image[..., :3]) * 255).astype(np.uint8)).save(tmp, format="PNG")
 
 
 def made_from(input_path: str, weights_digest: str | None, precision: str, converged_passthrough: bool,

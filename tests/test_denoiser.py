@@ -16,6 +16,7 @@ import tensorflow as tf
 import denoiser
 import initialize
 import metrics
+import model as kpcn
 import utilities as U
 from conftest import ROOT
 from helpers import random_layers
@@ -818,6 +819,20 @@ def test_evaluate_writes_exr_png_json_and_skips_an_empty_component(tiny_model, t
     assert matplotlib.image.imread(f"{tmp_path}/out/den.png").shape[:2] == (24, 30)
 
 
+def test_load_model_reads_every_weight_of_the_file(tiny_model):
+    """load_model builds the networks without their random initialisation (every weight zero) and
+    reads the file into them: every variable equals the exported model's, none is left zero."""
+    model, config, weights = tiny_model
+    loaded, _ = denoiser.load_model(weights)
+    saved = {v.path: v.numpy() for v in model.weights}
+    assert sorted(saved) == sorted(v.path for v in loaded.weights)
+    for variable in loaded.weights:
+        np.testing.assert_array_equal(variable.numpy(), saved[variable.path], err_msg=variable.path)
+        assert np.any(variable.numpy() != 0), variable.path
+    fresh = kpcn.Denoiser(config, initialise=False)
+    assert all(not np.any(v.numpy()) for v in fresh.weights)
+
+
 def test_weights_of_another_architecture_give_a_clear_error(tiny_model, tmp_path):
     _, config, weights = tiny_model
     other = str(tmp_path / "other.weights.h5")
@@ -1180,8 +1195,8 @@ def test_evaluation_reads_and_writes_by_bands(tiny_model, tmp_path, monkeypatch)
     expected = denoise_image(model, config, layers, tile_size=16, exposure="auto")["default"]
     np.testing.assert_allclose(read_buffers(f"{tmp_path}/den.exr", ("default",)).layers["default"], expected,
                                rtol=1e-5, atol=1e-6)
-    import imageio.v3 as iio
+    from PIL import Image
 
     assert report["previewStep"] == 2
-    preview = iio.imread(f"{tmp_path}/den.png")
+    preview = np.asarray(Image.open(f"{tmp_path}/den.png"))
     np.testing.assert_allclose(preview / 255, metrics.ldr(expected[::2, ::2]), atol=1 / 255 + 1e-6)

@@ -196,10 +196,10 @@ def test_the_chunk_check_finds_what_crashed_the_scanline_reader(tmp_path):
 
 
 def test_an_image_of_another_format_named_exr_is_called_what_it_is(tmp_path):
-    import imageio.v3 as iio
+    from PIL import Image
 
     png = tmp_path / "photo.exr"
-    iio.imwrite(png, np.zeros((4, 4, 3), np.uint8), extension=".png")   # a PNG renamed .exr
+    Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(png, format="PNG")   # a PNG renamed .exr
     for read in (exr.read_buffers, bands.BufferBands):
         with pytest.raises(BufferFileError, match=r"photo.exr: not an OpenEXR file \(a PNG image\)$"):
             read(str(png))
