@@ -433,6 +433,21 @@ class Config:
         return self.numLayers * (self.kernelSize // 2) + kernel
 
     @property
+    def validLayers(self) -> int:
+        """The last convolutions of each network computed VALID rather than SAME (format §4): as many
+        as the kernel's margin reconPatchSize // 2 holds whole, each taking kernelSize // 2 off each
+        side (5 by default). Their SAME border is of outputs the crop to the kernel's region drops,
+        so the outputs kept are the same and ~30% of a 65^2 patch's convolutions are not computed."""
+        halo = self.kernelSize // 2
+        return min(self.numLayers, (self.reconPatchSize // 2) // halo) if halo else 0
+
+    @property
+    def outputTrim(self) -> int:
+        """Pixels on each side that a network's output lacks against its input: validLayers *
+        (kernelSize // 2), at most reconPatchSize // 2 (10 by default: the output is the kernel's region)."""
+        return self.validLayers * (self.kernelSize // 2)
+
+    @property
     def cropSize(self) -> int:
         """Side of the valid output region of a patch: patch - k + 1 for both KPCN and DPCN."""
         return self.patchSize - self.reconPatchSize + 1

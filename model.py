@@ -30,7 +30,11 @@ MAX_NETWORK_INPUT = 1e10
 
 
 def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Model:
-    """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding (format §4).
+    """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding but for the last
+    config.validLayers, which are VALID (format §4): [B, H, W, 27] -> [B, H - 2 t, W - 2 t, C] with
+    t = config.outputTrim. A VALID convolution computes the central values of the SAME one, and the
+    trimmed border holds only outputs that the crop to the kernel's region (reconstruct_component)
+    would drop: the outputs kept are those of the all-SAME network, for ~30% fewer operations.
 
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
@@ -44,12 +48,13 @@ def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Mod
     x = keras.ops.clip(inputs, -MAX_NETWORK_INPUT, MAX_NETWORK_INPUT)
     widths = config.layers[1:]
     network_seed = zlib.crc32(f"{config.seed}/{name}".encode()) & 0x7FFFFFF
+    first_valid = len(widths) - config.validLayers
     for index, width in enumerate(widths):
         last = index == len(widths) - 1
         # The last layer in float32 when asked (--logitsPrecision=float32): bfloat16 logits of
         # |z| ~ 30-100 are rounded to steps of 0.25-0.5, a 13-28% error on each kernel weight.
         dtype = "float32" if last and config.logitsPrecision == "float32" else policy
-        x = keras.layers.Conv2D(width, config.kernelSize, padding="same",
+        x = keras.layers.Conv2D(width, config.kernelSize, padding="valid" if index >= first_valid else "same",
                                 activation=None if last else "relu",
                                 kernel_initializer=(keras.initializers.GlorotUniform(seed=network_seed + index)
                                                     if initialise else "zeros"),
@@ -60,23 +65,26 @@ def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Mod
     return keras.Model(inputs, x, name=name)
 
 
-def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor) -> tf.Tensor:
+def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor, trim: int = 0) -> tf.Tensor:
     """Kernel prediction (eq. 2-3): softmax the central logits and apply them to the noisy colour.
 
-    logits: [B, H, W, k*k] for an H x W input; colour: [B, H, W, C].
+    logits: [B, H - 2 trim, W - 2 trim, k*k] for an H x W input (trim: config.outputTrim for
+    FeedForward's output); colour: [B, H, W, C].
     Returns [B, H-k+1, W-k+1, C] float32. Softmax and weighted sum run in float32.
     The crop, softmax and weighted_average are fused (weighted_average.softmax_weighted_average),
     so bfloat16 logits are read once, with no float32 copy or softmax tensor in memory.
     """
-    return softmax_weighted_average(colour, logits)
+    return softmax_weighted_average(colour, logits, trim=trim)
 
 
 def reconstruct_component(network_output: tf.Tensor, colour: tf.Tensor, config: Config) -> tf.Tensor:
     """A component's denoised colour in its transformed space, [B, H-k+1, W-k+1, 3] float32:
-    ApplyKernel for KPCN, the cropped network output for DPCN."""
+    ApplyKernel for KPCN, the cropped network output for DPCN. network_output: FeedForward's
+    [B, H - 2 t, W - 2 t, C] (t = config.outputTrim) for the [B, H, W, 3] colour."""
     if config.model == "KPCN":
-        return ApplyKernel(network_output, colour)
-    return tf.cast(crop_to_valid(network_output, config.reconPatchSize), tf.float32)
+        return ApplyKernel(network_output, colour, config.outputTrim)
+    # DPCN: the network output [B, H - 2 t, W - 2 t, 3] cut to the same region
+    return tf.cast(crop_to_valid(network_output, config.reconPatchSize - 2 * config.outputTrim), tf.float32)
 
 
 def combine_components(diffuse: tf.Tensor, specular: tf.Tensor, albedo: tf.Tensor) -> tf.Tensor:

@@ -155,32 +155,36 @@ def _weighted_average_f32(image: tf.Tensor, weights: tf.Tensor, implementation: 
     return forward(image, weights)
 
 
-def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation: str = "auto") -> tf.Tensor:
+def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation: str = "auto",
+                             trim: int = 0) -> tf.Tensor:
     """weighted_average(image, softmax(central crop of logits)): eq. 2 and 3 (model.ApplyKernel).
 
-    image: [B, H, W, C]; logits: [B, H, W, k*k] (float32 or bfloat16), one kernel per input pixel
-    of which the central (H-k+1) x (W-k+1) are used. Returns [B, H-k+1, W-k+1, C] float32; the
-    softmax is taken in float32. The native implementation never builds the softmax tensor; its
-    gradient recomputes it.
+    image: [B, H, W, C]; logits: [B, H - 2 trim, W - 2 trim, k*k] (float32 or bfloat16), one
+    kernel per pixel of the image's central region of that size (trim = 0: one per image pixel;
+    model.FeedForward's output lacks config.outputTrim a side), of which the central
+    (H-k+1) x (W-k+1) are used. Returns [B, H-k+1, W-k+1, C] float32; the softmax is taken in
+    float32. The native implementation never builds the softmax tensor; its gradient recomputes it.
     """
     image = tf.cast(tf.convert_to_tensor(image), tf.float32)
     logits = tf.convert_to_tensor(logits)
     k = kernel_size(logits)
     if image.shape.rank != 4 or logits.shape.rank != 4:
         raise ValueError(f"softmax_weighted_average: image and logits must be rank 4, got {image.shape} and {logits.shape}")
+    r = (k - 1) // 2 - trim   # the crop of the logits to the kernel's region
+    if r < 0:
+        raise ValueError(f"softmax_weighted_average: trim {trim} is more than the kernel's margin {(k - 1) // 2}")
     if image.shape[1:3].is_fully_defined() and logits.shape[1:3].is_fully_defined() \
-            and image.shape[1:3] != logits.shape[1:3]:
+            and (image.shape[1] - 2 * trim, image.shape[2] - 2 * trim) != tuple(logits.shape[1:3]):
         raise ValueError(f"softmax_weighted_average: logits cover {logits.shape[1]}x{logits.shape[2]} pixels, "
-                         f"the image is {image.shape[1]}x{image.shape[2]}: they must be the same")
+                         f"the image is {image.shape[1]}x{image.shape[2]}: they must be the image less {trim} a side")
     if _resolve(implementation) == "xla":
-        return weighted_average(image, tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32)), "xla")
-    r = (k - 1) // 2
+        return weighted_average(image, tf.nn.softmax(tf.cast(crop_to_valid(logits, 2 * r + 1), tf.float32)), "xla")
 
     @tf.custom_gradient
     def forward(image, logits):
         def gradient(grad):
             grad = tf.cast(grad, tf.float32)
-            weights = tf.nn.softmax(tf.cast(crop_to_valid(logits, k), tf.float32))
+            weights = tf.nn.softmax(tf.cast(crop_to_valid(logits, 2 * r + 1), tf.float32))
             d_weights = _weights_gradient(image, grad, k)
             # softmax backward: dz = w * (dw - sum_q w dw); then the crop's gradient pads with 0
             d_crop = weights * (d_weights - tf.reduce_sum(weights * d_weights, axis=-1, keepdims=True))

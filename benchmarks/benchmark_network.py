@@ -113,7 +113,9 @@ def bare_stack(model):
     """The two networks' Conv2D layers alone, traced: (diffuse input, specular input), each
     [B, H, W, 27], -> one value of each output (so nothing is left out, and nothing but the
     convolutions with their bias and ReLU is computed: no input clamp, kernel application, crop or
-    cast). What the networks cannot go below on this machine."""
+    cast), each layer SAME on all its pixels: issue 31's yardstick, the convolutions of the output
+    pixels without overlap. (The networks' own last layers are VALID, model.FeedForward, which
+    leaves out a border no output needs: on a tile's window they compute less than this.)"""
     stacks = [[layer for layer in net.layers if isinstance(layer, keras.layers.Conv2D)]
               for net in (model.diffuseNetwork, model.specularNetwork)]
 
@@ -121,8 +123,10 @@ def bare_stack(model):
     def run(*inputs):
         outs = []
         for stack, x in zip(stacks, inputs):
-            for layer in stack:
-                x = layer(x)
+            for layer in stack:   # every layer SAME (the networks' last ones are VALID: model.FeedForward)
+                x = tf.cast(x, layer.compute_dtype)
+                x = tf.nn.conv2d(x, tf.cast(layer.kernel, x.dtype), strides=1, padding="SAME")
+                x = layer.activation(tf.nn.bias_add(x, tf.cast(layer.bias, x.dtype)))
             outs.append(tf.reduce_sum(x[:1, :1, :1, :1]))
         return outs
 

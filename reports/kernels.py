@@ -62,7 +62,7 @@ def kernel_at(model, config, layers: dict, y: int, x: int) -> dict:
     for component, key, network in COMPONENTS:
         data = features[key][1:, 1:]                       # (2m + 1)^2 window centred on the pixel
         logits = getattr(model, network)(tf.constant(data[None]), training=False)
-        centre = tf.cast(logits[0, m, m], tf.float32)
+        centre = tf.cast(logits[0, m - config.outputTrim, m - config.outputTrim], tf.float32)   # the output lacks a border
         kernel = tf.nn.softmax(centre).numpy().reshape(k, k)
         colour = data[m - half:m + half + 1, m - half:m + half + 1, :config.outputChannels]
         result[component] = {"kernel": kernel, "colour": colour,

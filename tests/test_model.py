@@ -9,6 +9,7 @@ import model as M
 import utilities as U
 from helpers import random_layers
 from initialize import Config
+from weighted_average import softmax_weighted_average
 
 TINY = dict(reconPatchSize=5, numLayers=3, numKernels=8, patchSize=13, precision="float32")
 
@@ -29,7 +30,10 @@ def test_full_size_network_parameters_and_shapes():
     assert network.count_params() == 2_921_241
     convs = [layer for layer in network.layers if isinstance(layer, keras.layers.Conv2D)]
     assert [c.filters for c in convs] == [100] * 8 + [441]
-    assert all(c.kernel_size == (5, 5) and c.padding == "same" for c in convs)
+    assert all(c.kernel_size == (5, 5) for c in convs)
+    # the last five VALID: together they take the kernel's margin of 10 off each side (format §4)
+    assert [c.padding for c in convs] == ["same"] * 4 + ["valid"] * 5
+    assert (config.validLayers, config.outputTrim) == (5, 10)
     assert [c.activation.__name__ for c in convs] == ["relu"] * 8 + ["linear"]
     assert all(not np.any(c.bias.numpy()) for c in convs)
     # Glorot uniform: |w| <= sqrt(6 / (fan_in + fan_out)).
@@ -41,8 +45,8 @@ def test_full_size_network_parameters_and_shapes():
     data = {"diffInput": tf.random.uniform([2, 65, 65, 27]), "specInput": tf.random.uniform([2, 65, 65, 27]),
             "albedo": tf.random.uniform([2, 65, 65, 3])}
     logits = network(data["diffInput"])
-    assert logits.shape == (2, 65, 65, 441)
-    assert M.ApplyKernel(logits, data["diffInput"][..., :3]).shape == (2, 45, 45, 3)
+    assert logits.shape == (2, 45, 45, 441)
+    assert M.ApplyKernel(logits, data["diffInput"][..., :3], config.outputTrim).shape == (2, 45, 45, 3)
     outputs = denoiser(data)
     assert {k: tuple(v.shape) for k, v in outputs.items()} == {c: (2, 45, 45, 3) for c in ("diffuse", "specular", "final")}
 
@@ -56,8 +60,40 @@ def test_dpcn_outputs_colour_on_the_same_crop():
     outputs = denoiser(data)
     assert outputs["diffuse"].shape == (1, 45, 45, 3)
     # DPCN's component output is the network output on the central crop.
-    raw = denoiser.diffuseNetwork(data["diffInput"]).numpy()
+    raw = all_same_network(denoiser.diffuseNetwork, data["diffInput"]).numpy()
     np.testing.assert_allclose(outputs["diffuse"].numpy(), raw[:, 10:-10, 10:-10], rtol=1e-6)
+
+
+def all_same_network(network, x):
+    """The network with every convolution SAME (the paper's network, computed on every pixel)."""
+    convs = [layer for layer in network.layers if isinstance(layer, keras.layers.Conv2D)]
+    x = tf.clip_by_value(x, -M.MAX_NETWORK_INPUT, M.MAX_NETWORK_INPUT)
+    for layer in convs:
+        x = layer.activation(tf.nn.bias_add(tf.nn.conv2d(x, layer.kernel, 1, "SAME"), layer.bias))
+    return x
+
+
+@pytest.mark.parametrize("k, layers, valid", [(21, 9, 5), (11, 9, 2), (5, 3, 1), (3, 3, 0), (21, 3, 3)])
+def test_the_valid_last_layers_give_the_all_same_networks_outputs_on_the_kernels_region(k, layers, valid):
+    """FeedForward's last convolutions are VALID where the kernel's margin holds them: its output is the
+    all-SAME network's cut by outputTrim a side, and the component outputs (KPCN and DPCN) are the
+    all-SAME network's reconstructed with the full crop. Random weights and biases."""
+    for model in ("KPCN", "DPCN"):
+        config = Config.defaults(reconPatchSize=k, numLayers=layers, numKernels=6, precision="float32", model=model)
+        assert config.validLayers == valid and config.outputTrim == 2 * valid
+        network = M.FeedForward(config, "diffuse")
+        rng = np.random.default_rng(k + layers)
+        for v in network.weights:
+            v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+        x = tf.constant(rng.uniform(0, 1, (2, 31, 29, 27)).astype(np.float32))
+        same = all_same_network(network, x).numpy()
+        t = config.outputTrim
+        np.testing.assert_allclose(network(x).numpy(), same[:, t:31 - t, t:29 - t], rtol=1e-5, atol=1e-5)
+        colour = x[..., :3]
+        r = k // 2
+        expected = (softmax_weighted_average(colour, same) if model == "KPCN" else same[:, r:31 - r, r:29 - r])
+        np.testing.assert_allclose(M.reconstruct_component(network(x), colour, config).numpy(), expected,
+                                   rtol=1e-5, atol=1e-6)
 
 
 def test_kernel_weights_sum_to_one_and_output_stays_in_the_neighbourhood():
