@@ -4,7 +4,8 @@ Two identical convolution stacks, one per component (diffuse, specular), read th
 of eq. 6 and predict either a k x k kernel per pixel (KPCN, eq. 2-3) or the colour (DPCN, direct prediction, unnumbered in the paper)
 in the component's transformed space; eq. 4 recombines the components into the final image.
 Tensors are NHWC. For an H x W input the outputs cover the central (H-k+1) x (W-k+1) region,
-for KPCN because each kernel needs its whole neighbourhood, for DPCN so both are compared alike.
+for KPCN because each kernel needs its whole neighbourhood, for DPCN so both are compared alike;
+the networks' last convolutions are VALID, so they compute that region and little more.
 """
 
 from __future__ import annotations
@@ -39,9 +40,9 @@ def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Mod
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
     reproducible) and zero biases; with initialise=False every weight is zero, for a model whose
-    weights are loaded next (drawing 2.4 M random numbers is half of building the two networks). [B, H, W, 27] -> [B, H, W, finalLayerSize] in the
-    compute dtype (bfloat16 under mixed_bfloat16, whose variables stay float32), or float32 with
-    config.logitsPrecision = 'float32'.
+    weights are loaded next (drawing 2.4 M random numbers is half of building the two networks).
+    The output, [B, H - 2 t, W - 2 t, finalLayerSize], is in the compute dtype (bfloat16 under
+    mixed_bfloat16, whose variables stay float32), or float32 with config.logitsPrecision = 'float32'.
     """
     policy = keras.mixed_precision.dtype_policy()
     inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
