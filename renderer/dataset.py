@@ -21,8 +21,10 @@ A noisy file's reference is the file of the same name in gt/, else the name with
 `_<spp>spp` suffix (utilities.reference_for). Every file is written atomically, so an interrupted
 run leaves only complete files; running the same command again skips them and renders the rest.
 Variants are dealt round-robin to `--numShards` processes or machines by `--shard`.
-Seeds: noisy render stream_seed(family, variant, "noisy", spp), reference
-stream_seed(family, variant, "reference"): no two renders share random streams.
+Seeds: noisy render stream_seed(stem, variant, "noisy", spp), reference
+stream_seed(stem, variant, "reference"), stem the family's name or the XML file's name without
+folder and .xml (scene_stem; before 2026-12-16 an XML scene's seeds came from its path as given):
+no two renders share random streams.
 
 Exposure (`--exposure=auto`, the default): a variant's reference decides one factor for all its
 renders, the power of two nearest to EXPOSURE_TARGET / (the 90th percentile of the reference's
@@ -106,7 +108,7 @@ def reference_spp_of(setting, family: str) -> int:
     """The reference spp of a family from the dataset setting (a number, or family -> number with "*")."""
     if isinstance(setting, int):
         return setting
-    return setting.get(os.path.splitext(os.path.basename(family))[0], setting["*"])
+    return setting.get(scene_stem(family), setting["*"])
 
 
 def shard_jobs(all_jobs, shard: int, num_shards: int):
@@ -118,11 +120,17 @@ def shard_jobs(all_jobs, shard: int, num_shards: int):
 
 def scene_path(output_dir: str, family: str, variant: int) -> str:
     """The XML file of a `random` variant: <outputDir>/scenes/random_<variant>.xml."""
-    return os.path.join(output_dir, "scenes", f"{os.path.splitext(os.path.basename(family))[0]}_{variant:04d}.xml")
+    return os.path.join(output_dir, "scenes", f"{scene_stem(family)}_{variant:04d}.xml")
+
+
+def scene_stem(family: str) -> str:
+    """The name a family's files carry and its seeds are drawn from: a family's name, or an XML file's
+    name without its folder and .xml (so a scene renders alike wherever the repository or the file lies)."""
+    return os.path.splitext(os.path.basename(family))[0]
 
 
 def job_path(output_dir: str, family: str, variant: int, spp: int | None) -> str:
-    stem = f"{os.path.splitext(os.path.basename(family))[0]}_{variant:04d}"
+    stem = f"{scene_stem(family)}_{variant:04d}"
     if spp is None:
         return os.path.join(output_dir, "gt", stem + ".exr")
     return os.path.join(output_dir, "input", f"{stem}_{spp}spp.exr")
@@ -181,9 +189,9 @@ def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_d
     is_reference = spp is None
     if spp is None:
         spp, passes, seed = (reference_spp_of(settings["referenceSpp"], family), settings["passes"],
-                             render.stream_seed(family, variant, "reference"))
+                             render.stream_seed(scene_stem(family), variant, "reference"))
     else:
-        passes, seed = settings["passes"], render.stream_seed(family, variant, "noisy", spp)
+        passes, seed = settings["passes"], render.stream_seed(scene_stem(family), variant, "noisy", spp)
     method = variance_method(spp, passes)
     # the half buffers NFOR needs, for the noisy renders whose passes split in two equal halves
     sizes = render.pass_sizes(spp, passes, method)

@@ -4,7 +4,7 @@
 
 Each named reference (<outputDir>/gt/<name>.exr, rendered by `python -m renderer dataset`) is
 rendered again from its own scene with the samples it lacks, M = target - N, from a random stream
-of its own (stream_seed(family, variant, "reference", N): the N samples already there name it,
+of its own (stream_seed(stem, variant, "reference", N): the N samples already there name it,
 so a second refinement draws new ones), exposed by the factor the file records (kpcn.exposure:
 the noisy renders of the variant were exposed by it too, so it must not change), and combined with
 the file as one estimate of N + M samples:
@@ -56,7 +56,7 @@ def scene_of(name: str, settings: dict) -> tuple[str, int]:
     if not variant.isdigit():
         raise UsageError(f"{name}: not a dataset reference name (<scene>_<variant>)")
     for family in settings.get("families", []):
-        if os.path.splitext(os.path.basename(family))[0] == stem:
+        if dataset.scene_stem(family) == stem:
             return family, int(variant)
     raise UsageError(f"{name}: no family '{stem}' in the dataset's settings ({', '.join(settings.get('families', []))})")
 
@@ -93,7 +93,7 @@ def refine(output_dir: str, name: str, target: int, assets_dir: str | None = Non
     render.mitsuba()
     scene, camera, _ = dataset.load_scene(family, variant, settings, assets_dir, output_dir)
     m = target - n
-    passes, seed = settings["passes"], render.stream_seed(family, variant, "reference", n)
+    passes, seed = settings["passes"], render.stream_seed(dataset.scene_stem(family), variant, "reference", n)
     method = dataset.variance_method(m, passes)
     start = time.perf_counter()
     new = render.render_layers(scene, camera, settings["width"], settings["height"], m, passes, seed, method)

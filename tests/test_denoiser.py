@@ -918,26 +918,33 @@ def test_an_output_never_replaces_an_input_and_an_existing_one_is_kept(tiny_mode
 
 def test_ctrl_c_in_a_batch_ends_in_one_line_and_leaves_no_partial_file(tiny_model, tmp_path):
     _, _, weights = tiny_model
-    # frames of ~0.1 s each: enough that the interrupt lands midway even when this process waits
-    # seconds for the CPU (30 were all done before it came once, on two cores shared with a render)
-    frames_count = 120
-    for i in range(frames_count):
-        write_buffers(f"{tmp_path}/in/frame{i:03d}.exr", random_layers(40, 40, seed=i))
-    process = subprocess.Popen([sys.executable, "denoiser.py", f"--input={tmp_path}/in", f"--output={tmp_path}/out/",
-                                f"--weights={weights}", "--tileSize=16"], cwd=ROOT, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while not os.path.exists(f"{tmp_path}/out/frame000.json") and time.time() < deadline:
-        time.sleep(0.05)
-    process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=120)
+    # The interrupt is sent once the first frame is done. Frames take ~0.1 s, and this process
+    # can wait seconds for the CPU: 120 were all done before it came once (the suite beside a
+    # render), so a batch that ends first is run again with four times the frames.
+    frames_count, written = 120, 0
+    for attempt in range(3):
+        for i in range(written, frames_count):
+            write_buffers(f"{tmp_path}/in/frame{i:04d}.exr", random_layers(40, 40, seed=i))
+        written, out = frames_count, tmp_path / f"out{attempt}"
+        process = subprocess.Popen([sys.executable, "denoiser.py", f"--input={tmp_path}/in", f"--output={out}/",
+                                    f"--weights={weights}", "--tileSize=16"], cwd=ROOT, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 240
+        while not os.path.exists(f"{out}/frame0000.json") and time.time() < deadline:
+            time.sleep(0.05)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=120)
+        done = [n for n in os.listdir(out) if n.endswith(".json") and n != "summary.json"]
+        if len(done) < frames_count:
+            break
+        frames_count *= 4   # the batch ended before the signal reached it (it may have come at the exit)
     assert process.returncode == 130, stderr[-2000:]
     last = stderr.strip().splitlines()[-1].split("\r")[-1]   # after the progress bars' last redraw
     assert last == "python denoiser.py: interrupted" and "Traceback" not in stderr, stderr[-500:]
-    left = os.listdir(f"{tmp_path}/out")
+    left = os.listdir(out)
     assert not [name for name in left if name.startswith(".")]   # no temporary left behind
-    assert 0 < len([n for n in left if n.endswith(".json") and n != "summary.json"]) < frames_count   # stopped midway
-    assert all(read_buffers(f"{tmp_path}/out/{n}", ("default",)).shape == (40, 40) for n in left if n.endswith(".exr"))
+    assert 0 < len(done) < frames_count   # stopped midway
+    assert all(read_buffers(f"{out}/{n}", ("default",)).shape == (40, 40) for n in left if n.endswith(".exr"))
 
 
 # --- batch evaluation --------------------------------------------------------------------------

@@ -137,7 +137,7 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     assert after.attributes["kpcn.spp"] == 48 and after.attributes["kpcn.refinements"] == "16+32"
     assert after.attributes["kpcn.exposure"] == before.attributes["kpcn.exposure"]
     scene, camera, _ = scenes.load(SCENE)
-    extra = render.render_layers(scene, camera, 16, 16, 32, 0, render.stream_seed(SCENE, 0, "reference", 16))
+    extra = render.render_layers(scene, camera, 16, 16, 32, 0, render.stream_seed(dataset.scene_stem(SCENE), 0, "reference", 16))
     extra = refine.expose(extra, before.attributes["kpcn.exposure"])
     expected = (16 * before.layers["default"].astype(np.float64) + 32 * extra["default"]) / 48
     np.testing.assert_allclose(after.layers["default"], expected, rtol=1e-5, atol=1e-6)

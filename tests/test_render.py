@@ -337,6 +337,26 @@ def test_dataset_layout_and_resume(mi, tmp_path):
     assert exr.read_buffers(str(tmp_path / "input" / "studio_0000_4spp.exr")).shape == (6, 8)
 
 
+def test_an_xml_scene_renders_alike_wherever_it_lies_and_however_it_is_named(mi, tmp_path, monkeypatch):
+    """A dataset's seeds come from the XML file's name (dataset.scene_stem), not from its path as
+    given: the same scene in two folders, named by an absolute and by a relative path, renders the
+    same files (with the path in the seed, a clone elsewhere rendered other noise)."""
+    seeds = []
+    for folder, relative in (("a", False), ("b/c", True)):
+        (tmp_path / folder).mkdir(parents=True)
+        (tmp_path / folder / "ball.xml").write_text(XML)
+        monkeypatch.chdir(tmp_path / folder)
+        family = "ball.xml" if relative else str(tmp_path / folder / "ball.xml")
+        small_dataset(tmp_path / folder / "out", families=[family], variants=1, spp_list=[2])
+        seeds.append({name: exr.read_buffers(str(tmp_path / folder / "out" / sub / name))
+                      for sub, name in (("input", "ball_0000_2spp.exr"), ("gt", "ball_0000.exr"))})
+    for name, buffer in seeds[0].items():
+        other = seeds[1][name]
+        assert buffer.attributes["kpcn.seed"] == other.attributes["kpcn.seed"], name
+        for layer, values in buffer.layers.items():
+            np.testing.assert_array_equal(values, other.layers[layer], err_msg=f"{name} {layer}")
+
+
 def test_dataset_refuses_other_settings_and_bad_shards(mi, tmp_path):
     small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2])
     with pytest.raises(render.RenderError, match="other settings"):
