@@ -94,6 +94,7 @@ class Command:
         --help (0) is answered at once, without loading TensorFlow, and returns the exit status;
         otherwise TensorFlow is loaded with its start-up lines hidden (unless --verbose) and None is
         returned. `run` parses argv again."""
+        interrupted_in_one_line(self.program)
         try:
             self.parse(argv)
         except UsageError as e:
@@ -129,9 +130,26 @@ class Command:
             return 130
 
 
+def interrupted_in_one_line(program: str) -> None:
+    """A Ctrl-C before Command.run can catch it (while TensorFlow and the imports load) ends as one
+    in run does: the line "<program>: interrupted" on stderr instead of a traceback (the process
+    then ends by SIGINT, which a shell reports as status 130)."""
+    previous = sys.excepthook
+
+    def hook(kind, value, traceback):
+        if issubclass(kind, KeyboardInterrupt):
+            print(f"{program}: interrupted", file=sys.stderr)
+        else:
+            previous(kind, value, traceback)
+
+    sys.excepthook = hook
+
+
 def quiet_start(argv: list[str]) -> None:
     """The prologue of a command that loads TensorFlow, run as a script before its imports:
-    TensorFlow loaded with its start-up lines hidden, unless --verbose is among the arguments."""
+    TensorFlow loaded with its start-up lines hidden, unless --verbose is among the arguments; a
+    Ctrl-C meanwhile is one line (interrupted_in_one_line)."""
+    interrupted_in_one_line(f"python {os.path.basename(argv[0])}")
     if "--verbose" not in argv and "--verbose=true" not in argv:
         load_tensorflow_quietly()
 

@@ -1,4 +1,5 @@
 import json
+import os
 
 import pytest
 
@@ -129,3 +130,22 @@ def test_auto_precision_is_bfloat16_only_where_the_hardware_has_it():
     assert resolve("mixed_bfloat16", set(), gpu=False) == "mixed_bfloat16"
     expected = "mixed_bfloat16" if {"amx_bf16", "avx512_bf16"} & initialize.cpu_flags() else "float32"
     assert resolve("auto", gpu=False) == expected                                     # this machine
+
+
+def test_a_ctrl_c_while_the_imports_load_is_one_line_not_a_traceback():
+    """Before Command.run can catch it, a KeyboardInterrupt (Ctrl-C during `import tensorflow`) still
+    ends as the line "<program>: interrupted"; any other exception keeps its traceback."""
+    import subprocess
+    import sys
+
+    def run(exception):
+        code = ("import initialize; initialize.interrupted_in_one_line('python tool.py'); "
+                f"raise {exception}")
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                              cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+    interrupted = run("KeyboardInterrupt")
+    assert interrupted.returncode == -2  # ended by SIGINT, as Python ends on an uncaught Ctrl-C
+    assert interrupted.stderr.strip().splitlines() == ["python tool.py: interrupted"]
+    other = run("ValueError('kept')")
+    assert "Traceback" in other.stderr and "ValueError: kept" in other.stderr

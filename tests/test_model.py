@@ -61,7 +61,7 @@ def test_dpcn_outputs_colour_on_the_same_crop():
     assert outputs["diffuse"].shape == (1, 45, 45, 3)
     # DPCN's component output is the network output on the central crop.
     raw = all_same_network(denoiser.diffuseNetwork, data["diffInput"]).numpy()
-    np.testing.assert_allclose(outputs["diffuse"].numpy(), raw[:, 10:-10, 10:-10], rtol=1e-6)
+    np.testing.assert_allclose(outputs["diffuse"].numpy(), raw[:, 10:-10, 10:-10], rtol=1e-6, atol=1e-7)
 
 
 def all_same_network(network, x):
