@@ -6,9 +6,13 @@ computes (1 - t^2 / (t + 2m)^2). A stream has no such overlap. The frame, extend
 side (kpcnlib.tiling's reflection), goes through the network a strip of s rows at a time at its
 full width. Each 5x5 convolution (halo h = 2) is VALID in the rows and SAME in the columns, and
 keeps the last 2h rows of its input from the strip before as its `tail`, so it computes each output
-row once: s input rows in, s output rows out, h rows later. The kernel application (eq. 2-3,
-model.ApplyKernel) does the same with 2 * (k // 2) rows of logits and a delay line of the noisy
-colour. A stream's outputs lag its inputs by exactly m rows.
+row once: s input rows in, s output rows out, h rows later. (The network's last, VALID layers,
+model.FeedForward, are VALID in the columns too, as in the network.) The kernel application (eq. 2-3,
+model.ApplyKernel) reads each output pixel's own logits and the noisy colour around it: the colour
+comes through a delay line, and logits are kept between strips only where the network's output
+is wider than the kernel's region (config.outputTrim t < k // 2: 2 (k // 2 - t) rows; none by
+default, where the 441-channel logits are never copied). A stream's outputs lag its inputs by
+exactly m rows (t rows of outputs wait in a tail for that).
 
 Exactness: the tails start as zeros, as if the frame began with zero rows above the stream's first
 row. That changes only the first m output rows of a stream (2 rows per convolution, k // 2 for the
@@ -17,7 +21,7 @@ on equal to one untiled pass (tests/test_streaming.py). A stream that starts at 
 extended frame (a = 0) thus gives the frame from its first row, as tiles do.
 
 Shapes are NHWC: strips [1, s, We, 27] in, [1, s, We - 2 (k // 2), 3] float32 out (We: the
-extended width W + 2m).
+extended width W + 2m); the logits [1, s + 2 (k // 2 - t), We - 2t, k^2].
 """
 
 from __future__ import annotations
@@ -68,15 +72,25 @@ class ComponentStream:
         self.config, self.strip, self.width = config, strip, width
         self.halo = config.kernelSize // 2
         self.kernel_half = config.reconPatchSize // 2
+        self.trim = config.outputTrim
         self.kpcn = config.model == "KPCN"
         c = config.outputChannels
-        # the rows each stage keeps from the strip before
-        self._shapes = [(1, 2 * self.halo, width, layer.kernel.shape[2]) for layer in self.convolutions]
-        self._dtypes = [layer.compute_dtype for layer in self.convolutions]
+        # the rows each stage keeps from the strip before: each convolution 2h rows of its input (the
+        # network's last, VALID layers are VALID in the columns too, each 2h narrower: model.FeedForward)
+        self._shapes, self._dtypes, w = [], [], width
+        for layer in self.convolutions:
+            self._shapes.append((1, 2 * self.halo, w, layer.kernel.shape[2]))
+            self._dtypes.append(layer.compute_dtype)
+            w -= 2 * self.halo if layer.padding == "valid" else 0
+        if w != width - 2 * self.trim:
+            raise ValueError(f"{network.name}: its output is not {self.trim} px narrower on each side (config.outputTrim)")
         if self.kpcn:
-            self._shapes += [(1, 2 * self.kernel_half, width, config.finalLayerSize),
-                             (1, config.numLayers * self.halo + 2 * self.kernel_half, width, c)]
-            self._dtypes += [self.convolutions[-1].compute_dtype, "float32"]
+            # the logits of 2 (half - t) rows before (0 by default: the logits are the kernel's region),
+            # the noisy colour of the L h + 2 half rows before, and t rows of outputs
+            self._shapes += [(1, 2 * (self.kernel_half - self.trim), w, config.finalLayerSize),
+                             (1, config.numLayers * self.halo + 2 * self.kernel_half, width, c),
+                             (1, self.trim, width - 2 * self.kernel_half, c)]
+            self._dtypes += [self.convolutions[-1].compute_dtype, "float32", "float32"]
         self._step = TracedFromTheSecondCall(self._step_graph)
         self.reset()
 
@@ -89,28 +103,35 @@ class ComponentStream:
         return out
 
     def _convolve(self, layer, tail, x):
-        """One 5x5 convolution on the rows [tail; x]: VALID in the rows (2h fewer), SAME in the
-        columns, as keras' Conv2D computes it (its compute dtype, bias, activation)."""
+        """One 5x5 convolution on the rows [tail; x]: VALID in the rows (2h fewer), and in the
+        columns as the layer is (SAME, or VALID: 2h fewer), as keras' Conv2D computes it (its compute
+        dtype, bias, activation)."""
         rows = tf.concat([tail, tf.cast(x, tail.dtype)], axis=1)
+        columns = self.halo if layer.padding == "same" else 0
         y = tf.nn.conv2d(rows, tf.cast(layer.kernel, rows.dtype), strides=1,
-                         padding=[[0, 0], [0, 0], [self.halo, self.halo], [0, 0]])
+                         padding=[[0, 0], [0, 0], [columns, columns], [0, 0]])
         y = tf.nn.bias_add(y, tf.cast(layer.bias, rows.dtype))
         return layer.activation(y), rows[:, -2 * self.halo:]
 
     def _step_graph(self, tails, rows):
-        c = self.config.outputChannels
+        c, half, t = self.config.outputChannels, self.kernel_half, self.trim
         x = tf.clip_by_value(rows, -kpcn.MAX_NETWORK_INPUT, kpcn.MAX_NETWORK_INPUT)   # as FeedForward
         new_tails = []
         for layer, tail in zip(self.convolutions, tails):
             x, kept = self._convolve(layer, tail, x)
             new_tails.append(kept)
-        half = self.kernel_half
+        # x: [1, s, We - 2t, C], the rows L h above the input's
         if not self.kpcn:
             # DPCN: the last layer's output is the colour, cropped as crop_to_valid does
-            return tf.cast(x[:, :, half:self.width - half], tf.float32), tuple(new_tails)
-        logit_tail, colour_tail = tails[-2:]
-        logits = tf.concat([logit_tail, x], axis=1)                       # 2 half + s rows
-        colour = tf.concat([colour_tail, rows[..., :c]], axis=1)          # L h + 2 half + s rows
-        out = kpcn.ApplyKernel(logits, colour[:, :2 * half + self.strip])  # [1, s, We - 2 half, c]
-        new_tails += [logits[:, -2 * half:], colour[:, -colour_tail.shape[1]:]]
-        return out, tuple(new_tails)
+            return tf.cast(x[:, :, half - t:self.width - t - half], tf.float32), tuple(new_tails)
+        logit_tail, colour_tail, output_tail = tails[-3:]
+        # Only the logits of the output pixels are read (each pixel's own kernel), so with t = half
+        # they go to the kernel application as they come, with no copy: its outputs are then t rows
+        # early, and t rows of them (3 channels, not k^2) wait in output_tail.
+        logits = tf.concat([logit_tail, x], axis=1) if logit_tail.shape[1] else x   # s + 2 (half - t) rows
+        colour = tf.concat([colour_tail, rows[..., :c]], axis=1)                    # L h + 2 half + s rows
+        out = kpcn.ApplyKernel(logits, colour[:, t:t + 2 * half + self.strip], trim=t)   # [1, s, We - 2 half, c]
+        delayed = tf.concat([output_tail, out], axis=1) if t else out
+        new_tails += [logits[:, logits.shape[1] - logit_tail.shape[1]:], colour[:, -colour_tail.shape[1]:],
+                      delayed[:, self.strip:]]
+        return delayed[:, :self.strip], tuple(new_tails)

@@ -926,14 +926,21 @@ def test_ctrl_c_in_a_batch_ends_in_one_line_and_leaves_no_partial_file(tiny_mode
         for i in range(written, frames_count):
             write_buffers(f"{tmp_path}/in/frame{i:04d}.exr", random_layers(40, 40, seed=i))
         written, out = frames_count, tmp_path / f"out{attempt}"
+        # faulthandler: should the process not end after the interrupt (seen once, with the suite beside
+        # two other heavy jobs), SIGABRT makes it print every thread's stack, which the failure shows.
         process = subprocess.Popen([sys.executable, "denoiser.py", f"--input={tmp_path}/in", f"--output={out}/",
                                     f"--weights={weights}", "--tileSize=16"], cwd=ROOT, stdout=subprocess.PIPE,
-                                   stderr=subprocess.PIPE, text=True)
+                                   stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
         deadline = time.time() + 240
         while not os.path.exists(f"{out}/frame0000.json") and time.time() < deadline:
             time.sleep(0.05)
         process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=120)
+        try:
+            _, stderr = process.communicate(timeout=300)
+        except subprocess.TimeoutExpired:
+            process.send_signal(signal.SIGABRT)
+            _, stderr = process.communicate(timeout=60)
+            pytest.fail(f"still running 300 s after the interrupt; its stacks:\n{stderr[-6000:]}")
         done = [n for n in os.listdir(out) if n.endswith(".json") and n != "summary.json"]
         if len(done) < frames_count:
             break

@@ -102,6 +102,23 @@ def test_dpcn_and_one_component_stream_as_tiles(tmp_path):
                              denoise_image(model, config, layers, tile_size=1000))
 
 
+@pytest.mark.parametrize("network", ["KPCN", "DPCN"])
+@pytest.mark.parametrize("k,kernel_size", [(5, 3), (7, 5), (3, 5)])
+def test_streams_of_every_output_trim_equal_tiles(tmp_path, network, k, kernel_size):
+    """The stream follows the network's VALID last layers (config.outputTrim t) for every t: t = k // 2
+    (the default's case: no logits kept between strips), 0 < t < k // 2 and t = 0 (no VALID layer)."""
+    config = tiny_config(tmp_path, checkpointDir=str(tmp_path / "m"), model=network, reconPatchSize=k,
+                         kernelSize=kernel_size)
+    assert config.outputTrim == {(5, 3): 2, (7, 5): 2, (3, 5): 0}[k, kernel_size]
+    model = denoiser.Trainer(config).model
+    rng = np.random.default_rng(3)
+    for v in model.weights:
+        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+    layers = random_layers(29, 17, seed=4)
+    assert_equal_outputs(denoise_image(model, config, layers, tile_size=5, strategy="rows"),
+                         denoise_image(model, config, layers, tile_size=1000))
+
+
 def test_strips_bounded_by_the_tile_and_sized_to_the_frame(tiny):
     _, config = tiny
     m = config.receptiveRadius
