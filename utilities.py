@@ -24,7 +24,7 @@ import metrics
 from kpcnlib.errors import BufferFileError, RecordsError
 from kpcnlib.exr import REQUIRED_NOISY_LAYERS, REQUIRED_REFERENCE_LAYERS, check_same_size, read_buffers
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic
-from kpcnlib.numeric import FLOAT32_MAX, finite, to_float32
+from kpcnlib.numeric import FLOAT32_MAX, concatenate_float32, finite, to_float32
 
 __all__ = ["EPSILON", "SPECULAR_VARIANCE_EPS", "SPECULAR_VARIANCE_MODES", "INPUT_CHANNEL_LAYOUT", "INPUT_CHANNELS",
            "CalcGrad", "demodulate_albedo", "ApplyAlbedo", "log_transform", "exp_transform",
@@ -213,7 +213,7 @@ def make_network_inputs(layers: dict[str, np.ndarray], specular_variance_mode: s
     ]
 
     def component(colour, gradient, variance):
-        return to_float32(np.concatenate([colour] + shared + [gradient, variance], axis=-1))
+        return concatenate_float32([colour] + shared + [gradient, variance])
 
     diffuse = demodulate_albedo(f64["diffuse"], albedo)
     return {

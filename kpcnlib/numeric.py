@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["FLOAT32_MAX", "LDR_GAMMA", "finite", "to_float32", "ldr"]
+__all__ = ["FLOAT32_MAX", "LDR_GAMMA", "finite", "to_float32", "concatenate_float32", "ldr"]
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)   # 3.4e38
 LDR_GAMMA = 2.2
@@ -24,6 +24,19 @@ def finite(array, dtype=np.float64) -> np.ndarray:
 def to_float32(array) -> np.ndarray:
     """Cast to float32, clamping to its range so that an overflow never becomes Inf."""
     return np.clip(array, -FLOAT32_MAX, FLOAT32_MAX).astype(np.float32)
+
+
+def concatenate_float32(parts) -> np.ndarray:
+    """to_float32(np.concatenate(parts, axis=-1)), written part by part into the float32 result
+    (no concatenated float64 copy: the features of a frame are ~2x faster to assemble)."""
+    parts = [np.asarray(part) for part in parts]
+    out = np.empty(parts[0].shape[:-1] + (sum(part.shape[-1] for part in parts),), np.float32)
+    start = 0
+    for part in parts:
+        end = start + part.shape[-1]
+        np.clip(part, -FLOAT32_MAX, FLOAT32_MAX, out=out[..., start:end], casting="unsafe")
+        start = end
+    return out
 
 
 def ldr(image) -> np.ndarray:

@@ -6,6 +6,7 @@ import warnings
 import numpy as np
 import OpenEXR
 import pytest
+import tensorflow as tf
 
 import utilities as U
 from helpers import random_layers
@@ -78,6 +79,7 @@ def test_calcgrad_matches_loop_reference_on_random_data():
     g = U.CalcGrad(image)
     assert g.shape == (5, 8, 6)
     np.testing.assert_allclose(g, grad_reference(image), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(U.CalcGrad(tf.constant(image)).numpy(), g)   # tensors alike
 
 
 def test_albedo_demodulation_round_trip():
@@ -439,3 +441,15 @@ def test_atomic_outputs_get_the_permissions_open_would_give(tmp_path, layers):
     expected = os.stat(tmp_path / "c.txt").st_mode & 0o777
     assert expected == 0o644
     assert [os.stat(tmp_path / n).st_mode & 0o777 for n in ("a.json", "b.exr")] == [expected, expected]
+
+
+def test_features_are_assembled_in_float32_as_the_float64_concatenation_cast():
+    from kpcnlib.numeric import concatenate_float32, to_float32
+    rng = np.random.default_rng(2)
+    parts = [rng.normal(0, 10, (5, 7, n)) for n in (3, 1, 2)]
+    parts[0][0, 0, 0], parts[1][1, 1, 0], parts[2][2, 2, 1] = 1e300, -1e300, 3.4e38 * 1.5   # beyond float32
+    parts.append(rng.normal(0, 1, (5, 7, 4)).astype(np.float32))
+    expected = to_float32(np.concatenate(parts, axis=-1))
+    got = concatenate_float32(parts)
+    assert got.dtype == np.float32 and got.shape == (5, 7, 10) and np.all(np.isfinite(got))
+    np.testing.assert_array_equal(got, expected)
