@@ -26,7 +26,9 @@ Two implementations of the forward pass, chosen by `implementation`:
            XLA kernel, so code compiled with jit_compile must ask for 'xla'.
   'auto'   (default) 'native' when the library is built, KPCN_NATIVE is not 0 and there is no GPU,
            else 'xla'.
-Both use the same hand-written gradients.
+Both use the same hand-written gradients, except that the native softmax_weighted_average takes the
+logits' gradient (the softmax's backward through d weights) from the native op
+KpcnSoftmaxWeightedAverageGrad, one pass per output pixel with no [B, H', W', k*k] intermediate.
 """
 
 from __future__ import annotations
@@ -185,10 +187,16 @@ def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation
         def gradient(grad):
             grad = tf.cast(grad, tf.float32)
             weights = tf.nn.softmax(tf.cast(crop_to_valid(logits, 2 * r + 1), tf.float32))
-            d_weights = _weights_gradient(image, grad, k)
-            # softmax backward: dz = w * (dw - sum_q w dw); then the crop's gradient pads with 0
-            d_crop = weights * (d_weights - tf.reduce_sum(weights * d_weights, axis=-1, keepdims=True))
-            d_logits = tf.pad(d_crop, [[0, 0], [r, r], [r, r], [0, 0]])
+            op = native_op()
+            if hasattr(op, "kpcn_softmax_weighted_average_grad"):   # absent from a library built before it
+                # the same as below in one pass, with no k*k tensor but its output (a training step
+                # needs only this: the image's gradient, unused there, is pruned from the graph)
+                d_logits = op.kpcn_softmax_weighted_average_grad(image, logits, grad, crop=r)
+            else:
+                d_weights = _weights_gradient(image, grad, k)
+                # softmax backward: dz = w * (dw - sum_q w dw); then the crop's gradient pads with 0
+                d_crop = weights * (d_weights - tf.reduce_sum(weights * d_weights, axis=-1, keepdims=True))
+                d_logits = tf.pad(d_crop, [[0, 0], [r, r], [r, r], [0, 0]])
             return _image_gradient(weights, grad), tf.cast(d_logits, logits.dtype)
 
         out = native_op().kpcn_weighted_average(image, logits, crop=r, normalize=True)

@@ -135,3 +135,103 @@ REGISTER_KERNEL_BUILDER(Name("KpcnWeightedAverage").Device(DEVICE_CPU).TypeConst
                         KpcnWeightedAverageOp<float>);
 REGISTER_KERNEL_BUILDER(Name("KpcnWeightedAverage").Device(DEVICE_CPU).TypeConstraint<bfloat16>("T"),
                         KpcnWeightedAverageOp<bfloat16>);
+
+// The gradient of KpcnWeightedAverage with normalize = true (softmax_weighted_average) with respect to
+// its logits: for output pixel p, with w = softmax(z_p) over its k*k logits and g the output gradient,
+//   dw_q = sum_c g_c * image[p + q, c],   dz_q = w_q * (dw_q - sum_q' w_q' dw_q'),
+// written at the logits' own position (crop from their border); the border outside is zero.
+// The image's gradient is not computed here (training needs none; weighted_average.py has it).
+REGISTER_OP("KpcnSoftmaxWeightedAverageGrad")
+    .Input("image: float")
+    .Input("logits: T")
+    .Input("grad: float")
+    .Attr("T: {float, bfloat16} = DT_FLOAT")
+    .Attr("crop: int >= 0 = 0")
+    .Output("d_logits: float")
+    .SetShapeFn([](shape_inference::InferenceContext* c) {
+      c->set_output(0, c->input(1));
+      return OkStatus();
+    });
+
+template <typename T>
+class KpcnSoftmaxWeightedAverageGradOp : public OpKernel {
+ public:
+  explicit KpcnSoftmaxWeightedAverageGradOp(OpKernelConstruction* context) : OpKernel(context) {
+    OP_REQUIRES_OK(context, context->GetAttr("crop", &crop_));
+  }
+
+  void Compute(OpKernelContext* context) override {
+    const Tensor& image = context->input(0);
+    const Tensor& logits = context->input(1);
+    const Tensor& grad = context->input(2);
+    OP_REQUIRES(context, image.dims() == 4 && logits.dims() == 4 && grad.dims() == 4,
+                errors::InvalidArgument("image, logits and grad must be rank 4"));
+    const int64_t batch = image.dim_size(0), height = image.dim_size(1), width = image.dim_size(2),
+                  channels = image.dim_size(3), kk = logits.dim_size(3);
+    const int k = static_cast<int>(std::lround(std::sqrt(static_cast<double>(kk))));
+    OP_REQUIRES(context, k * k == kk && k % 2 == 1,
+                errors::InvalidArgument("last axis of logits must be k*k for an odd k, got ", kk));
+    const int64_t out_h = height - k + 1, out_w = width - k + 1;
+    OP_REQUIRES(context, out_h >= 0 && out_w >= 0 && logits.dim_size(0) == batch &&
+                             logits.dim_size(1) == out_h + 2 * crop_ && logits.dim_size(2) == out_w + 2 * crop_ &&
+                             grad.dim_size(0) == batch && grad.dim_size(1) == out_h && grad.dim_size(2) == out_w &&
+                             grad.dim_size(3) == channels,
+                errors::InvalidArgument("logits ", logits.shape().DebugString(), " and grad ",
+                                        grad.shape().DebugString(), " do not match image ",
+                                        image.shape().DebugString(), " with k = ", k, " and crop = ", crop_));
+    Tensor* out = nullptr;
+    OP_REQUIRES_OK(context, context->allocate_output(0, logits.shape(), &out));
+
+    const float* img = image.flat<float>().data();
+    const T* z = logits.flat<T>().data();
+    const float* g = grad.flat<float>().data();
+    float* dz = out->flat<float>().data();
+    const int64_t l_h = logits.dim_size(1), l_w = logits.dim_size(2);
+    const int crop = crop_;
+    if (crop > 0) std::fill(dz, dz + out->NumElements(), 0.0f);   // the border no output reads
+
+    std::vector<float> planar(batch * channels * height * width);
+    for (int64_t b = 0; b < batch; ++b)
+      for (int64_t y = 0; y < height; ++y)
+        for (int64_t x = 0; x < width; ++x)
+          for (int64_t c = 0; c < channels; ++c)
+            planar[((b * channels + c) * height + y) * width + x] = img[((b * height + y) * width + x) * channels + c];
+
+    auto work = [&](int64_t begin, int64_t end) {
+      std::vector<float> e(kk), dw(kk);
+      for (int64_t pixel = begin; pixel < end; ++pixel) {
+        const int64_t b = pixel / (out_h * out_w), y = (pixel / out_w) % out_h, x = pixel % out_w;
+        const int64_t at = ((b * l_h + y + crop) * l_w + x + crop) * kk;
+        for (int64_t q = 0; q < kk; ++q) e[q] = static_cast<float>(z[at + q]);
+        {  // softmax, max-shifted as in the forward op
+          Eigen::Map<Eigen::ArrayXf> v(e.data(), kk);
+          v = (v - v.maxCoeff()).exp();
+          v /= v.sum();
+        }
+        std::fill(dw.begin(), dw.end(), 0.0f);
+        for (int64_t c = 0; c < channels; ++c) {
+          const float gc = g[pixel * channels + c];
+          for (int i = 0; i < k; ++i) {
+            const float* __restrict row = planar.data() + ((b * channels + c) * height + y + i) * width + x;
+            float* __restrict drow = dw.data() + i * k;
+            for (int j = 0; j < k; ++j) drow[j] += gc * row[j];
+          }
+        }
+        float dot = 0.0f;
+        for (int64_t q = 0; q < kk; ++q) dot += e[q] * dw[q];
+        float* __restrict d = dz + at;
+        for (int64_t q = 0; q < kk; ++q) d[q] = e[q] * (dw[q] - dot);
+      }
+    };
+    const auto* threads = context->device()->tensorflow_cpu_worker_threads();
+    Shard(threads->num_threads, threads->workers, batch * out_h * out_w, kk * (channels + 14), work);
+  }
+
+ private:
+  int crop_;
+};
+
+REGISTER_KERNEL_BUILDER(Name("KpcnSoftmaxWeightedAverageGrad").Device(DEVICE_CPU).TypeConstraint<float>("T"),
+                        KpcnSoftmaxWeightedAverageGradOp<float>);
+REGISTER_KERNEL_BUILDER(Name("KpcnSoftmaxWeightedAverageGrad").Device(DEVICE_CPU).TypeConstraint<bfloat16>("T"),
+                        KpcnSoftmaxWeightedAverageGradOp<bfloat16>);

@@ -171,20 +171,28 @@ def test_softmax_weighted_average_matches_reference(k, shape, implementation):
     np.testing.assert_allclose(out, softmax_reference(image, logits), rtol=1e-5, atol=1e-6)
 
 
-def test_native_softmax_gradients_match_xla():
+@pytest.mark.parametrize("trim", [0, 1, 2])
+def test_native_softmax_gradients_match_xla(trim):
+    """The native op's own gradient of the logits (KpcnSoftmaxWeightedAverageGrad) against XLA's
+    autodiff-free loops, for logits covering the image (trim 0) or its kernel region only (trim 2)."""
+    from weighted_average import native_op
+    assert hasattr(native_op(), "kpcn_softmax_weighted_average_grad")   # the test is of the native gradient
     rng = np.random.default_rng(11)
     image = tf.constant(rng.normal(size=(2, 9, 8, 3)), tf.float32)
-    logits = tf.constant(rng.normal(size=(2, 9, 8, 25)), tf.float32)
+    logits = tf.constant(2 * rng.normal(size=(2, 9 - 2 * trim, 8 - 2 * trim, 25)), tf.float32)
     upstream = tf.constant(rng.normal(size=(2, 5, 4, 3)), tf.float32)
     grads = {}
     for implementation in IMPLEMENTATIONS:
         with tf.GradientTape() as tape:
             tape.watch([image, logits])
-            loss = tf.reduce_sum(softmax_weighted_average(image, logits, implementation) * upstream)
+            loss = tf.reduce_sum(softmax_weighted_average(image, logits, implementation, trim=trim) * upstream)
         grads[implementation] = tape.gradient(loss, [image, logits])
     for native, xla in zip(grads["native"], grads["xla"]):
         np.testing.assert_allclose(native.numpy(), xla.numpy(), rtol=1e-4, atol=1e-6)
-    assert not np.any(grads["native"][1].numpy()[:, :2]), "logits outside the central crop get no gradient"
+    border = 2 - trim   # logits outside the kernel's region get no gradient
+    if border:
+        assert not np.any(grads["native"][1].numpy()[:, :border]) and not np.any(grads["native"][1].numpy()[:, :, -border:])
+    assert np.all(grads["native"][1].numpy()[:, border:logits.shape[1] - border, border:logits.shape[2] - border] != 0)
 
 
 def test_native_softmax_reads_bfloat16_logits_in_float32():
