@@ -43,6 +43,20 @@ REGISTER_OP("KpcnWeightedAverage")
       return OkStatus();
     });
 
+// The sum of v[0..n) in an order fixed by n alone: Eigen's vectorised sum() starts its packets at
+// the buffer's first aligned element, so its rounding, and a training run resumed from a checkpoint,
+// would depend on where the allocator put the buffer. Sixteen lanes, vectorised all the same.
+static inline float ordered_sum(const float* v, int64_t n) {
+  float lanes[16] = {0.0f};
+  int64_t q = 0;
+  for (; q + 16 <= n; q += 16)
+    for (int l = 0; l < 16; ++l) lanes[l] += v[q + l];
+  float sum = 0.0f;
+  for (int l = 0; l < 16; ++l) sum += lanes[l];
+  for (; q < n; ++q) sum += v[q];
+  return sum;
+}
+
 template <typename T>
 class KpcnWeightedAverageOp : public OpKernel {
  public:
@@ -88,7 +102,11 @@ class KpcnWeightedAverageOp : public OpKernel {
             planar[((b * channels + c) * height + y) * width + x] = img[((b * height + y) * width + x) * channels + c];
 
     auto work = [&](int64_t begin, int64_t end) {
-      std::vector<float> buffer(kk), acc(k);
+      // Eigen-allocated (aligned): Eigen's vectorised exp peels the elements before a buffer's first
+      // aligned one and computes them with std::exp, which rounds differently, so a buffer that could
+      // lie anywhere (std::vector) made the results, and resumed training, depend on the allocator.
+      Eigen::ArrayXf buffer(kk);
+      std::vector<float> acc(k);
       for (int64_t pixel = begin; pixel < end; ++pixel) {
         const int64_t b = pixel / (out_h * out_w), y = (pixel / out_w) % out_h, x = pixel % out_w;
         const T* source = wts + ((b * w_h + y + crop) * w_w + x + crop) * kk;
@@ -102,9 +120,8 @@ class KpcnWeightedAverageOp : public OpKernel {
         float scale = 1.0f;
         if (normalize) {  // softmax over the k*k logits, max-shifted so exp cannot overflow
           Eigen::Map<const Eigen::ArrayXf> logits(w, kk);
-          Eigen::Map<Eigen::ArrayXf> e(buffer.data(), kk);
-          e = (logits - logits.maxCoeff()).exp();  // in place is safe: elementwise after the max
-          scale = 1.0f / e.sum();
+          buffer = (logits - logits.maxCoeff()).exp();  // in place is safe: elementwise after the max
+          scale = 1.0f / ordered_sum(buffer.data(), kk);
           w = buffer.data();
         }
         for (int64_t c = 0; c < channels; ++c) {
@@ -198,15 +215,15 @@ class KpcnSoftmaxWeightedAverageGradOp : public OpKernel {
             planar[((b * channels + c) * height + y) * width + x] = img[((b * height + y) * width + x) * channels + c];
 
     auto work = [&](int64_t begin, int64_t end) {
-      std::vector<float> e(kk), dw(kk);
+      Eigen::ArrayXf e(kk);   // aligned, as in the forward op
+      std::vector<float> dw(kk);
       for (int64_t pixel = begin; pixel < end; ++pixel) {
         const int64_t b = pixel / (out_h * out_w), y = (pixel / out_w) % out_h, x = pixel % out_w;
         const int64_t at = ((b * l_h + y + crop) * l_w + x + crop) * kk;
         for (int64_t q = 0; q < kk; ++q) e[q] = static_cast<float>(z[at + q]);
         {  // softmax, max-shifted as in the forward op
-          Eigen::Map<Eigen::ArrayXf> v(e.data(), kk);
-          v = (v - v.maxCoeff()).exp();
-          v /= v.sum();
+          e = (e - e.maxCoeff()).exp();
+          e /= ordered_sum(e.data(), kk);
         }
         std::fill(dw.begin(), dw.end(), 0.0f);
         for (int64_t c = 0; c < channels; ++c) {

@@ -244,3 +244,26 @@ def test_a_native_build_that_fails_is_one_line_and_leaves_the_xla_path(tmp_path)
     lines = [line for line in result.stderr.splitlines() if line.startswith("native/build.py:")]
     assert len(lines) == 1 and "did not build" in lines[0] and "XLA" in lines[0]
     assert not any(p.name.endswith(".so") or ".tmp" in p.name for p in native.iterdir())
+
+
+def test_native_softmax_and_its_gradient_are_bitwise_repeatable():
+    """The same inputs give the same bits on every call, whatever memory the op's buffers get (a
+    buffer's alignment once changed Eigen's exp on its first elements, and a stopped and resumed
+    training run then ended with other weights than an uninterrupted one)."""
+    rng = np.random.default_rng(5)
+    image = tf.constant(rng.normal(size=(2, 13, 13, 3)), tf.float32)
+    logits = tf.constant(3 * rng.normal(size=(2, 13, 13, 25)), tf.float32)
+    upstream = tf.constant(rng.normal(size=(2, 9, 9, 3)), tf.float32)
+
+    def run():
+        with tf.GradientTape() as tape:
+            tape.watch(logits)
+            out = softmax_weighted_average(image, logits, "native")
+            loss = tf.reduce_sum(out * upstream)
+        return out.numpy(), tape.gradient(loss, logits).numpy()
+
+    first = run()
+    for _ in range(20):
+        again = run()
+        np.testing.assert_array_equal(again[0], first[0])
+        np.testing.assert_array_equal(again[1], first[1])
