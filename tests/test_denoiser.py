@@ -926,11 +926,14 @@ def test_ctrl_c_in_a_batch_ends_in_one_line_and_leaves_no_partial_file(tiny_mode
         for i in range(written, frames_count):
             write_buffers(f"{tmp_path}/in/frame{i:04d}.exr", random_layers(40, 40, seed=i))
         written, out = frames_count, tmp_path / f"out{attempt}"
-        # faulthandler: should the process not end after the interrupt (seen once, with the suite beside
-        # two other heavy jobs), SIGABRT makes it print every thread's stack, which the failure shows.
+        # The child gets SIGINT's default action: a suite started in the background by a shell
+        # without job control (`nohup make test &`) inherits SIGINT ignored, and Python then keeps it
+        # ignored, so the batch ran to its end (seen twice). faulthandler: should the process not end
+        # after the interrupt, SIGABRT makes it print every thread's stack, which the failure shows.
         process = subprocess.Popen([sys.executable, "denoiser.py", f"--input={tmp_path}/in", f"--output={out}/",
                                     f"--weights={weights}", "--tileSize=16"], cwd=ROOT, stdout=subprocess.PIPE,
-                                   stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"})
+                                   stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONFAULTHANDLER": "1"},
+                                   preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.time() + 240
         while not os.path.exists(f"{out}/frame0000.json") and time.time() < deadline:
             time.sleep(0.05)
