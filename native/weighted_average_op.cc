@@ -57,6 +57,18 @@ static inline float ordered_sum(const float* v, int64_t n) {
   return sum;
 }
 
+// An NHWC image as [B, C, H, W], so the k taps of a kernel row are contiguous for each channel.
+static std::vector<float> to_planar(const float* img, int64_t batch, int64_t height, int64_t width,
+                                    int64_t channels) {
+  std::vector<float> planar(batch * channels * height * width);
+  for (int64_t b = 0; b < batch; ++b)
+    for (int64_t y = 0; y < height; ++y)
+      for (int64_t x = 0; x < width; ++x)
+        for (int64_t c = 0; c < channels; ++c)
+          planar[((b * channels + c) * height + y) * width + x] = img[((b * height + y) * width + x) * channels + c];
+  return planar;
+}
+
 template <typename T>
 class KpcnWeightedAverageOp : public OpKernel {
  public:
@@ -94,12 +106,7 @@ class KpcnWeightedAverageOp : public OpKernel {
     // channel, each kernel row i is a contiguous multiply-add of its k weights against the k
     // image values image[b, y+i, x:x+k, c] into k running sums (vectorised by the compiler),
     // which are added up once at the end. The softmax of eq. 2 is taken per pixel.
-    std::vector<float> planar(batch * channels * height * width);
-    for (int64_t b = 0; b < batch; ++b)
-      for (int64_t y = 0; y < height; ++y)
-        for (int64_t x = 0; x < width; ++x)
-          for (int64_t c = 0; c < channels; ++c)
-            planar[((b * channels + c) * height + y) * width + x] = img[((b * height + y) * width + x) * channels + c];
+    const std::vector<float> planar = to_planar(img, batch, height, width, channels);
 
     auto work = [&](int64_t begin, int64_t end) {
       // Eigen-allocated (aligned): Eigen's vectorised exp peels the elements before a buffer's first
@@ -207,12 +214,7 @@ class KpcnSoftmaxWeightedAverageGradOp : public OpKernel {
     const int crop = crop_;
     if (crop > 0) std::fill(dz, dz + out->NumElements(), 0.0f);   // the border no output reads
 
-    std::vector<float> planar(batch * channels * height * width);
-    for (int64_t b = 0; b < batch; ++b)
-      for (int64_t y = 0; y < height; ++y)
-        for (int64_t x = 0; x < width; ++x)
-          for (int64_t c = 0; c < channels; ++c)
-            planar[((b * channels + c) * height + y) * width + x] = img[((b * height + y) * width + x) * channels + c];
+    const std::vector<float> planar = to_planar(img, batch, height, width, channels);
 
     auto work = [&](int64_t begin, int64_t end) {
       Eigen::ArrayXf e(kk);   // aligned, as in the forward op
