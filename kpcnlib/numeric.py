@@ -28,7 +28,7 @@ def to_float32(array) -> np.ndarray:
 
 def concatenate_float32(parts) -> np.ndarray:
     """to_float32(np.concatenate(parts, axis=-1)), written part by part into the float32 result
-    (no concatenated float64 copy: the features of a frame are ~2x faster to assemble)."""
+    (no concatenated float64 copy: 25 strips of a 2-Mpx frame's features 2.04 -> 1.70 s on AMX)."""
     parts = [np.asarray(part) for part in parts]
     out = np.empty(parts[0].shape[:-1] + (sum(part.shape[-1] for part in parts),), np.float32)
     start = 0
