@@ -150,8 +150,12 @@ class Trainer:
     def _losses(self, batch):
         output = self.model(batch, training=True)
         f = self.config.errorFunc
-        return (kpcn.Loss(output["diffuse"], batch["diffGt"], f), kpcn.Loss(output["specular"], batch["specGt"], f),
-                kpcn.Loss(output["final"], batch["finalGt"], f))
+        # the losses of linear colour, each patch weighed back to its rendered exposure if asked
+        weights = (kpcn.exposure_loss_weights(batch["exposure"], f) if self.config.exposureNormalizedLoss
+                   else None)
+        return (kpcn.Loss(output["diffuse"], batch["diffGt"], f, weights),
+                kpcn.Loss(output["specular"], batch["specGt"], f),
+                kpcn.Loss(output["final"], batch["finalGt"], f, weights))
 
     def _component_replica_step(self, batch):
         """Phase 1: each network on its own loss. Per-replica mean losses, scaled so that the sum

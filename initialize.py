@@ -297,6 +297,9 @@ _define("integer", "shuffleBuffer", 1000, "Patches in the tf.data shuffle buffer
 _define("integer", "exposureAugmentation", 4, "Training: each patch seen 2^k times brighter, k an integer "
         "drawn uniformly from [-N, N] (exact: light transport is linear; utilities.expose_patch); 0: as "
         "rendered.", lower_bound=0, upper_bound=8)
+_define("boolean", "exposureNormalizedLoss", False, "Training with --exposureAugmentation: divide each "
+        "patch's diffuse and final loss by its exposure (squared for L2), so a patch counts alike at every "
+        "exposure (model.exposure_loss_weights); off: a patch at +4 stops counts 16x.")
 _define("integer", "interleaveShards", 0, "Shards read at once, record by record (0: all of them); "
         "1 reads them one after another, the order of the first pipeline.", lower_bound=0)
 _define("integer", "summaryEvery", 50, "Steps between TensorBoard scalars.")
@@ -391,6 +394,7 @@ class Config:
     fineTuneIterations: int
     shuffleBuffer: int
     exposureAugmentation: int
+    exposureNormalizedLoss: bool
     interleaveShards: int
     summaryEvery: int
     checkpointEvery: int

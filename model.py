@@ -130,20 +130,41 @@ def EvaluateNetwork(data: dict[str, tf.Tensor], diffuseNetwork: keras.Model, spe
     return outputs
 
 
-def Loss(output: tf.Tensor, target: tf.Tensor, errorFunc: str = "L1") -> tf.Tensor:
-    """Mean loss over all pixels and channels, float32.
+def Loss(output: tf.Tensor, target: tf.Tensor, errorFunc: str = "L1",
+         patchWeights: tf.Tensor | None = None) -> tf.Tensor:
+    """Mean loss over all pixels and channels, float32; output, target [B, c, c, 3].
 
     L1: |x - r|; L2: (x - r)^2; relL2: (x - r)^2 / (r^2 + 0.01), the format §5 relMSE.
+    patchWeights [B]: each patch's mean loss times its weight, then the mean over the batch
+    (exposure_loss_weights); None: all 1.
     """
     output, target = tf.cast(output, tf.float32), tf.cast(target, tf.float32)
     difference = output - target
     if errorFunc == "L1":
-        return tf.reduce_mean(tf.abs(difference))
-    if errorFunc == "L2":
-        return tf.reduce_mean(tf.square(difference))
-    if errorFunc == "relL2":
-        return tf.reduce_mean(metrics.relative_squared_error(output, target))
-    raise ValueError(f"unknown errorFunc '{errorFunc}' (expected L1, L2 or relL2)")
+        error = tf.abs(difference)
+    elif errorFunc == "L2":
+        error = tf.square(difference)
+    elif errorFunc == "relL2":
+        error = metrics.relative_squared_error(output, target)
+    else:
+        raise ValueError(f"unknown errorFunc '{errorFunc}' (expected L1, L2 or relL2)")
+    if patchWeights is None:
+        return tf.reduce_mean(error)
+    return tf.reduce_mean(tf.reduce_mean(error, axis=[1, 2, 3]) * tf.cast(patchWeights, tf.float32))
+
+
+# How each loss of linear colour scales with the exposure s: L1 as s, L2 as s^2, relL2 not at all
+# (its denominator scales as s^2 too, up to the 0.01).
+EXPOSURE_POWER = {"L1": 1.0, "L2": 2.0, "relL2": 0.0}
+
+
+def exposure_loss_weights(exposure: tf.Tensor, errorFunc: str = "L1") -> tf.Tensor:
+    """Patch weights [B] that undo the exposure augmentation's weighting of a loss of linear
+    colour (the diffuse and the final loss): exposure [B] (2^k, utilities.patch_exposure) ->
+    exposure^-p, p = EXPOSURE_POWER[errorFunc]. Without them a patch at +4 stops counts 16x in
+    the L1 and one at -4 stops 1/16x (the mean weight over -4..+4 is 3.5). The specular loss is of
+    log colour, nearly a shift for bright pixels and linear for dark ones, and keeps weight 1."""
+    return tf.pow(tf.cast(exposure, tf.float32), -EXPOSURE_POWER[errorFunc])
 
 
 class Denoiser(keras.Model):

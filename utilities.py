@@ -485,12 +485,14 @@ def patch_feature_description(config) -> dict:
 def AddDataExr(serialized, config, exposure=1.0) -> dict:
     """Parse one record into the network's data dict (the release's AddDataExr), seen `exposure`
     times brighter (expose_patch): diffInput, specInput [P, P, 27], albedo [P, P, 3], diffGt,
-    specGt, finalGt [c, c, 3]; frame, position."""
+    specGt, finalGt [c, c, 3]; frame, position; exposure (the factor, a float32 scalar: the
+    training loss can weigh the patch by it, model.exposure_loss_weights)."""
     parsed = tf.io.parse_single_example(serialized, patch_feature_description(config))
     data = {name: tf.reshape(tf.io.decode_raw(parsed[name], tf.float32), shape)
             for name, shape in patch_shapes(config).items()}
     data = expose_patch(data, exposure, config.specularVarianceMode)
     data["frame"], data["position"] = parsed["frame"], parsed["position"]
+    data["exposure"] = tf.cast(exposure, tf.float32)
     return data
 
 

@@ -179,9 +179,33 @@ def test_training_patches_come_at_seeded_random_exposures(records):
             assert int(a["frame"][0]) == int(b["frame"][0]) and (a["position"].numpy() == b["position"].numpy()).all()
             ratio = float(tf.reduce_max(a["finalGt"]) / tf.reduce_max(b["finalGt"]))
             factors.append(ratio)
+            assert float(a["exposure"][0]) == ratio and float(b["exposure"][0]) == 1.0   # each patch knows its own
             assert np.log2(ratio) == pytest.approx(round(np.log2(ratio))) and abs(np.log2(ratio)) <= 3
         seen[len(seen)] = factors
     assert seen[0] == seen[1] and len(set(seen[0])) >= 3
+
+
+def test_the_exposure_normalised_loss_weighs_each_patch_by_its_exposure(records):
+    # the L1 of linear colour scales with the exposure s: --exposureNormalizedLoss weighs each
+    # patch's diffuse and final loss by 1/s, the specular loss of log colour is left as it is
+    config = records
+    files, _ = U.record_files(config.outputDir, config.dataName, config)
+    exposures = (2.0 ** -3, 1.0, 2.0 ** 4)
+    patches = [U.AddDataExr(r, config, s)
+               for r, s in zip(tf.data.TFRecordDataset(files[0], compression_type="GZIP").take(3), exposures)]
+    batch = {k: tf.stack([p[k] for p in patches]) for k in patches[0]}
+    alone = [{k: v[None] for k, v in p.items()} for p in patches]
+    plain = denoiser.Trainer(config)
+    normalised = denoiser.Trainer(config.replace(exposureNormalizedLoss=True))   # same seed, same weights
+    each = np.array([[float(x) for x in plain._losses(p)] for p in alone])        # [patch, (d, s, f)]
+    got_plain = [float(x) for x in plain._losses(batch)]
+    got_normalised = [float(x) for x in normalised._losses(batch)]
+    np.testing.assert_allclose(got_plain, each.mean(axis=0), rtol=1e-5)
+    weights = 1 / np.array(exposures)
+    np.testing.assert_allclose(got_normalised[0], np.mean(each[:, 0] * weights), rtol=1e-5)
+    np.testing.assert_allclose(got_normalised[2], np.mean(each[:, 2] * weights), rtol=1e-5)
+    assert got_normalised[1] == pytest.approx(got_plain[1], rel=1e-6)
+    assert got_normalised[0] < 0.5 * got_plain[0]   # the +4-stop patch no longer dominates
 
 
 def test_records_of_the_first_format_are_refused_with_the_reason(records):

@@ -215,6 +215,21 @@ def test_losses(name, reference):
     np.testing.assert_allclose(got, reference(x, r).mean(), rtol=1e-5)
 
 
+@pytest.mark.parametrize("name, power", [("L1", 1), ("L2", 2), ("relL2", 0)])
+def test_patch_weights_weigh_each_patch_mean(name, power):
+    rng = np.random.default_rng(9)
+    x, r = rng.normal(size=(3, 4, 4, 3)), rng.normal(size=(3, 4, 4, 3))
+    exposure = np.array([0.25, 1.0, 8.0])
+    weights = M.exposure_loss_weights(tf.constant(exposure, tf.float32), name).numpy()
+    np.testing.assert_allclose(weights, exposure ** -power, rtol=1e-6)
+    got = M.Loss(tf.constant(x, tf.float32), tf.constant(r, tf.float32), name, tf.constant(weights)).numpy()
+    per_patch = M.Loss(tf.constant(x[:1], tf.float32), tf.constant(r[:1], tf.float32), name).numpy()
+    expected = np.mean([float(M.Loss(tf.constant(x[i:i + 1], tf.float32), tf.constant(r[i:i + 1], tf.float32),
+                                     name)) * weights[i] for i in range(3)])
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    assert per_patch != pytest.approx(got)
+
+
 def test_unknown_loss_is_refused():
     with pytest.raises(ValueError, match="errorFunc 'L3'"):
         M.Loss(tf.zeros([1]), tf.zeros([1]), "L3")
