@@ -164,6 +164,7 @@ records-3: $(STAMP) train-data-3 val-data-3
 # resumes); TRAIN_FLAGS_3 takes the recipe the experiments choose. `make ship-3` ships the run's
 # weights only when they validate better on data/val_records3 (reports/ship.py), recording it either way.
 TRAIN_FLAGS_3 ?= --numIterations=20000 --fineTuneIterations=2000 --validationEvery=500 --checkpointEvery=250 \
+	--validationExposures=-4,0,4 \
 	--summaryEvery=25
 train-3: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records3 --validationDir=data/val_records3 \
@@ -171,7 +172,8 @@ train-3: $(STAMP) native
 		--maxTrainSeconds=$(TRAIN_SECONDS)
 
 ship-3: $(STAMP)
-	$(PY) -m reports.ship --checkpointDir=runs/kpcn-random --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)"
+	$(PY) -m reports.ship --checkpointDir=runs/kpcn-random --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)" \
+		--validationExposures=-4,0,4
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
 # and the exposure sweep (issue 26: -4 ... +4 stops with --exposure=none, auto as rendered).

@@ -440,9 +440,13 @@ def load_model(weights: str, precision: str | None = None) -> tuple[kpcn.Denoise
     return denoiser, config
 
 
-def validate_weights(weights: str, validation_dir: str, per_patch: bool = False) -> dict:
-    """validate() of a weights file (its config beside it) on a folder of validation records."""
+def validate_weights(weights: str, validation_dir: str, per_patch: bool = False,
+                     exposures: str | None = None) -> dict:
+    """validate() of a weights file (its config beside it) on a folder of validation records;
+    exposures: the stops every patch is seen at (--validationExposures; None: the config's)."""
     model, config = load_model(weights)
+    if exposures is not None:
+        config = config.replace(validationExposures=exposures)
     dataset, _ = utilities.InputExr(validation_dir, utilities.config_for_records(validation_dir, config),
                                     training=False)
     return validate(model, config, dataset, per_patch=per_patch)

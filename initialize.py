@@ -297,6 +297,9 @@ _define("integer", "shuffleBuffer", 1000, "Patches in the tf.data shuffle buffer
 _define("integer", "exposureAugmentation", 4, "Training: each patch seen 2^k times brighter, k an integer "
         "drawn uniformly from [-N, N] (exact: light transport is linear; utilities.expose_patch); 0: as "
         "rendered.", lower_bound=0, upper_bound=8)
+_define("string", "validationExposures", "0", "Validation: every patch seen 2^k times brighter for each k "
+        "of this comma-separated list of stops (e.g. -4,0,4), scored after scaling back; relMSERatio is the "
+        "geometric mean over every patch and stop (kpcnlib.validation).")
 _define("boolean", "exposureNormalizedLoss", False, "Training with --exposureAugmentation: divide each "
         "patch's diffuse and final loss by its exposure (squared for L2), so a patch counts alike at every "
         "exposure (model.exposure_loss_weights); off: a patch at +4 stops counts 16x.")
@@ -395,6 +398,7 @@ class Config:
     shuffleBuffer: int
     exposureAugmentation: int
     exposureNormalizedLoss: bool
+    validationExposures: str
     interleaveShards: int
     summaryEvery: int
     checkpointEvery: int
@@ -422,6 +426,12 @@ class Config:
         if self.model == "KPCN" and self.patchSize < self.reconPatchSize:
             problems.append(f"--patchSize ({self.patchSize}) must be at least "
                             f"--reconPatchSize ({self.reconPatchSize})")
+        try:
+            if not all(-8 <= k <= 8 for k in self.validation_stops()) or not self.validation_stops():
+                raise ValueError
+        except ValueError:
+            problems.append(f"--validationExposures must be distinct integer stops from -8 to 8, comma-separated "
+                            f"(got '{self.validationExposures}')")
         if not 0 <= self.exposureAugmentation <= 8:
             problems.append(f"--exposureAugmentation must be 0 to 8 stops (got {self.exposureAugmentation})")
         if self.numLayers < 2:
@@ -473,6 +483,13 @@ class Config:
     def cropSize(self) -> int:
         """Side of the valid output region of a patch: patch - k + 1 for both KPCN and DPCN."""
         return self.patchSize - self.reconPatchSize + 1
+
+    def validation_stops(self) -> tuple[int, ...]:
+        """--validationExposures as integer stops: "-4,0,4" -> (-4, 0, 4). ValueError when not."""
+        stops = tuple(int(part) for part in str(self.validationExposures).split(","))
+        if len(set(stops)) != len(stops):
+            raise ValueError(f"repeated stops in '{self.validationExposures}'")
+        return stops
 
     def derived(self) -> dict[str, Any]:
         return {"finalLayerSize": self.finalLayerSize, "layers": self.layers, "cropSize": self.cropSize}

@@ -731,7 +731,8 @@ def InputExr(recordsDir: str, config, dataName: str | None = None, training: boo
     frames that drifted through the data set once per epoch; interleaving all of them makes the
     shuffle buffer hold patches of as many frames as there are shards. Every random choice is
     seeded from config.seed, so the sequence of batches is a function of the seed alone (a
-    resumed run skips the batches it has seen). Validation: the shards in order, once.
+    resumed run skips the batches it has seen). Validation: the shards in order, once for each
+    stop k of config.validationExposures (each patch seen 2^k times brighter; default once, as rendered).
     Returns (dataset, sidecar).
     """
     files, sidecar = record_files(recordsDir, dataName or config.dataName, config)
@@ -743,14 +744,19 @@ def InputExr(recordsDir: str, config, dataName: str | None = None, training: boo
         dataset = order.interleave(lambda f: tf.data.TFRecordDataset(f, compression_type="GZIP"),
                                    cycle_length=cycle, block_length=1, num_parallel_calls=tf.data.AUTOTUNE,
                                    deterministic=True)
-    else:
-        dataset = tf.data.TFRecordDataset(files, compression_type="GZIP", num_parallel_reads=1)
     if training and config.exposureAugmentation:
         dataset = dataset.enumerate().map(lambda i, r: AddDataExr(r, config, patch_exposure(config, i)),
                                           num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
-    else:
+    elif training:
         dataset = dataset.map(lambda r: AddDataExr(r, config), num_parallel_calls=tf.data.AUTOTUNE,
                               deterministic=True)
+    else:   # every patch once per stop of config.validationExposures, stop after stop
+        dataset = None
+        for stop in config.validation_stops():
+            exposed = tf.data.TFRecordDataset(files, compression_type="GZIP", num_parallel_reads=1).map(
+                lambda r, s=2.0 ** stop: AddDataExr(r, config, s), num_parallel_calls=tf.data.AUTOTUNE,
+                deterministic=True)
+            dataset = exposed if dataset is None else dataset.concatenate(exposed)
     if training:
         dataset = dataset.shuffle(shuffleBuffer, seed=config.seed + 1)
     dataset = dataset.batch(batchSize or config.trainBatchSize, drop_remainder=training)

@@ -22,32 +22,47 @@ def patch_errors(model, config: Config, batch: dict) -> tuple[dict[str, np.ndarr
     model's output (for images).
 
     "relMSE", "relMSENoisy": relMSE (format §5) of the final image (eq. 4) and of the noisy one, on
-    the output region [B, P-k+1, P-k+1, 3]; "diffuse", "specular": each network's mean L1 in its own
+    the output region [B, P-k+1, P-k+1, 3], of a patch seen s times brighter after dividing by s
+    ("exposure": s, 1 without augmentation); "diffuse", "specular": each network's mean L1 in its own
     space (albedo-divided diffuse, log specular), "diffuseNoisy", "specularNoisy": the same of the
     noisy input, which is what an identity kernel gets."""
     c = config.outputChannels
     out = model(batch, training=False)
-    reference = tf.cast(batch["finalGt"], tf.float32)
-    errors = {}
+    # a patch seen s times brighter (utilities.AddDataExr; 1 as rendered) is scored after scaling
+    # back: the relMSE of output / s against the rendered reference, the diffuse L1 / s
+    exposure = (tf.cast(batch["exposure"], tf.float32) if "exposure" in batch
+                else tf.ones(tf.shape(batch["finalGt"])[:1], tf.float32))
+    back = 1 / exposure[:, None, None, None]
+    reference = tf.cast(batch["finalGt"], tf.float32) * back
+    errors = {"exposure": exposure.numpy()}
     for key, image in (("relMSE", out["final"]), ("relMSENoisy", kpcn.noisy_final(batch, config))):
-        error = metrics.relative_squared_error(tf.cast(image, tf.float32), reference)
+        error = metrics.relative_squared_error(tf.cast(image, tf.float32) * back, reference)
         errors[key] = tf.reduce_mean(error, axis=[1, 2, 3]).numpy()
-    for name, key in (("diffuse", "diff"), ("specular", "spec")):
+    for name, key, scale in (("diffuse", "diff", back), ("specular", "spec", 1.0)):   # specular: log colour
         target = tf.cast(batch[f"{key}Gt"], tf.float32)
-        errors[name] = tf.reduce_mean(tf.abs(tf.cast(out[name], tf.float32) - target), axis=[1, 2, 3]).numpy()
+        errors[name] = tf.reduce_mean(tf.abs(tf.cast(out[name], tf.float32) - target) * scale, axis=[1, 2, 3]).numpy()
         noisy = kpcn.crop_to_output(batch[f"{key}Input"][..., :c], config)
-        errors[f"{name}Noisy"] = tf.reduce_mean(tf.abs(noisy - target), axis=[1, 2, 3]).numpy()
+        errors[f"{name}Noisy"] = tf.reduce_mean(tf.abs(noisy - target) * scale, axis=[1, 2, 3]).numpy()
     return errors, out
 
 
 def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     """Means over the patches (equal sizes, so the mean over every pixel) of `patch_errors`' values,
     and "relMSERatio": the geometric mean over the patches of relMSE / relMSENoisy (each floored at
-    RATIO_FLOOR), which no few bright or dark patches decide: the figure new weights must lower."""
-    values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()}
+    RATIO_FLOOR), which no few bright or dark patches decide: the figure new weights must lower.
+    Patches seen at several exposures count once per exposure in it; "relMSERatioByStop" then gives
+    the ratio at each stop ({"-4": ..., "+0": ..., "+4": ...}) and "patches" the patches per stop."""
+    values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()
+              if name != "exposure"}
     ratio = np.maximum(per_patch["relMSE"], RATIO_FLOOR) / np.maximum(per_patch["relMSENoisy"], RATIO_FLOOR)
     values["relMSERatio"] = float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
     values["patches"] = int(len(ratio))
+    exposure = per_patch.get("exposure")
+    stops = sorted(set(np.log2(exposure).round().astype(int))) if exposure is not None and len(ratio) else []
+    if len(stops) > 1:   # patches seen at several exposures (--validationExposures): the ratio at each
+        log_ratio, stop_of = np.log(ratio), np.log2(exposure).round().astype(int)
+        values["relMSERatioByStop"] = {f"{k:+d}": float(np.exp(np.mean(log_ratio[stop_of == k]))) for k in stops}
+        values["patches"] = int(len(ratio) // len(stops))
     return values
 
 
@@ -79,6 +94,8 @@ def validate(model, config: Config, validation: tf.data.Dataset, writer=None, st
         with writer.as_default(step=step):
             tf.summary.scalar("validation/relMSE", values["relMSE"])
             tf.summary.scalar("validation/relMSE_ratio_to_noisy", values["relMSERatio"])
+            for stop, ratio in values.get("relMSERatioByStop", {}).items():
+                tf.summary.scalar(f"validation/relMSE_ratio_to_noisy_at_{stop}_stops", ratio)
             for name in ("diffuse", "specular"):
                 tf.summary.scalar(f"validation/{name}_L1", values[name])
                 tf.summary.scalar(f"validation/{name}_L1_noisy_input", values[f"{name}Noisy"])

@@ -5,8 +5,10 @@ r"""Ship a training run's weights only when they validate better than the shippe
 
 Both the run's exported weights (RUN/model.weights.h5, written whenever a training call stops) and
 the shipped ones (weights/NAME.weights.h5, when there are any) are validated on the same records
-(kpcnlib.validation.validate). The figure that decides is "relMSERatio": the geometric mean over the
-validation patches of the denoised relMSE over the noisy relMSE, which neither a few bright patches
+(kpcnlib.validation.validate), every patch at each stop of --validationExposures (default -4, 0 and +4:
+seen 1/16, 1 and 16 times brighter, scored after scaling back; issue 26). The figure that decides is
+"relMSERatio": the geometric mean over the validation patches and stops of the denoised relMSE over
+the noisy relMSE, which neither a few bright patches
 (they decide an L1 or a mean relMSE) nor a few dark ones (a tenfold swing of the mean relMSE between
 passes) decide. The run's weights replace the shipped ones when that figure is lower; either way
 the run is recorded in weights/NAME.training.json under "runs" (one entry per run folder and step
@@ -92,9 +94,11 @@ def training_families(config: Config, weights: str | None = None) -> list[str] |
 
 
 def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_run: bool = False,
-         weights_dir: str = WEIGHTS_DIR, cpu: str = "") -> dict:
+         weights_dir: str = WEIGHTS_DIR, cpu: str = "", exposures: str = "-4,0,4") -> dict:
     """Validate RUN's weights against weights_dir/NAME's, copy them there when better; returns the
-    run's entry of NAME.training.json (with "shipped": True or False)."""
+    run's entry of NAME.training.json (with "shipped": True or False). exposures: the stops every
+    validation patch is seen at (--validationExposures; issue 26: weights must hold at every
+    brightness, not only as rendered)."""
     candidate = os.path.join(run, denoiser.WEIGHTS_NAME)
     if not os.path.exists(candidate):
         raise ShipError(f"{candidate}: no weights yet (a training call writes them when it stops)")
@@ -110,9 +114,9 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
                 and files.file_digest(shipped) == digest:
             return earlier_entry | {"alreadyShipped": True}   # these very weights are the shipped ones
 
-    validation = {"run": _figures(denoiser.validate_weights(candidate, validation_dir))}
+    validation = {"run": _figures(denoiser.validate_weights(candidate, validation_dir, exposures=exposures))}
     if os.path.exists(shipped):
-        validation["shipped"] = _figures(denoiser.validate_weights(shipped, validation_dir))
+        validation["shipped"] = _figures(denoiser.validate_weights(shipped, validation_dir, exposures=exposures))
     before = validation.get("shipped", {}).get("relMSERatio")
     better = before is None or validation["run"]["relMSERatio"] < before
 
@@ -129,7 +133,7 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
     entry = {
         "folder": run, "steps": summary["steps"], "patches": summary["patches"], "seconds": summary["seconds"],
         "complete": summary.get("complete", False), "phase": summary.get("phase"),
-        "records": run_config.outputDir, "validationDir": validation_dir,
+        "records": run_config.outputDir, "validationDir": validation_dir, "validationExposures": exposures,
         "initWeights": run_config.initWeights, "learningRate": run_config.learningRate,
         "fineTuneLearningRate": run_config.fineTuneLearningRate, "model": run_config.model,
         "validation": validation,
@@ -164,7 +168,7 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
 
 
 def _figures(values: dict) -> dict:
-    return {k: values[k] for k in VALIDATION_KEYS}
+    return {k: values[k] for k in VALIDATION_KEYS + ("relMSERatioByStop",) if k in values}
 
 
 COMMAND = Command("python -m reports.ship", __doc__)
@@ -173,13 +177,15 @@ COMMAND.flag("string", "validationDir", "data/val_records2", "Validation records
 COMMAND.flag("string", "name", "kpcn", "weights/NAME.weights.h5 (kpcn, dpcn).")
 COMMAND.flag("string", "note", "", "A sentence about the run, kept in its entry.")
 COMMAND.flag("boolean", "dryRun", False, "Validate and print, change nothing.")
+COMMAND.flag("string", "validationExposures", "-4,0,4", "Stops every validation patch is seen at, both weights "
+             "alike (the geometric mean over patches and stops decides).")
 
 
 def main(command: Command, arguments: list[str]) -> int:
     if not command.checkpointDir:
         raise ShipError("--checkpointDir=RUN_FOLDER is needed")
     entry = ship(command.checkpointDir, command.validationDir, command.name, command.note, command.dryRun,
-                 cpu=cpu_description())
+                 cpu=cpu_description(), exposures=command.validationExposures)
     run, before = entry["validation"]["run"], entry["validation"].get("shipped")
     line = f"{command.checkpointDir} at step {entry['steps']}: relMSE ratio to noisy {run['relMSERatio']:.4f}"
     if before:

@@ -626,6 +626,32 @@ def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_nump
         values["relMSERatio"] * 10 ** (1 / len(expected)), rel=1e-6)
 
 
+def test_validation_at_several_exposures_scores_each_after_scaling_back(records):
+    # --validationExposures: every patch once per stop; the noisy image of a patch seen s times
+    # brighter, divided by s, is the rendered one (so its relMSE is the same at every stop), while
+    # the network's output is not (it is not scale-equivariant): the ratio differs per stop, and
+    # the overall ratio is the geometric mean of the stops' (each stop has every patch once)
+    trainer = denoiser.Trainer(records)
+    plain = validate(trainer.model, records, U.InputExr(records.outputDir, records, training=False)[0], per_patch=True)
+    config = records.replace(validationExposures="-2,0,3")
+    validation, _ = U.InputExr(records.outputDir, config, training=False)
+    values = validate(trainer.model, config, validation, per_patch=True)
+    n = plain["patches"]
+    assert values["patches"] == n and len(values["perPatch"]["relMSE"]) == 3 * n
+    np.testing.assert_array_equal(values["perPatch"]["exposure"], np.repeat([0.25, 1.0, 8.0], n))
+    noisy = values["perPatch"]["relMSENoisy"].reshape(3, n)
+    for row in noisy:
+        np.testing.assert_allclose(row, plain["perPatch"]["relMSENoisy"], rtol=1e-4)
+    np.testing.assert_allclose(values["perPatch"]["relMSE"][n:2 * n], plain["perPatch"]["relMSE"], rtol=1e-6)
+    by_stop = values["relMSERatioByStop"]
+    assert set(by_stop) == {"-2", "+0", "+3"} and by_stop["+0"] == pytest.approx(plain["relMSERatio"], rel=1e-6)
+    assert by_stop["-2"] != pytest.approx(by_stop["+3"], rel=1e-3)
+    assert values["relMSERatio"] == pytest.approx(np.prod(list(by_stop.values())) ** (1 / 3), rel=1e-6)
+    for bad in ("0,0", "-4,x", "9"):
+        with pytest.raises(initialize.ConfigError, match="validationExposures"):
+            Config.defaults(validationExposures=bad)
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     trainer = denoiser.Trainer(records)
     dataset, _ = U.InputExr(records.outputDir, records)

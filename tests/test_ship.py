@@ -41,9 +41,14 @@ def test_the_first_run_ships_and_its_record_describes_it(trained_run, tmp_path):
     elsewhere = trained_run.replace(outputDir=str(tmp_path / "gone"), inputDir=str(tmp_path / "gone" / "input"))
     assert ship.training_families(elsewhere, str(shipped)) == frames
     assert ship.training_families(elsewhere) is None and ship.training_families(trained_run) == frames
-    # the shipped weights load with their config and validate as the run's did
-    again = denoiser.validate_weights(str(shipped), trained_run.outputDir)
+    # the shipped weights load with their config and validate as the run's did, at the three
+    # stops ship sees every patch at (issue 26), which are not the config's one
+    again = denoiser.validate_weights(str(shipped), trained_run.outputDir, exposures="-4,0,4")
     assert again["relMSERatio"] == pytest.approx(first["validation"]["run"]["relMSERatio"], rel=1e-6)
+    assert set(first["validation"]["run"]["relMSERatioByStop"]) == {"-4", "+0", "+4"}
+    assert first["validationExposures"] == "-4,0,4"
+    as_rendered = denoiser.validate_weights(str(shipped), trained_run.outputDir)
+    assert as_rendered["relMSERatio"] == pytest.approx(first["validation"]["run"]["relMSERatioByStop"]["+0"], rel=1e-6)
 
     # the shipped weights again (from their run, or copied to another folder): nothing to decide
     copy = str(tmp_path / "run-copy")
@@ -71,7 +76,7 @@ def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run
     ratios = {os.path.abspath(shipped): 0.8, os.path.abspath(os.path.join(follow.checkpointDir,
                                                                           denoiser.WEIGHTS_NAME)): 0.6}
     monkeypatch.setattr(denoiser, "validate_weights",
-                        lambda w, d: figures | {"relMSERatio": ratios[os.path.abspath(w)]})
+                        lambda w, d, exposures=None: figures | {"relMSERatio": ratios[os.path.abspath(w)]})
     record_path = weights_dir / "tiny.training.json"
     record_path.write_text(json.dumps(json.load(open(record_path)) | {"trainingFamilies": ["earlier"]}))
     entry = ship.ship(follow.checkpointDir, follow.outputDir, "tiny", weights_dir=str(weights_dir))
