@@ -161,10 +161,13 @@ records-3: $(STAMP) train-data-3 val-data-3
 
 # Issue 26 item 3 / issue 28: from the shipped weights on the random scenes, every patch exposed by
 # up to +-4 stops (--exposureAugmentation, the default), in calls of TRAIN_SECONDS (the same command
-# resumes); TRAIN_FLAGS_3 takes the recipe the experiments choose. `make ship-3` ships the run's
-# weights only when they validate better on data/val_records3 (reports/ship.py), recording it either way.
-TRAIN_FLAGS_3 ?= --numIterations=20000 --fineTuneIterations=2000 --validationEvery=500 --checkpointEvery=250 \
-	--validationExposures=-4,0,4 \
+# resumes). TRAIN_FLAGS_3 holds the fine-tuning settings of docs/experiments/findings.md: the specular
+# network at 1e-6 (at the paper's 1e-5 its log-space loss unlearns the firefly removal the shipped
+# weights have), gradients clipped at norm 1, each patch's loss weighed back to its exposure, no
+# phase 2; validated at -4, 0 and +4 stops. `make ship-3` ships the run's weights only when they
+# validate better on data/val_records3 (reports/ship.py, at the same stops), recording it either way.
+TRAIN_FLAGS_3 ?= --numIterations=20000 --fineTuneIterations=0 --specularLearningRate=1e-6 --clipGradientNorm=1 \
+	--exposureNormalizedLoss --validationExposures=-4,0,4 --validationEvery=1000 --checkpointEvery=250 \
 	--summaryEvery=25
 train-3: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records3 --validationDir=data/val_records3 \
