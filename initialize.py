@@ -427,9 +427,10 @@ class Config:
             problems.append(f"--patchSize ({self.patchSize}) must be at least "
                             f"--reconPatchSize ({self.reconPatchSize})")
         try:
-            if not all(-8 <= k <= 8 for k in self.validation_stops()) or not self.validation_stops():
-                raise ValueError
+            stops_valid = all(-8 <= k <= 8 for k in self.validation_stops())
         except ValueError:
+            stops_valid = False
+        if not stops_valid:
             problems.append(f"--validationExposures must be distinct integer stops from -8 to 8, comma-separated "
                             f"(got '{self.validationExposures}')")
         if not 0 <= self.exposureAugmentation <= 8:

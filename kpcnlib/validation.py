@@ -58,9 +58,10 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     values["relMSERatio"] = float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
     values["patches"] = int(len(ratio))
     exposure = per_patch.get("exposure")
-    stops = sorted(set(np.log2(exposure).round().astype(int))) if exposure is not None and len(ratio) else []
+    stop_of = np.log2(exposure).round().astype(int) if exposure is not None else np.zeros(0, int)
+    stops = sorted(set(stop_of))
     if len(stops) > 1:   # patches seen at several exposures (--validationExposures): the ratio at each
-        log_ratio, stop_of = np.log(ratio), np.log2(exposure).round().astype(int)
+        log_ratio = np.log(ratio)
         values["relMSERatioByStop"] = {f"{k:+d}": float(np.exp(np.mean(log_ratio[stop_of == k]))) for k in stops}
         values["patches"] = int(len(ratio) // len(stops))
     return values
