@@ -34,7 +34,8 @@ def shipped():
 # studio (a glossy floor under an environment map) and gallery (a family never trained on);
 # with the repository's assets and with procedural stand-ins (--assetsDir of a folder without assets).
 # And the hand-written XML scenes (renderer/xml_scenes), from no family: their own assets.
-XML_SCENES = [os.path.join(ROOT, "renderer", "xml_scenes", name) for name in ("tabletop.xml", "hallway.xml")]
+XML_SCENES_DIR = os.path.join(ROOT, "renderer", "xml_scenes") + os.sep
+XML_SCENES = [XML_SCENES_DIR + name for name in ("tabletop.xml", "hallway.xml")]
 
 
 @pytest.mark.parametrize("family, variant, assets", [("studio", 100, "default"), ("studio", 100, "none"),
@@ -61,3 +62,49 @@ def test_each_network_lowers_the_error_of_its_component(shipped, tmp_path, famil
     assert errors["diffuse"][0] < 0.5 * errors["diffuse"][1], errors
     assert errors["specular"][0] < 0.8 * errors["specular"][1], errors
     assert component_error(out["default"], final, final) < 0.6 * component_error(noisy["default"], final, final)
+
+
+def render_pair(tmp_path, scene, spp, passes, reference_spp=1024, size=96, variant=0):
+    """A noisy frame and its reference at size x size, with different seeds: (noisy layers, reference RGB)."""
+    paths = {}
+    for role, count, seed, role_passes in (("noisy", spp, 1, passes), ("reference", reference_spp, 2, 4)):
+        paths[role] = str(tmp_path / f"{role}.exr")
+        render.render_to_file(paths[role], scene, count, passes=role_passes, seed=seed, width=size, height=size,
+                              variant=variant)
+    return exr.read_buffers(paths["noisy"]).layers, exr.read_buffers(paths["reference"]).layers["default"]
+
+
+def relmse_of_each_method(shipped, noisy, reference) -> dict[str, float]:
+    """relMSE (format §5) of the noisy frame, the shipped KPCN (as the command line denoises) and OIDN."""
+    from reports.compare import oidn_denoise
+    model, config = shipped
+    kpcn = tiling.denoise_image(model, config, noisy, exposure="auto")["default"]
+    oidn, _ = oidn_denoise(noisy)
+    return {name: metrics.relmse(image, reference)
+            for name, image in (("noisy", noisy["default"]), ("KPCN", kpcn), ("OIDN", oidn))}
+
+
+# Issue 28's guards, from the targets on the held-out set: no frame worse than the noisy input, none
+# above 2x Open Image Denoise. Measured with the weights of 2026-12-17 at 96x96 (1,024-spp references):
+# gallery at 2 spp noisy 0.188, KPCN 0.0075, OIDN 0.0059; env_small_emitter at 16 spp noisy 0.048,
+# KPCN 0.012, OIDN 0.051.
+@pytest.mark.parametrize("scene, spp, passes", [("gallery", 2, 2),
+                                                (XML_SCENES_DIR + "env_small_emitter.xml", 16, 4)],
+                         ids=["2-spp", "small-emitter-in-view"])
+def test_kpcn_beats_the_noisy_input_and_stays_within_twice_oidn(shipped, tmp_path, scene, spp, passes):
+    noisy, reference = render_pair(tmp_path, scene, spp, passes)
+    errors = relmse_of_each_method(shipped, noisy, reference)
+    assert errors["KPCN"] < 0.5 * errors["noisy"], errors
+    assert errors["KPCN"] <= 2.0 * errors["OIDN"], errors
+
+
+# Fine geometry (studs, a grille and wires of one to two pixels) at 16 spp: the shipped KPCN smooths
+# the detail away and ends above the noisy input (measured 0.025 against noisy 0.016, OIDN 0.011),
+# issue 28's target not yet met. strict: the test fails as soon as the weights pass, so the mark is
+# taken off then.
+@pytest.mark.xfail(strict=True, reason="issue 28: the shipped KPCN smooths fine geometry away at 16 spp")
+def test_kpcn_keeps_fine_geometry_at_16_spp(shipped, tmp_path):
+    noisy, reference = render_pair(tmp_path, XML_SCENES_DIR + "fine_geometry.xml", 16, 4)
+    errors = relmse_of_each_method(shipped, noisy, reference)
+    assert errors["KPCN"] < errors["noisy"], errors
+    assert errors["KPCN"] <= 2.0 * errors["OIDN"], errors
