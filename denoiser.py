@@ -153,8 +153,12 @@ class Trainer:
         # the losses of linear colour, each patch weighed back to its rendered exposure if asked
         weights = (kpcn.exposure_loss_weights(batch["exposure"], f) if self.config.exposureNormalizedLoss
                    else None)
-        return (kpcn.Loss(output["diffuse"], batch["diffGt"], f, weights),
-                kpcn.Loss(output["specular"], batch["specGt"], f),
+        if self.config.specularLoss == "linear":   # the specular colour itself, weighed like the diffuse
+            specular = kpcn.Loss(utilities.exp_transform(output["specular"]),
+                                 utilities.exp_transform(tf.cast(batch["specGt"], tf.float32)), f, weights)
+        else:                                        # the paper's: of log colour, every patch alike
+            specular = kpcn.Loss(output["specular"], batch["specGt"], f)
+        return (kpcn.Loss(output["diffuse"], batch["diffGt"], f, weights), specular,
                 kpcn.Loss(output["final"], batch["finalGt"], f, weights))
 
     def _component_replica_step(self, batch):

@@ -303,6 +303,11 @@ _define("string", "validationExposures", "0", "Validation: every patch seen 2^k 
 _define("boolean", "exposureNormalizedLoss", False, "Training with --exposureAugmentation: divide each "
         "patch's diffuse and final loss by its exposure (squared for L2), so a patch counts alike at every "
         "exposure (model.exposure_loss_weights); off: a patch at +4 stops counts 16x.")
+_define("enum", "specularLoss", "log", ["log", "linear"], "Phase 1's loss of the specular network: log, "
+        "the paper's (--errorFunc on log(1 + specular), which a firefly barely moves: one of 3,300 against a "
+        "reference of 10 costs its patch ~2% of its L1, docs/experiments/findings.md), or linear: on the "
+        "specular colour itself, exp(output) - 1 against the reference, weighed like the diffuse loss "
+        "(--exposureNormalizedLoss).")
 _define("integer", "interleaveShards", 0, "Shards read at once, record by record (0: all of them); "
         "1 reads them one after another, the order of the first pipeline.", lower_bound=0)
 _define("integer", "summaryEvery", 50, "Steps between TensorBoard scalars.")
@@ -398,6 +403,7 @@ class Config:
     shuffleBuffer: int
     exposureAugmentation: int
     exposureNormalizedLoss: bool
+    specularLoss: str
     validationExposures: str
     interleaveShards: int
     summaryEvery: int

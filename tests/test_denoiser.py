@@ -208,6 +208,31 @@ def test_the_exposure_normalised_loss_weighs_each_patch_by_its_exposure(records)
     assert got_normalised[0] < 0.5 * got_plain[0]   # the +4-stop patch no longer dominates
 
 
+def test_the_linear_specular_loss_is_the_l1_of_specular_colour_weighed_by_exposure(records):
+    # --specularLoss=linear: phase 1's specular loss on exp(output) - 1 against the reference's
+    # specular colour (a firefly counts at its size), each patch weighed like the diffuse loss
+    config = records.replace(exposureNormalizedLoss=True)
+    files, _ = U.record_files(config.outputDir, config.dataName, config)
+    exposures = (2.0 ** -2, 1.0, 2.0 ** 3)
+    patches = [U.AddDataExr(r, config, s)
+               for r, s in zip(tf.data.TFRecordDataset(files[0], compression_type="GZIP").take(3), exposures)]
+    batch = {k: tf.stack([p[k] for p in patches]) for k in patches[0]}
+    log_trainer = denoiser.Trainer(config)
+    linear_trainer = denoiser.Trainer(config.replace(specularLoss="linear"))   # same seed, same weights
+    output = linear_trainer.model(batch, training=True)
+    predicted = np.expm1(output["specular"].numpy().astype(np.float64))
+    reference = np.expm1(batch["specGt"].numpy().astype(np.float64))
+    per_patch = np.abs(predicted - reference).mean(axis=(1, 2, 3))
+    expected = np.mean(per_patch / np.array(exposures))
+    got_log = [float(x) for x in log_trainer._losses(batch)]
+    got_linear = [float(x) for x in linear_trainer._losses(batch)]
+    np.testing.assert_allclose(got_linear[1], expected, rtol=1e-4)
+    np.testing.assert_allclose(got_log[1], np.abs(output["specular"].numpy() - batch["specGt"].numpy()).mean(),
+                               rtol=1e-4)
+    assert abs(got_linear[1] - got_log[1]) > 1e-3 * got_log[1]
+    np.testing.assert_allclose([got_linear[0], got_linear[2]], [got_log[0], got_log[2]], rtol=1e-6)
+
+
 def test_records_of_the_first_format_are_refused_with_the_reason(records):
     config = records
     path = U.sidecar_path(config.outputDir, config.dataName)
