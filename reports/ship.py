@@ -10,7 +10,11 @@ seen 1/16, 1 and 16 times brighter, scored after scaling back; issue 26). The fi
 "relMSERatio": the geometric mean over the validation patches and stops of the denoised relMSE over
 the noisy relMSE, which neither a few bright patches
 (they decide an L1 or a mean relMSE) nor a few dark ones (a tenfold swing of the mean relMSE between
-passes) decide. The run's weights replace the shipped ones when that figure is lower; either way
+passes) decide. The run's weights replace the shipped ones when that figure is lower and their mean
+relMSE is at most MEAN_TOLERANCE above the shipped weights' (--meanTolerance): the geometric mean
+cannot see a few ruined patches, and a run that lowered it 2% while leaving fireflies of 10,000 in
+patches the shipped weights clean (a mean of 13.1 against 6.5) was shipped once and taken back
+(docs/experiments/findings.md). Either way
 the run is recorded in weights/NAME.training.json under "runs" (one entry per run folder and step
 count): its steps, seconds, records, both validations, the relative improvement and whether it was
 shipped. The top level of that file describes the shipped weights: the run's training.json, its
@@ -93,8 +97,12 @@ def training_families(config: Config, weights: str | None = None) -> list[str] |
     return record_families(config)
 
 
+MEAN_TOLERANCE = 0.25   # the candidate's mean relMSE may exceed the shipped weights' by this fraction
+
+
 def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_run: bool = False,
-         weights_dir: str = WEIGHTS_DIR, cpu: str = "", exposures: str = "-4,0,4") -> dict:
+         weights_dir: str = WEIGHTS_DIR, cpu: str = "", exposures: str = "-4,0,4",
+         mean_tolerance: float = MEAN_TOLERANCE) -> dict:
     """Validate RUN's weights against weights_dir/NAME's, copy them there when better; returns the
     run's entry of NAME.training.json (with "shipped": True or False). exposures: the stops every
     validation patch is seen at (--validationExposures; issue 26: weights must hold at every
@@ -118,7 +126,11 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
     if os.path.exists(shipped):
         validation["shipped"] = _figures(denoiser.validate_weights(shipped, validation_dir, exposures=exposures))
     before = validation.get("shipped", {}).get("relMSERatio")
-    better = before is None or validation["run"]["relMSERatio"] < before
+    mean_before = validation.get("shipped", {}).get("relMSE")
+    ratio_better = before is None or validation["run"]["relMSERatio"] < before
+    # the tail the geometric mean cannot see: a few patches ruined raise the mean relMSE
+    mean_held = mean_before is None or validation["run"]["relMSE"] <= (1 + mean_tolerance) * mean_before
+    better = ratio_better and mean_held
 
     # Steps of each network before this run: those of the weights it started from (the shipped
     # ones, when it was started from them; --initNetworks names which), kept from the run's first entry.
@@ -138,7 +150,8 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
         "fineTuneLearningRate": run_config.fineTuneLearningRate, "model": run_config.model,
         "validation": validation,
         "improvement": None if before is None else 1 - validation["run"]["relMSERatio"] / before,
-        "shipped": bool(better and not dry_run), "sha256": digest, "date": datetime.date.today().isoformat(),
+        "shipped": bool(better and not dry_run),
+        "refusedBy": None if better else ("relMSERatio" if not ratio_better else "relMSE (mean)"), "sha256": digest, "date": datetime.date.today().isoformat(),
         "cpu": cpu, "note": note, "perNetworkBefore": per_network_before,
     }
     if dry_run:
@@ -177,6 +190,9 @@ COMMAND.flag("string", "validationDir", "data/val_records2", "Validation records
 COMMAND.flag("string", "name", "kpcn", "weights/NAME.weights.h5 (kpcn, dpcn).")
 COMMAND.flag("string", "note", "", "A sentence about the run, kept in its entry.")
 COMMAND.flag("boolean", "dryRun", False, "Validate and print, change nothing.")
+COMMAND.flag("float", "meanTolerance", MEAN_TOLERANCE, "The run's mean validation relMSE may exceed the "
+             "shipped weights' by at most this fraction (the ruined patches the geometric mean cannot see).",
+             lower_bound=0.0)
 COMMAND.flag("string", "validationExposures", "-4,0,4", "Stops every validation patch is seen at, both weights "
              "alike (the geometric mean over patches and stops decides).")
 
@@ -185,13 +201,16 @@ def main(command: Command, arguments: list[str]) -> int:
     if not command.checkpointDir:
         raise ShipError("--checkpointDir=RUN_FOLDER is needed")
     entry = ship(command.checkpointDir, command.validationDir, command.name, command.note, command.dryRun,
-                 cpu=cpu_description(), exposures=command.validationExposures)
+                 cpu=cpu_description(), exposures=command.validationExposures, mean_tolerance=command.meanTolerance)
     run, before = entry["validation"]["run"], entry["validation"].get("shipped")
     line = f"{command.checkpointDir} at step {entry['steps']}: relMSE ratio to noisy {run['relMSERatio']:.4f}"
     if before:
         line += f" against the shipped {before['relMSERatio']:.4f} ({100 * entry['improvement']:+.1f}%)"
     if entry.get("alreadyShipped"):
         line += " (these weights are the shipped ones already)"
+    if entry.get("refusedBy") == "relMSE (mean)":
+        line += (f"; its mean relMSE {run['relMSE']:.4g} is above the shipped {before['relMSE']:.4g} by more "
+                 f"than {100 * command.meanTolerance:.0f}% (ruined patches)")
     print(line + ("; shipped to weights/" if entry["shipped"] else "; not shipped")
           + (f"{command.name}.weights.h5" if entry["shipped"] else ""))
     return 0

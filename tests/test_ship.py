@@ -101,6 +101,33 @@ def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run
     assert json.load(open(weights_dir / "tiny.training.json"))["perNetwork"]["diffuse"]["steps"] == 18
 
 
+def test_a_lower_ratio_with_ruined_patches_is_not_shipped(trained_run, tmp_path, monkeypatch):
+    # the geometric mean falls, the mean relMSE doubles (a few patches' fireflies let through): refused,
+    # and the record says why; within the tolerance it ships
+    weights_dir = tmp_path / "weights"
+    weights_dir.mkdir()
+    run = trained_run.checkpointDir
+    ship.ship(run, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))
+    shipped = str(weights_dir / "tiny.weights.h5")
+    follow = tiny_config(tmp_path, checkpointDir=str(tmp_path / "run2"), initWeights=shipped, seed=5)
+    denoiser.train(follow, progress=False)
+    candidate = os.path.abspath(os.path.join(follow.checkpointDir, denoiser.WEIGHTS_NAME))
+    figures = {"diffuse": 0.1, "diffuseNoisy": 0.2, "specular": 0.1, "specularNoisy": 0.2, "patches": 4}
+    values = {os.path.abspath(shipped): {"relMSERatio": 0.196, "relMSE": 6.5},
+              candidate: {"relMSERatio": 0.192, "relMSE": 13.1}}
+    monkeypatch.setattr(denoiser, "validate_weights",
+                        lambda w, d, exposures=None: figures | values[os.path.abspath(w)])
+    before = files.file_digest(shipped)
+    entry = ship.ship(follow.checkpointDir, follow.outputDir, "tiny", weights_dir=str(weights_dir))
+    assert not entry["shipped"] and entry["refusedBy"] == "relMSE (mean)" and entry["improvement"] > 0
+    assert files.file_digest(shipped) == before
+    assert json.load(open(weights_dir / "tiny.training.json"))["runs"][-1]["refusedBy"] == "relMSE (mean)"
+    values[candidate]["relMSE"] = 6.5 * (1 + ship.MEAN_TOLERANCE) * 0.99
+    entry = ship.ship(follow.checkpointDir, follow.outputDir, "tiny", weights_dir=str(weights_dir))
+    assert entry["shipped"] and entry["refusedBy"] is None
+    assert files.file_digest(shipped) == files.file_digest(candidate)
+
+
 def test_a_run_without_weights_is_refused_in_one_line(tmp_path):
     with pytest.raises(ship.ShipError, match=r"run/model.weights.h5: no weights yet"):
         ship.ship(str(tmp_path / "run"), str(tmp_path), "tiny", weights_dir=str(tmp_path))
