@@ -151,7 +151,8 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
         "validation": validation,
         "improvement": None if before is None else 1 - validation["run"]["relMSERatio"] / before,
         "shipped": bool(better and not dry_run),
-        "refusedBy": None if better else ("relMSERatio" if not ratio_better else "relMSE (mean)"), "sha256": digest, "date": datetime.date.today().isoformat(),
+        "refusedBy": None if better else ("relMSERatio" if not ratio_better else "relMSE (mean)"),
+        "sha256": digest, "date": datetime.date.today().isoformat(),
         "cpu": cpu, "note": note, "perNetworkBefore": per_network_before,
     }
     if dry_run:

@@ -62,15 +62,22 @@ def test_the_first_run_ships_and_its_record_describes_it(trained_run, tmp_path):
     assert not shipped.exists()
 
 
-def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run, tmp_path, monkeypatch):
+def ship_then_train_from_the_shipped(trained_run, tmp_path):
+    """The first run shipped to tmp_path/weights, and a second run trained from those weights:
+    (weights_dir, the shipped weights' path, the second run's config)."""
     weights_dir = tmp_path / "weights"
     weights_dir.mkdir()
-    run = trained_run.checkpointDir
-    ship.ship(run, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))
+    ship.ship(trained_run.checkpointDir, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))
     shipped = str(weights_dir / "tiny.weights.h5")
-    # a second run from the shipped weights, its validation figures chosen to be better / worse
     follow = tiny_config(tmp_path, checkpointDir=str(tmp_path / "run2"), initWeights=shipped, seed=5)
     denoiser.train(follow, progress=False)
+    return weights_dir, shipped, follow
+
+
+def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run, tmp_path, monkeypatch):
+    run = trained_run.checkpointDir
+    # a second run from the shipped weights, its validation figures chosen to be better / worse
+    weights_dir, shipped, follow = ship_then_train_from_the_shipped(trained_run, tmp_path)
     figures = {"relMSE": 0.1, "diffuse": 0.1, "diffuseNoisy": 0.2, "specular": 0.1, "specularNoisy": 0.2,
                "patches": 4}
     ratios = {os.path.abspath(shipped): 0.8, os.path.abspath(os.path.join(follow.checkpointDir,
@@ -104,13 +111,7 @@ def test_a_better_run_started_from_the_shipped_weights_replaces_them(trained_run
 def test_a_lower_ratio_with_ruined_patches_is_not_shipped(trained_run, tmp_path, monkeypatch):
     # the geometric mean falls, the mean relMSE doubles (a few patches' fireflies let through): refused,
     # and the record says why; within the tolerance it ships
-    weights_dir = tmp_path / "weights"
-    weights_dir.mkdir()
-    run = trained_run.checkpointDir
-    ship.ship(run, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))
-    shipped = str(weights_dir / "tiny.weights.h5")
-    follow = tiny_config(tmp_path, checkpointDir=str(tmp_path / "run2"), initWeights=shipped, seed=5)
-    denoiser.train(follow, progress=False)
+    weights_dir, shipped, follow = ship_then_train_from_the_shipped(trained_run, tmp_path)
     candidate = os.path.abspath(os.path.join(follow.checkpointDir, denoiser.WEIGHTS_NAME))
     figures = {"diffuse": 0.1, "diffuseNoisy": 0.2, "specular": 0.1, "specularNoisy": 0.2, "patches": 4}
     values = {os.path.abspath(shipped): {"relMSERatio": 0.196, "relMSE": 6.5},
