@@ -24,6 +24,16 @@ def mis_weight(pdf_a, pdf_b):
     return dr.detach(dr.select(dr.isfinite(w), w, 0))
 
 
+def ignores_lobe_mask(value_diffuse, value_rest, value_all):
+    """Whether a BSDF evaluation ignored BSDFContext.type_mask: its diffuse-only value and its
+    diffuse-free value (Spectrum, per lane) add up to more than the whole value (1% slack for
+    rounding). A BSDF that honours the mask splits its value between the two; `principled`
+    returns the whole value for both (its eval never reads the context). False where the BSDF
+    is 0 in that direction (nothing to split)."""
+    parts, whole = dr.sum(value_diffuse + value_rest), dr.sum(value_all)
+    return (whole > 0) & (parts > 1.01 * whole)
+
+
 class SplitPathIntegrator(mi.SamplingIntegrator):
     """Path tracer (NEE + MIS) writing every format §1 layer per sample.
 
@@ -37,8 +47,11 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
     - its BSDF sample with weight f/p continues the path; the path's later contributions go
       to `diffuse` in the proportion f_d/f per channel (0 for a delta sample), which keeps both
       components unbiased: E[f/p * f_d/f * L] = integral of f_d L.
+    A BSDF that ignores the lobe mask (`principled`, ignores_lobe_mask) counts as having no
+    diffuse lobe: all of its response is specular.
     `specular` = L - diffuse. Albedo is the split vertex's diffuse reflectance (0 for BSDFs
-    without a diffuse lobe, e.g. rough conductors; not scaled by the mirror/glass throughput).
+    without a diffuse lobe, e.g. rough conductors; `principled`'s base colour, though its response
+    is specular: a feature then, dividing nothing; not scaled by the mirror/glass throughput).
     Normal (world-space shading normal) and depth (distance along the camera ray) are those of
     the first hit, 0 where the camera ray leaves the scene.
     """
@@ -64,6 +77,8 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
         ctx = mi.BSDFContext()
         ctx_diffuse = mi.BSDFContext()
         ctx_diffuse.type_mask = mi.BSDFFlags.Diffuse
+        ctx_rest = mi.BSDFContext()      # every lobe but the diffuse ones
+        ctx_rest.type_mask = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)
 
         ray = mi.Ray3f(ray)
         depth = mi.UInt32(0)
@@ -116,15 +131,22 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
 
             # At the split vertex only: the diffuse lobe's share of both estimates.
             value_em_diffuse = bsdf.eval(ctx_diffuse, si, wo, active_em & split_here)
-            L_diffuse[active_em] += weight_em * dr.select(split_here, value_em_diffuse,
-                                                          diffuse_share * value_em)
             # f_d / f per channel for the BSDF sample (f = weight * pdf, as sample() returns
             # f / p); 0 for a delta sample, which is specular.
             split_sample = split_here & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
             value_diffuse = bsdf.eval(ctx_diffuse, si, bs.wo, split_sample)
             value_all = bsdf_weight * bs.pdf
+            # A BSDF whose eval ignores the lobe mask (Mitsuba's `principled`: its diffuse-only
+            # and its diffuse-free evaluations both return the whole BSDF) cannot be split:
+            # all of it is specular. Counted as diffuse, its glossy highlights were divided by
+            # a base colour near 0 (demodulation) into values of 1e4 and more.
+            unsplittable = ignores_lobe_mask(value_em_diffuse, bsdf.eval(ctx_rest, si, wo, active_em & split_here),
+                                             value_em)
+            unsplittable |= ignores_lobe_mask(value_diffuse, bsdf.eval(ctx_rest, si, bs.wo, split_sample), value_all)
+            L_diffuse[active_em] += weight_em * dr.select(split_here, dr.select(unsplittable, 0, value_em_diffuse),
+                                                          diffuse_share * value_em)
             share = dr.clip(dr.select(value_all > 0, value_diffuse / value_all, 0), 0, 1)
-            diffuse_share[split_here] = dr.select(split_sample, share, 0)
+            diffuse_share[split_here] = dr.select(split_sample & ~unsplittable, share, 0)
             split_done |= split_here
 
             # Follow the BSDF sample, with Russian roulette as in `path`.

@@ -30,7 +30,8 @@ from kpcnlib.variance import SPATIAL, single_render_variances
 from renderer import scenes
 from renderer.backend import VARIANT, RenderError, mitsuba, stream_seed
 
-RENDERER_NAME = "kpcn-split-path (Mitsuba {version}, {variant})"
+# 2: `principled` (its eval ignores the lobe mask) is all specular; before, all diffuse (integrator.py).
+RENDERER_NAME = "kpcn-split-path 2 (Mitsuba {version}, {variant})"
 VARIANCE_METHODS = ("passes", "moments")
 AUTO = 0            # --passes=0, the default: AUTO_PASSES passes where spp allows (pass_sizes)
 AUTO_PASSES = 4

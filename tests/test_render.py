@@ -101,6 +101,31 @@ def test_conductor_scene_has_no_diffuse_component(mi):
     assert layers["specular"].mean() > 0
 
 
+@pytest.mark.parametrize("metallic", [0.0, 1.0])
+def test_principled_cannot_be_split_so_all_of_it_is_specular(mi, metallic):
+    # Mitsuba's principled eval ignores the context's lobe mask: its "diffuse" evaluation is the
+    # whole BSDF. Counted as diffuse (as it was), its highlights were divided by the base colour.
+    principled = {"type": "principled", "metallic": metallic, "roughness": 0.3,
+                  "base_color": {"type": "rgb", "value": [0.05, 0.3, 0.6]}}
+    scene, camera = box_scene(mi, {}, walls_bsdf=principled)
+    layers = render.render_layers(scene, camera, 16, 16, spp=8, passes=2, seed=6)
+    walls = layers["albedo"].max(axis=-1) > 0
+    assert walls.mean() > 0.8 and layers["default"][walls].mean() > 0.01
+    assert layers["diffuse"].max() == 0
+    np.testing.assert_allclose(layers["specular"], layers["default"], rtol=1e-6, atol=1e-7)
+    # the albedo stays Mitsuba's diffuse reflectance of it (the base colour): a feature only
+    assert np.all(np.abs(layers["albedo"] - [0.05, 0.3, 0.6]) < 1e-6, axis=-1).mean() > 0.7
+
+
+def test_a_bsdf_that_honours_the_lobe_mask_is_still_split(mi):
+    plastic = {"type": "roughplastic", "alpha": 0.2, "diffuse_reflectance": {"type": "rgb", "value": [0.5] * 3}}
+    scene, camera = box_scene(mi, {}, walls_bsdf=plastic)
+    layers = render.render_layers(scene, camera, 16, 16, spp=8, passes=2, seed=6)
+    walls = layers["albedo"].max(axis=-1) > 0
+    diffuse, specular = layers["diffuse"][walls].mean(), layers["specular"][walls].mean()
+    assert diffuse > 0.01 and specular > 0.01
+
+
 def test_albedo_is_followed_through_a_mirror(mi):
     T = mi.ScalarTransform4f
     scene, camera = box_scene(mi, {"mirror": {"type": "rectangle", "bsdf": {"type": "conductor", "material": "none"},
