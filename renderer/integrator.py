@@ -3,6 +3,8 @@
 Imported by render.mitsuba() after the variant is set (Mitsuba's Python types depend on it).
 """
 
+import os
+
 import drjit as dr
 import mitsuba as mi
 
@@ -34,6 +36,114 @@ def ignores_lobe_mask(value_diffuse, value_rest, value_all):
     return (whole > 0) & (parts > 1.01 * whole)
 
 
+PRINCIPLED_SPLIT_NAME = "kpcn_principled"
+
+
+def schlick_weight(cos_theta):
+    """(1 - cos)^5 with cos clipped to [0, 1]: Schlick's Fresnel weight, as the Disney BRDF uses it."""
+    m = dr.clip(1 - cos_theta, 0, 1)
+    return dr.square(dr.square(m)) * m
+
+
+class SplitPrincipledBSDF(mi.BSDF):
+    """Mitsuba's `principled` BSDF with a diffuse lobe that can be evaluated apart.
+
+    Mitsuba's principled eval ignores BSDFContext.type_mask, so the split integrator could not tell
+    its diffuse lobe from its highlights (renderer 1 counted all of it as diffuse, renderer 2 all of
+    it as specular). This wrapper samples and evaluates exactly as the principled BSDF inside it
+    (the same parameters), and evaluates with a lobe mask as a BSDF should:
+    - Diffuse only: the Disney diffuse lobe (Burley 2012, "Physically Based Shading at Disney",
+      section 5.3: Lambert with a Schlick-weighted retro-reflection, blended towards the
+      Hanrahan-Krueger fake subsurface by `flatness`), weighted by (1 - metallic)(1 - spec_trans)
+      as principled weighs it: f_d = w base_color / pi (f_diff + f_retro) |cos theta_o|
+      (cosine-weighted, as Mitsuba's eval returns it);
+    - every lobe but the diffuse ones: the whole value minus f_d (specular reflection and
+      transmission, clearcoat and sheen);
+    - both: the whole value.
+    The diffuse reflectance (the albedo feature) is w base_color, the lobe's weight: 0 for a metal.
+    The scene loader (load_xml) puts it in place of every `principled` of an XML scene.
+    """
+
+    PARAMETERS = ("base_color", "roughness", "metallic", "spec_trans", "flatness")
+
+    def __init__(self, props):
+        super().__init__(props)
+        inner = mi.Properties(props)
+        inner.set_plugin_name("principled")
+        self.inner = mi.PluginManager.instance().create_object(inner)
+        defaults = {"base_color": 0.5, "roughness": 0.5, "metallic": 0.0, "spec_trans": 0.0, "flatness": 0.0}
+        self.textures = {name: props.get_texture(name, default) if name in props else None
+                         for name, default in defaults.items()}
+        self.defaults = defaults
+        for name in props.keys():   # the inner BSDF read every parameter; this one only some
+            props.mark_queried(name)
+        self.m_flags = self.inner.flags()
+        self.m_components = [self.inner.flags(i) for i in range(self.inner.component_count())]
+
+    def _value(self, name, si, active):
+        texture = self.textures[name]
+        if texture is None:
+            return mi.Float(self.defaults[name])
+        return texture.eval_1(si, active)
+
+    def diffuse_weight(self, si, active):
+        """(1 - metallic)(1 - spec_trans): principled's weight of its diffuse lobe, per lane."""
+        return (1 - self._value("metallic", si, active)) * (1 - self._value("spec_trans", si, active))
+
+    def base_color(self, si, active):
+        texture = self.textures["base_color"]
+        if texture is None:
+            return mi.Color3f(self.defaults["base_color"])
+        return mi.Color3f(texture.eval(si, active))
+
+    def diffuse_lobe(self, si, wo, active):
+        """f_d(wi, wo) |cos theta_o| of the diffuse lobe alone (Color3f), 0 below either side."""
+        cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
+        weight = self.diffuse_weight(si, active)
+        active = active & (cos_i > 0) & (cos_o > 0) & (weight > 0)
+        fi, fo = schlick_weight(cos_i), schlick_weight(cos_o)
+        f_diff = (1 - 0.5 * fi) * (1 - 0.5 * fo)
+        cos_d = dr.dot(dr.normalize(si.wi + wo), wo)
+        rr = 2 * self._value("roughness", si, active) * dr.square(cos_d)
+        lobe = f_diff + rr * (fo + fi + fo * fi * (rr - 1))
+        if self.textures["flatness"] is not None:
+            fss = dr.lerp(1, rr / 2, fo) * dr.lerp(1, rr / 2, fi)
+            subsurface = 1.25 * (fss * (dr.rcp(cos_o + cos_i) - 0.5) + 0.5)
+            lobe = dr.lerp(lobe, subsurface, self._value("flatness", si, active))
+        value = weight * cos_o * dr.inv_pi * lobe * self.base_color(si, active)
+        return dr.select(active, value, 0)
+
+    def eval(self, ctx, si, wo, active=True):
+        whole_ctx = mi.BSDFContext(ctx.mode)
+        diffuse_wanted = (ctx.type_mask & int(mi.BSDFFlags.Diffuse)) != 0
+        rest_wanted = (ctx.type_mask & int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)) != 0
+        if diffuse_wanted and rest_wanted:
+            return self.inner.eval(whole_ctx, si, wo, active)
+        if diffuse_wanted:
+            return self.diffuse_lobe(si, wo, active)
+        if rest_wanted:
+            return dr.maximum(self.inner.eval(whole_ctx, si, wo, active) - self.diffuse_lobe(si, wo, active), 0)
+        return mi.Color3f(0)
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        return self.inner.sample(ctx, si, sample1, sample2, active)
+
+    def pdf(self, ctx, si, wo, active=True):
+        return self.inner.pdf(ctx, si, wo, active)
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        return self.eval(ctx, si, wo, active), self.inner.pdf(ctx, si, wo, active)
+
+    def eval_diffuse_reflectance(self, si, active=True):
+        return self.diffuse_weight(si, active) * self.base_color(si, active)
+
+    def traverse(self, callback):
+        self.inner.traverse(callback)
+
+    def to_string(self):
+        return f"SplitPrincipledBSDF[{self.inner}]"
+
+
 class SplitPathIntegrator(mi.SamplingIntegrator):
     """Path tracer (NEE + MIS) writing every format §1 layer per sample.
 
@@ -47,11 +157,12 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
     - its BSDF sample with weight f/p continues the path; the path's later contributions go
       to `diffuse` in the proportion f_d/f per channel (0 for a delta sample), which keeps both
       components unbiased: E[f/p * f_d/f * L] = integral of f_d L.
-    A BSDF that ignores the lobe mask (`principled`, ignores_lobe_mask) counts as having no
-    diffuse lobe: all of its response is specular.
+    Mitsuba's `principled` ignores the lobe mask: the scene loaders put SplitPrincipledBSDF in its
+    place, which honours it. Any other BSDF that ignores the mask (ignores_lobe_mask) counts as
+    having no diffuse lobe: all of its response is specular.
     `specular` = L - diffuse. Albedo is the split vertex's diffuse reflectance (0 for BSDFs
-    without a diffuse lobe, e.g. rough conductors; `principled`'s base colour, though its response
-    is specular: a feature then, dividing nothing; not scaled by the mirror/glass throughput).
+    without a diffuse lobe, e.g. rough conductors; for a BSDF that ignores the mask Mitsuba's value
+    of it, a feature then, dividing nothing; not scaled by the mirror/glass throughput).
     Normal (world-space shading normal) and depth (distance along the camera ray) are those of
     the first hit, 0 where the camera ray leaves the scene.
     """
@@ -136,10 +247,10 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
             split_sample = split_here & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
             value_diffuse = bsdf.eval(ctx_diffuse, si, bs.wo, split_sample)
             value_all = bsdf_weight * bs.pdf
-            # A BSDF whose eval ignores the lobe mask (Mitsuba's `principled`: its diffuse-only
-            # and its diffuse-free evaluations both return the whole BSDF) cannot be split:
-            # all of it is specular. Counted as diffuse, its glossy highlights were divided by
-            # a base colour near 0 (demodulation) into values of 1e4 and more.
+            # A BSDF whose eval ignores the lobe mask (Mitsuba's `principled` when loaded without
+            # its wrapper: its diffuse-only and its diffuse-free evaluations both return the whole
+            # BSDF) cannot be split: all of it is specular. Counted as diffuse, its glossy
+            # highlights were divided by a base colour near 0 (demodulation) into values of 1e4.
             unsplittable = ignores_lobe_mask(value_em_diffuse, bsdf.eval(ctx_rest, si, wo, active_em & split_here),
                                              value_em)
             unsplittable |= ignores_lobe_mask(value_diffuse, bsdf.eval(ctx_rest, si, bs.wo, split_sample), value_all)
@@ -179,5 +290,41 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
         return L, mi.Bool(True), channels
 
 
+def load_xml_scene(path: str | None = None, text: str | None = None, **parameters):
+    """A Mitsuba 3 XML scene (a file, or its text) as mi.load_file / mi.load_string would load it,
+    with every `principled` BSDF in it replaced by its splittable wrapper (SplitPrincipledBSDF,
+    the same parameters): the scene renders the same beauty and its diffuse lobe is split off."""
+    config = mi.parser.ParserConfig(mi.variant())
+    resolver = mi.file_resolver()
+    search_path = [str(folder) for folder in resolver]
+    if path is not None:   # as mi.load_file: the file's own folder first, for the files it names
+        resolver.prepend(os.path.dirname(os.path.abspath(path)))
+    try:
+        state = (mi.parser.parse_file(config, path, **parameters) if path is not None
+                 else mi.parser.parse_string(config, text, **parameters))
+        for node in state.nodes:
+            if node.props is not None and node.props.plugin_name() == "principled":
+                node.props.set_plugin_name(PRINCIPLED_SPLIT_NAME)
+        mi.parser.transform_all(config, state)
+        return mi.parser.instantiate(config, state)
+    finally:
+        resolver.clear()
+        for folder in search_path:
+            resolver.append(folder)
+
+
+def with_split_principled(scene_dict: dict) -> dict:
+    """A copy of a mi.load_dict scene dict with every `principled` BSDF in it (at any depth)
+    replaced by its splittable wrapper, as load_xml_scene does for XML scenes."""
+    def replace(value):
+        if isinstance(value, dict):
+            value = {key: replace(item) for key, item in value.items()}
+            if value.get("type") == "principled":
+                value["type"] = PRINCIPLED_SPLIT_NAME
+        return value
+    return replace(scene_dict)
+
+
 def register():
     mi.register_integrator(INTEGRATOR_NAME, lambda props: SplitPathIntegrator(props))
+    mi.register_bsdf(PRINCIPLED_SPLIT_NAME, lambda props: SplitPrincipledBSDF(props))

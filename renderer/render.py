@@ -31,7 +31,8 @@ from renderer import scenes
 from renderer.backend import VARIANT, RenderError, mitsuba, stream_seed
 
 # 2: `principled` (its eval ignores the lobe mask) is all specular; before, all diffuse (integrator.py).
-RENDERER_NAME = "kpcn-split-path 2 (Mitsuba {version}, {variant})"
+# 3: `principled` is split: its Disney diffuse lobe is diffuse, the rest specular (SplitPrincipledBSDF).
+RENDERER_NAME = "kpcn-split-path 3 (Mitsuba {version}, {variant})"
 VARIANCE_METHODS = ("passes", "moments")
 AUTO = 0            # --passes=0, the default: AUTO_PASSES passes where spp allows (pass_sizes)
 AUTO_PASSES = 4

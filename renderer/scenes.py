@@ -493,8 +493,9 @@ def _load_xml(path: str):
     mi = mitsuba()
     if not os.path.isfile(path):
         raise RenderError(f"{path}: no such scene file")
+    from renderer import integrator   # after mitsuba(): its classes need the variant
     try:
-        scene = mi.load_file(path)
+        scene = integrator.load_xml_scene(path)   # mi.load_file, with `principled` made splittable
     except Exception as e:
         raise RenderError(f"{path}: Mitsuba cannot load this scene ({str(e).strip().splitlines()[-1]})") from e
     if not scene.sensors():
@@ -537,7 +538,8 @@ def load(name: str, variant: int = 0, assets_dir: str | None = None, scene_path:
     if name in FAMILIES:
         rng = np.random.default_rng(stream_seed("scene", name, variant))
         scene_dict, camera = FAMILIES[name](rng, Assets(assets_dir))
-        scene_dict = {"type": "scene", **scene_dict}
+        from renderer import integrator
+        scene_dict = integrator.with_split_principled({"type": "scene", **scene_dict})
         try:
             scene = mi.load_dict(scene_dict)
         except Exception as e:

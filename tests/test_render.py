@@ -101,11 +101,11 @@ def test_conductor_scene_has_no_diffuse_component(mi):
     assert layers["specular"].mean() > 0
 
 
-@pytest.mark.parametrize("metallic", [0.0, 1.0])
-def test_principled_cannot_be_split_so_all_of_it_is_specular(mi, metallic):
-    # Mitsuba's principled eval ignores the context's lobe mask: its "diffuse" evaluation is the
-    # whole BSDF. Counted as diffuse (as it was), its highlights were divided by the base colour.
-    principled = {"type": "principled", "metallic": metallic, "roughness": 0.3,
+def test_a_bsdf_that_ignores_the_lobe_mask_is_all_specular(mi):
+    # Mitsuba's principled, loaded as itself (not through the scene loaders, which wrap it), ignores
+    # the context's lobe mask: its "diffuse" evaluation is the whole BSDF. Counted as diffuse (as
+    # renderer 1 did), its highlights were divided by the base colour; unsplittable, it is specular.
+    principled = {"type": "principled", "metallic": 0.0, "roughness": 0.3,
                   "base_color": {"type": "rgb", "value": [0.05, 0.3, 0.6]}}
     scene, camera = box_scene(mi, {}, walls_bsdf=principled)
     layers = render.render_layers(scene, camera, 16, 16, spp=8, passes=2, seed=6)
@@ -115,6 +115,124 @@ def test_principled_cannot_be_split_so_all_of_it_is_specular(mi, metallic):
     np.testing.assert_allclose(layers["specular"], layers["default"], rtol=1e-6, atol=1e-7)
     # the albedo stays Mitsuba's diffuse reflectance of it (the base colour): a feature only
     assert np.all(np.abs(layers["albedo"] - [0.05, 0.3, 0.6]) < 1e-6, axis=-1).mean() > 0.7
+
+
+def burley_diffuse(wi, wo, base_color, roughness, flatness=0.0):
+    """Burley 2012 ("Physically Based Shading at Disney", 5.3), in its own form: the diffuse
+    f_d = base/pi (1 + (F_D90 - 1)(1 - cos_l)^5)(1 + (F_D90 - 1)(1 - cos_v)^5), F_D90 = 0.5 + 2 r cos_d^2,
+    blended by `flatness` with the Hanrahan-Krueger-like subsurface term; times cos_o. (N, 3)."""
+    cos_i, cos_o = wi[:, 2:], wo[:, 2:]
+    half = (wi + wo) / np.linalg.norm(wi + wo, axis=1, keepdims=True)
+    cos_d = np.sum(half * wo, axis=1, keepdims=True)
+    fl, fv = (1 - cos_i) ** 5, (1 - cos_o) ** 5
+    fd90 = 0.5 + 2 * roughness * cos_d ** 2
+    diffuse = (1 + (fd90 - 1) * fl) * (1 + (fd90 - 1) * fv)
+    fss90 = roughness * cos_d ** 2
+    fss = (1 + (fss90 - 1) * fl) * (1 + (fss90 - 1) * fv)
+    subsurface = 1.25 * (fss * (1 / (cos_i + cos_o) - 0.5) + 0.5)
+    return np.asarray(base_color) / np.pi * ((1 - flatness) * diffuse + flatness * subsurface) * cos_o
+
+
+@pytest.mark.parametrize("flatness", [None, 0.6])
+def test_split_principled_is_principled_with_its_diffuse_lobe_apart(mi, flatness):
+    import drjit as dr
+    parameters = {"base_color": {"type": "rgb", "value": [0.2, 0.5, 0.8]}, "metallic": 0.3, "spec_trans": 0.2,
+                  "roughness": 0.4, "sheen": 0.5, "clearcoat": 0.5}
+    if flatness is not None:
+        parameters["flatness"] = flatness
+    principled = mi.load_dict({"type": "principled", **parameters})
+    split = mi.load_dict({"type": "kpcn_principled", **parameters})
+    rng = np.random.default_rng(0)
+
+    def upper_hemisphere(n):
+        v = rng.normal(size=(n, 3))
+        v[:, 2] = np.abs(v[:, 2]) + 1e-3
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+    n = 512
+    wi, wo = upper_hemisphere(n), upper_hemisphere(n)
+    wo[-64:, 2] *= -1                                    # some transmission directions too
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi, si.sh_frame, si.n = mi.Vector3f(wi.T), mi.Frame3f(mi.Vector3f(0, 0, 1)), mi.Vector3f(0, 0, 1)
+    directions = mi.Vector3f(wo.T)
+    whole, diffuse_only, rest_only = mi.BSDFContext(), mi.BSDFContext(), mi.BSDFContext()
+    diffuse_only.type_mask = mi.BSDFFlags.Diffuse
+    rest_only.type_mask = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)
+    value = lambda bsdf, ctx: np.array(bsdf.eval(ctx, si, directions), dtype=np.float64).T
+    # sampled and evaluated as principled: the same values, densities and samples
+    np.testing.assert_array_equal(value(split, whole), value(principled, whole))
+    np.testing.assert_array_equal(np.array(split.pdf(whole, si, directions)),
+                                  np.array(principled.pdf(whole, si, directions)))
+    u1, u2 = mi.Float(rng.uniform(size=n)), mi.Point2f(rng.uniform(size=(2, n)))
+    (bs_a, w_a), (bs_b, w_b) = split.sample(whole, si, u1, u2), principled.sample(whole, si, u1, u2)
+    np.testing.assert_array_equal(np.array(bs_a.wo), np.array(bs_b.wo))
+    np.testing.assert_array_equal(np.array(w_a), np.array(w_b))
+    # its diffuse lobe is Burley's, weighted (1 - metallic)(1 - spec_trans); the rest is the remainder
+    weight = (1 - 0.3) * (1 - 0.2)
+    expected = weight * burley_diffuse(wi, wo, [0.2, 0.5, 0.8], 0.4, flatness or 0.0)
+    expected[wo[:, 2] < 0] = 0
+    np.testing.assert_allclose(value(split, diffuse_only), expected, rtol=2e-5, atol=1e-7)
+    rest = value(split, rest_only)
+    assert rest.min() >= 0 and rest.max() > 0
+    np.testing.assert_allclose(value(split, diffuse_only) + rest, value(principled, whole), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.array(split.eval_diffuse_reflectance(si)).T[0], weight * np.array([0.2, 0.5, 0.8]),
+                               rtol=1e-6)
+
+
+def principled_walls_xml(tmp_path, metallic: float) -> str:
+    """The box of box_scene as an XML file: principled walls (inside `twosided`) with a base colour
+    texture next to the file (a relative path), a ceiling light and a camera."""
+    from PIL import Image
+    texture = np.zeros((8, 8, 3), dtype=np.uint8)
+    texture[...] = (40, 120, 200)
+    texture[::2, ::2] = (200, 160, 60)
+    Image.fromarray(texture).save(tmp_path / "checks.png")
+    walls = ""
+    for position, axis, angle in (("0,-1,0", "1,0,0", -90), ("0,1,0", "1,0,0", 90), ("0,0,-1", "0,1,0", 0),
+                                  ("-1,0,0", "0,1,0", 90), ("1,0,0", "0,1,0", -90)):
+        walls += (f'<shape type="rectangle"><transform name="to_world"><rotate value="{axis}" angle="{angle}"/>'
+                  f'<translate value="{position}"/></transform><ref id="walls"/></shape>')
+    text = f"""<scene version="3.0.0">
+    <sensor type="perspective"><float name="fov" value="45"/>
+        <transform name="to_world"><lookat origin="0,0,3.5" target="0,0,0" up="0,1,0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/></film>
+    </sensor>
+    <bsdf type="twosided" id="walls"><bsdf type="principled">
+        <texture type="bitmap" name="base_color"><string name="filename" value="checks.png"/></texture>
+        <float name="roughness" value="0.3"/><float name="metallic" value="{metallic}"/>
+    </bsdf></bsdf>
+    {walls}
+    <shape type="rectangle"><transform name="to_world"><scale value="0.4"/><rotate value="1,0,0" angle="90"/>
+        <translate value="0,0.99,0"/></transform>
+        <emitter type="area"><rgb name="radiance" value="8"/></emitter></shape>
+</scene>"""
+    path = tmp_path / "principled_box.xml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("metallic", [0.0, 1.0])
+def test_principled_of_an_xml_scene_is_split(mi, tmp_path, metallic):
+    path = principled_walls_xml(tmp_path, metallic)
+    scene, camera, _ = scenes.load(path)
+    assert any("SplitPrincipledBSDF" in str(shape.bsdf()) for shape in scene.shapes())   # inside twosided
+    layers = render.render_layers(scene, camera, 16, 16, spp=16, passes=2, seed=6)
+    walls = (layers["depth"][..., 0] > 0) & (layers["default"].max(axis=-1) < 4)   # not the light (8)
+    assert walls.mean() > 0.8 and layers["default"][walls].mean() > 0.01
+    np.testing.assert_allclose(layers["diffuse"] + layers["specular"], layers["default"], rtol=1e-5, atol=1e-6)
+    assert layers["specular"].min() > -1e-5 * layers["default"].max()
+    if metallic == 0:   # a dielectric: mostly diffuse, its highlights specular, the texture the albedo
+        assert layers["diffuse"][walls].mean() > 0.5 * layers["default"][walls].mean()
+        assert layers["specular"][walls].mean() > 0.01 * layers["default"][walls].mean()
+        assert layers["albedo"][walls].max() > 0.5 and layers["albedo"][walls].min() < 0.2
+    else:               # a metal: no diffuse lobe, no albedo
+        assert layers["diffuse"].max() == 0 and layers["albedo"].max() == 0
+    # the wrapper renders principled's beauty: the same scene loaded by Mitsuba itself, same seed
+    plain = mi.load_file(path)
+    sensor = render.make_sensor(mi, camera, 16, 16, 16)
+    integrator = mi.load_dict({"type": "kpcn_split_path"})
+    ours, theirs = (np.array(mi.render(s, sensor=sensor, integrator=integrator, spp=16, seed=9))[..., :3]
+                    for s in (scene, plain))
+    np.testing.assert_allclose(ours, theirs, rtol=1e-6, atol=1e-7)
 
 
 def test_a_bsdf_that_honours_the_lobe_mask_is_still_split(mi):
