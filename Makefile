@@ -169,13 +169,16 @@ records-3: $(STAMP) train-data-3 val-data-3
 TRAIN_FLAGS_3 ?= --numIterations=20000 --fineTuneIterations=0 --specularLearningRate=1e-6 --clipGradientNorm=1 \
 	--exposureNormalizedLoss --validationExposures=-4,0,4 --validationEvery=1000 --checkpointEvery=250 \
 	--summaryEvery=25
+# RUN_3: the run folder (runs/kpcn-random holds the run on renderer-1 data that the shipped weights
+# come from; a run on renderer-3 data starts a folder of its own).
+RUN_3 ?= runs/kpcn-r3
 train-3: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records3 --validationDir=data/val_records3 \
-		--checkpointDir=runs/kpcn-random --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS_3) \
+		--checkpointDir=$(RUN_3) --initWeights=weights/kpcn.weights.h5 $(TRAIN_FLAGS_3) \
 		--maxTrainSeconds=$(TRAIN_SECONDS)
 
 ship-3: $(STAMP)
-	$(PY) -m reports.ship --checkpointDir=runs/kpcn-random --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)" \
+	$(PY) -m reports.ship --checkpointDir=$(RUN_3) --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)" \
 		--validationExposures=-4,0,4
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
