@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments recipe claims export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-dpcn-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments recipe claims export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -180,6 +180,20 @@ train-3: $(STAMP) native
 ship-3: $(STAMP)
 	$(PY) -m reports.ship --checkpointDir=$(RUN_3) --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)" \
 		--validationExposures=-4,0,4
+
+# DPCN on the same data (issue 28 item 2): from its shipped weights (trained on the families' records),
+# both networks at the paper's 1e-5, the same clipping, augmentation and validation; shipped (as
+# weights/dpcn.weights.h5) only when it validates better. It resumes like train-3.
+DPCN_RUN_3 ?= runs/dpcn-r3
+TRAIN_FLAGS_DPCN_3 ?= --model=DPCN --numIterations=20000 --fineTuneIterations=0 --clipGradientNorm=1 \
+	--exposureNormalizedLoss --validationExposures=-4,0,4 --validationEvery=1000 --checkpointEvery=250 \
+	--summaryEvery=25
+train-dpcn-3: $(STAMP) native
+	$(PY) denoiser.py --mode=train --outputDir=data/records3 --validationDir=data/val_records3 \
+		--checkpointDir=$(DPCN_RUN_3) --initWeights=weights/dpcn.weights.h5 $(TRAIN_FLAGS_DPCN_3) \
+		--maxTrainSeconds=$(TRAIN_SECONDS)
+	$(PY) -m reports.ship --checkpointDir=$(DPCN_RUN_3) --validationDir=data/val_records3 --name=dpcn \
+		--note="$(NOTE)" --validationExposures=-4,0,4
 
 # The README's table (4, 16 and 64 spp; noisy, KPCN, DPCN, OIDN), per-scene images, error against time,
 # and the exposure sweep (issue 26: -4 ... +4 stops with --exposure=none, auto as rendered).

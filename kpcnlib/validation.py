@@ -36,7 +36,11 @@ def patch_errors(model, config: Config, batch: dict) -> tuple[dict[str, np.ndarr
     reference = tf.cast(batch["finalGt"], tf.float32) * back
     errors = {"exposure": exposure.numpy()}
     for key, image in (("relMSE", out["final"]), ("relMSENoisy", kpcn.noisy_final(batch, config))):
-        error = metrics.relative_squared_error(tf.cast(image, tf.float32) * back, reference)
+        # in float64, as metrics.relmse: a finite float32 output above 1.8e19 (a DPCN prediction
+        # near the MAX_LOG_SPECULAR clamp) has an infinite float32 square, and one Inf made a
+        # whole validation Inf, which every run then "beat"
+        error = metrics.relative_squared_error(tf.cast(tf.cast(image, tf.float32) * back, tf.float64),
+                                               tf.cast(reference, tf.float64))
         errors[key] = tf.reduce_mean(error, axis=[1, 2, 3]).numpy()
     for name, key, scale in (("diffuse", "diff", back), ("specular", "spec", 1.0)):   # specular: log colour
         target = tf.cast(batch[f"{key}Gt"], tf.float32)

@@ -651,6 +651,20 @@ def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_nump
         values["relMSERatio"] * 10 ** (1 / len(expected)), rel=1e-6)
 
 
+def test_validation_of_a_huge_finite_output_is_finite(records):
+    # A DPCN whose specular network predicts log colour 80 everywhere outputs exp(80) = 5.5e34: finite
+    # in float32 (below the MAX_LOG_SPECULAR clamp), but its square is not. The relMSE is taken in
+    # float64, so the validation is a huge finite number, not Inf (which every run would "beat").
+    config = records.replace(model="DPCN")
+    trainer = denoiser.Trainer(config)
+    last = trainer.model.specularNetwork.layers[-1]
+    kernel, bias = last.get_weights()
+    last.set_weights([np.zeros_like(kernel), np.full_like(bias, 80.0)])
+    values = validate(trainer.model, config, U.InputExr(records.outputDir, config, training=False)[0], per_patch=True)
+    assert np.all(np.isfinite(values["perPatch"]["relMSE"])) and values["relMSE"] > 1e60
+    assert np.isfinite(values["relMSERatio"]) and values["relMSERatio"] > 1e60
+
+
 def test_validation_at_several_exposures_scores_each_after_scaling_back(records):
     # --validationExposures: every patch once per stop; the noisy image of a patch seen s times
     # brighter, divided by s, is the rendered one (so its relMSE is the same at every stop), while
