@@ -181,16 +181,18 @@ ship-3: $(STAMP)
 	$(PY) -m reports.ship --checkpointDir=$(RUN_3) --validationDir=data/val_records3 --name=kpcn --note="$(NOTE)" \
 		--validationExposures=-4,0,4
 
-# DPCN on the same data (issue 28 item 2): from its shipped weights (trained on the families' records),
-# both networks at the paper's 1e-5, the same clipping, augmentation and validation; shipped (as
-# weights/dpcn.weights.h5) only when it validates better. It resumes like train-3.
+# DPCN on the same data (issue 28 item 2): from scratch, as the paper trains it (its shipped weights,
+# trained 0.35 h on the families' records, output values near float32's largest on these frames, so a
+# run from them stops at once on an infinite final loss), both networks at the paper's 1e-5, the same
+# clipping, augmentation and validation; shipped (as weights/dpcn.weights.h5) only when it validates
+# better. It resumes like train-3.
 DPCN_RUN_3 ?= runs/dpcn-r3
 TRAIN_FLAGS_DPCN_3 ?= --model=DPCN --numIterations=20000 --fineTuneIterations=0 --clipGradientNorm=1 \
 	--exposureNormalizedLoss --validationExposures=-4,0,4 --validationEvery=1000 --checkpointEvery=250 \
 	--summaryEvery=25
 train-dpcn-3: $(STAMP) native
 	$(PY) denoiser.py --mode=train --outputDir=data/records3 --validationDir=data/val_records3 \
-		--checkpointDir=$(DPCN_RUN_3) --initWeights=weights/dpcn.weights.h5 $(TRAIN_FLAGS_DPCN_3) \
+		--checkpointDir=$(DPCN_RUN_3) $(TRAIN_FLAGS_DPCN_3) \
 		--maxTrainSeconds=$(TRAIN_SECONDS)
 	$(PY) -m reports.ship --checkpointDir=$(DPCN_RUN_3) --validationDir=data/val_records3 --name=dpcn \
 		--note="$(NOTE)" --validationExposures=-4,0,4

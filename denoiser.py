@@ -329,7 +329,12 @@ class Trainer:
         else:
             times.wait += t1 - t0
         times.compute += t2 - t1
-        if not all(math.isfinite(x) for x in losses):
+        # What the step optimises must be finite: in phase 1 the two components' losses (the final
+        # image's is only reported there: an untrained DPCN's exp(log colour) of 1e38 has an infinite
+        # float32 squared error, and stopping on it would keep a DPCN from ever being trained), in
+        # phase 2 the final one; and both gradient norms.
+        optimised = (losses[0], losses[1]) if step < config.numIterations else (losses[2],)
+        if not all(math.isfinite(x) for x in optimised + tuple(losses[3:])):
             raise TrainingError(
                 f"non-finite loss or gradient at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
                 f"{losses[2]}; gradient norms {losses[3]}, {losses[4]}); stopped without saving, the last good "

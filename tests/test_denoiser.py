@@ -702,6 +702,19 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     assert trainer.manager.latest_checkpoint == good
 
 
+def test_an_infinite_final_loss_stops_only_the_phase_that_optimises_it(records):
+    # Phase 1 optimises the two components' losses; the final image's is only reported there (an
+    # untrained DPCN's output overflows its float32 square). Phase 2 optimises it: there it stops.
+    config = records.replace(numIterations=2, fineTuneIterations=2)
+    trainer = denoiser.Trainer(config)
+    dataset, _ = U.InputExr(records.outputDir, config)
+    poisoned = dataset.map(lambda b: {**b, "finalGt": b["finalGt"] * np.float32(np.inf)})
+    summary = trainer.train(poisoned, progress=False, stop_after_steps=2)
+    assert summary["steps"] == 2 and not np.isfinite(summary["losses"][2])
+    with pytest.raises(errors.TrainingError, match=r"non-finite loss or gradient at step 2 "):
+        trainer.train(poisoned, progress=False)
+
+
 def test_run_folder_of_another_architecture_is_refused(records):
     denoiser.prepare_run_folder(records)
     with pytest.raises(errors.TrainingError, match="--numKernels=8 vs 16"):
