@@ -538,7 +538,7 @@ def load(name: str, variant: int = 0, assets_dir: str | None = None, scene_path:
     if name in FAMILIES:
         rng = np.random.default_rng(stream_seed("scene", name, variant))
         scene_dict, camera = FAMILIES[name](rng, Assets(assets_dir))
-        from renderer import integrator
+        from renderer import integrator   # after mitsuba(): its classes need the variant
         scene_dict = integrator.with_split_principled({"type": "scene", **scene_dict})
         try:
             scene = mi.load_dict(scene_dict)
