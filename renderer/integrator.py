@@ -61,10 +61,9 @@ class SplitPrincipledBSDF(mi.BSDF):
       transmission, clearcoat and sheen);
     - both: the whole value.
     The diffuse reflectance (the albedo feature) is w base_color, the lobe's weight: 0 for a metal.
-    The scene loader (load_xml) puts it in place of every `principled` of an XML scene.
+    The scene loaders put it in place of every `principled`: load_xml_scene for XML scenes,
+    with_split_principled for mi.load_dict ones.
     """
-
-    PARAMETERS = ("base_color", "roughness", "metallic", "spec_trans", "flatness")
 
     def __init__(self, props):
         super().__init__(props)
