@@ -178,6 +178,17 @@ def test_split_principled_is_principled_with_its_diffuse_lobe_apart(mi, flatness
                                rtol=1e-6)
 
 
+def test_a_scene_dict_gets_the_split_principled_at_any_depth(mi):
+    from renderer import integrator
+    scene = {"type": "scene", "a": {"type": "sphere", "bsdf": {"type": "twosided", "inner": {"type": "principled",
+                                                                                           "metallic": 0.5}}},
+             "b": {"type": "cube", "bsdf": {"type": "roughplastic"}}}
+    split = integrator.with_split_principled(scene)
+    assert split["a"]["bsdf"]["inner"] == {"type": integrator.PRINCIPLED_SPLIT_NAME, "metallic": 0.5}
+    assert split["b"] == scene["b"] and scene["a"]["bsdf"]["inner"]["type"] == "principled"   # a copy
+    assert any("SplitPrincipledBSDF" in str(shape.bsdf()) for shape in mi.load_dict(split).shapes())
+
+
 def principled_walls_xml(tmp_path, metallic: float) -> str:
     """The box of box_scene as an XML file: principled walls (inside `twosided`) with a base colour
     texture next to the file (a relative path), a ceiling light and a camera."""
