@@ -236,10 +236,12 @@ heldout-data: $(STAMP) llvm
 	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=$(HELDOUT_XML) --variants=1 --firstVariant=0
 
 # References the table measured above 5e-4 at their first count, given the samples 1/N says they
-# need (renderer refine adds them to the ones there; measured at 128x128). narrow_opening (0.016 at
-# 16,384) and random_1000 (0.15 at 4,096: fireflies) would need 32x and more: not refined.
+# need (renderer refine adds them to the ones there; measured at 128x128). narrow_opening: 0.016 at
+# 16,384, 0.0040 at 65,536 (1/N holds), so 655,360 for 0.0004 (some 2 h on the 2-core CPU; refine
+# resumes only between targets, so give it in steps when time is short). random_1000 (0.15 at
+# 4,096: fireflies) would need ~300x: not refined, left out of the table's converged summary.
 HELDOUT_REFINE := random_1003=8192,random_1004=8192,random_1006=16384,random_1007=16384,hallway_0000=32768,\
-	glass_over_light_0000=32768
+	glass_over_light_0000=32768,narrow_opening_0000=655360
 heldout-refine: $(STAMP) llvm heldout-data
 	$(PY) -m renderer refine --outputDir=data/heldout --references=$(subst $(space),,$(HELDOUT_REFINE))
 
