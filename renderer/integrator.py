@@ -37,6 +37,7 @@ def ignores_lobe_mask(value_diffuse, value_rest, value_all):
 
 
 PRINCIPLED_SPLIT_NAME = "kpcn_principled"
+ALL_BUT_DIFFUSE = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)   # a lobe mask: every lobe but the diffuse ones
 
 
 def schlick_weight(cos_theta):
@@ -70,30 +71,25 @@ class SplitPrincipledBSDF(mi.BSDF):
         inner = mi.Properties(props)
         inner.set_plugin_name("principled")
         self.inner = mi.PluginManager.instance().create_object(inner)
-        defaults = {"base_color": 0.5, "roughness": 0.5, "metallic": 0.0, "spec_trans": 0.0, "flatness": 0.0}
-        self.textures = {name: props.get_texture(name, default) if name in props else None
-                         for name, default in defaults.items()}
-        self.defaults = defaults
+        # principled's defaults; a constant texture where the scene gives none
+        self.textures = {name: props.get_texture(name, default) for name, default in
+                         (("base_color", 0.5), ("roughness", 0.5), ("metallic", 0.0), ("spec_trans", 0.0),
+                          ("flatness", 0.0))}
+        self.has_flatness = "flatness" in props   # as principled: the subsurface blend only when given
         for name in props.keys():   # the inner BSDF read every parameter; this one only some
             props.mark_queried(name)
         self.m_flags = self.inner.flags()
         self.m_components = [self.inner.flags(i) for i in range(self.inner.component_count())]
 
     def _value(self, name, si, active):
-        texture = self.textures[name]
-        if texture is None:
-            return mi.Float(self.defaults[name])
-        return texture.eval_1(si, active)
+        return self.textures[name].eval_1(si, active)
 
     def diffuse_weight(self, si, active):
         """(1 - metallic)(1 - spec_trans): principled's weight of its diffuse lobe, per lane."""
         return (1 - self._value("metallic", si, active)) * (1 - self._value("spec_trans", si, active))
 
     def base_color(self, si, active):
-        texture = self.textures["base_color"]
-        if texture is None:
-            return mi.Color3f(self.defaults["base_color"])
-        return mi.Color3f(texture.eval(si, active))
+        return mi.Color3f(self.textures["base_color"].eval(si, active))
 
     def diffuse_lobe(self, si, wo, active):
         """f_d(wi, wo) |cos theta_o| of the diffuse lobe alone (Color3f), 0 below either side."""
@@ -105,7 +101,7 @@ class SplitPrincipledBSDF(mi.BSDF):
         cos_d = dr.dot(dr.normalize(si.wi + wo), wo)
         rr = 2 * self._value("roughness", si, active) * dr.square(cos_d)
         lobe = f_diff + rr * (fo + fi + fo * fi * (rr - 1))
-        if self.textures["flatness"] is not None:
+        if self.has_flatness:
             fss = dr.lerp(1, rr / 2, fo) * dr.lerp(1, rr / 2, fi)
             subsurface = 1.25 * (fss * (dr.rcp(cos_o + cos_i) - 0.5) + 0.5)
             lobe = dr.lerp(lobe, subsurface, self._value("flatness", si, active))
@@ -115,7 +111,7 @@ class SplitPrincipledBSDF(mi.BSDF):
     def eval(self, ctx, si, wo, active=True):
         whole_ctx = mi.BSDFContext(ctx.mode)
         diffuse_wanted = (ctx.type_mask & int(mi.BSDFFlags.Diffuse)) != 0
-        rest_wanted = (ctx.type_mask & int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)) != 0
+        rest_wanted = (ctx.type_mask & ALL_BUT_DIFFUSE) != 0
         if diffuse_wanted and rest_wanted:
             return self.inner.eval(whole_ctx, si, wo, active)
         if diffuse_wanted:
@@ -188,7 +184,7 @@ class SplitPathIntegrator(mi.SamplingIntegrator):
         ctx_diffuse = mi.BSDFContext()
         ctx_diffuse.type_mask = mi.BSDFFlags.Diffuse
         ctx_rest = mi.BSDFContext()      # every lobe but the diffuse ones
-        ctx_rest.type_mask = int(mi.BSDFFlags.All) & ~int(mi.BSDFFlags.Diffuse)
+        ctx_rest.type_mask = ALL_BUT_DIFFUSE
 
         ray = mi.Ray3f(ray)
         depth = mi.UInt32(0)
