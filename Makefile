@@ -279,8 +279,9 @@ experiments: $(STAMP) native records
 # follow from each configuration's step time, measured once), and issue 30's claims at the paper's
 # batch of 5 and 3,000 steps. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
 RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
-	--validationDir=data/val_records3 --seeds=0,1
-RECIPE_CONFIGS := base,batch-16,batch-32,cosine,clip-1e-4,no-augmentation,patch-97
+	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10
+# in the order they run (each configuration's seeds together): the levers most likely to matter first
+RECIPE_CONFIGS := base,batch-16,cosine,clip-1e-4,patch-97,no-augmentation,batch-32
 RECIPE_SECONDS ?= 3600
 recipe: $(STAMP) native records-3
 	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --secondsPerConfig=$(RECIPE_SECONDS) \

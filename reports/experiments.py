@@ -110,6 +110,10 @@ COMMAND = Command("python -m reports.experiments", __doc__)
 COMMAND.flag("list", "configs", DEFAULT_CONFIGS, f"Configurations to train, of: {', '.join(CONFIGURATIONS)}.")
 COMMAND.flag("integer", "steps", 1000, "Steps (batches of trainBatchSize patches) per configuration.", lower_bound=1)
 COMMAND.flag("integer", "validationEvery", 100, "Validate every this many steps.", lower_bound=1)
+COMMAND.flag("integer", "validationsPerRun", 0, "Validate this many times a run, evenly over its steps, instead "
+             "of every --validationEvery steps (0: --validationEvery). With --secondsPerConfig the runs' steps "
+             "differ, so each still gets as many validation points (and a validation pass costs as much "
+             "in every configuration).", lower_bound=0)
 COMMAND.flag("integer", "secondsPerConfig", 0, "Budget of each run in training seconds instead of --steps (0: "
              "--steps); its steps are fixed at the first call (budget.json).", lower_bound=0)
 COMMAND.flag("list", "seeds", ["0"], "Seeds: each configuration trained once per seed (run <name>@<seed>).")
@@ -179,10 +183,20 @@ def configuration(run: str, command, steps: int | None = None) -> Config:
         raise KpcnError(f"--configs: unknown configuration '{name}' (known: {', '.join(CONFIGURATIONS)})")
     overrides = base_overrides(command.base) | CONFIGURATIONS[name][1] | ({} if seed is None else {"seed": seed})
     records, validation = record_dirs(name, command)
-    return Config.defaults(**overrides, numIterations=steps or command.steps, fineTuneIterations=0,
-                           validationEvery=command.validationEvery, summaryEvery=min(25, command.validationEvery),
-                           checkpointEvery=command.validationEvery, outputDir=records, validationDir=validation,
+    steps = steps or command.steps
+    every = validation_every(steps, command)
+    return Config.defaults(**overrides, numIterations=steps, fineTuneIterations=0,
+                           validationEvery=every, summaryEvery=min(25, every),
+                           checkpointEvery=every, outputDir=records, validationDir=validation,
                            checkpointDir=run_dir(run, command))
+
+
+def validation_every(steps: int, command) -> int:
+    """Steps between validations (and checkpoints) of a run of `steps` steps: --validationEvery, or
+    with --validationsPerRun=n every ceil(steps / n), so the last validation falls on the last step."""
+    if not command.validationsPerRun:
+        return command.validationEvery
+    return max(1, -(-steps // command.validationsPerRun))
 
 
 def base_overrides(pairs: list[str]) -> dict:
@@ -473,6 +487,12 @@ def replicate_lines(runs: dict[str, list[dict]]) -> list[str]:
     return lines + [""] if found else []
 
 
+def validation_schedule(command) -> str:
+    if command.validationsPerRun:
+        return f"{command.validationsPerRun} validations a run, evenly over its steps"
+    return f"every {command.validationEvery} steps"
+
+
 def results_table(rows: list[dict], names: list[str], command) -> str:
     runs = {name: [r for r in rows if r["config"] == name] for name in names}
     last_steps = {name: max(r["step"] for r in mine) for name, mine in runs.items() if mine}
@@ -481,8 +501,8 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
              f"Phase 1 only, batches of {Config.defaults().trainBatchSize} patches, the same seeds and validation "
              "patches for every configuration (`python -m reports.experiments`; CPU below). Validation L1 of each "
              "network in its own space (the noisy input's in brackets: what an identity kernel scores) and relMSE "
-             f"of the final image, each the median of the last {SMOOTHING} validations (every "
-             f"{command.validationEvery} steps) up to the step shown. The relMSE of one validation pass is "
+             f"of the final image, each the median of the last {SMOOTHING} validations ({validation_schedule(command)}) "
+             "up to the step shown. The relMSE of one validation pass is "
              "dominated by a few dark, noisy pixels and can change tenfold from one pass to the next (see "
              "runs.csv), so the network L1s decide; relMSE differences under a factor of two are not findings.", ""]
     for title, at_step in ((f"At {common} steps (every configuration)", lambda name: common),

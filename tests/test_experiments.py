@@ -161,3 +161,14 @@ def parsed(data):
     command.parse(["experiments", f"--base={','.join(TINY_BASE)}", f"--recordsDir={data}/records",
                    f"--validationDir={data}/val", f"--runsDir={data}/runs", "--steps=4"])
     return command
+
+
+def test_validations_per_run_spread_evenly_over_runs_of_different_lengths(data, monkeypatch):
+    """--validationsPerRun=2 with a seconds budget: a 4-step run validates at steps 2 and 4, a 2-step
+    run (a batch twice as slow) at 1 and 2, so each configuration's curve has as many points."""
+    monkeypatch.setattr(experiments, "seconds_per_step", lambda config: 0.25 if config.trainBatchSize == 2 else 0.5)
+    assert run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1", "--validationsPerRun=2") == 0
+    rows = list(csv.DictReader(open(data / "report" / "runs.csv")))
+    steps = {name: sorted({int(r["step"]) for r in rows if r["config"] == name}) for name in ("base", "batch-16")}
+    assert steps == {"base": [2, 4], "batch-16": [1, 2]}, steps
+    assert "2 validations a run" in open(data / "report" / "results.md").read()
