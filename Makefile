@@ -139,7 +139,7 @@ train-dpcn: $(STAMP) native
 # frames keep a variant at about a minute on the 2-core CPU, so the 400 variants are some 7 h
 # (resumable: the same command renders what is missing; run it over several sessions, or shard it
 # with --shard/--numShards). Random variants 0-399 train, 900-923 validate (the frames that decide
-# shipping), 1000-1007 are the held-out set's: none is another's. Each 128^2 frame gives
+# shipping), 1001-1008 are the held-out set's: none is another's. Each 128^2 frame gives
 # RANDOM_PATCHES patches of 65^2: the most that keep each pixel in at most MAX_PATCH_OVERLAP = 4 patches
 # on average (utilities.patch_count, format §6: 4 x 128^2 / 65^2 = 15; 97^2 patches get 6).
 RANDOM_SPP := 1,2,4,8,16,32,64
@@ -209,7 +209,7 @@ results: $(STAMP) llvm native test-data-2
 # --- The held-out set (issue 27 item 4, issue 30 item 2), rendered once with what every method needs:
 # the half buffers NFOR filters against each other (--passes=0: 2 spp in two passes, 4, 16 and 64 in
 # four, two a half; 1 spp one render, no halves), at HELDOUT_SPP. Scenes training never sees:
-# random variants 1000-1007 (training and validation take variants below 1000 of --sceneSeed=0, so
+# random variants 1001-1008 (training and validation take variants below 1000 of --sceneSeed=0, so
 # none of theirs is one of these), the gallery family (3 variants) and the hand-written scenes of
 # renderer/xml_scenes (from no family). Reference counts: 4096 (docs/convergence.json's largest for
 # a family, the random ones unmeasured), more where data/test2's 256x256 references measured above
@@ -231,16 +231,17 @@ REFERENCE_SPP_HELDOUT := $(subst $(space),$(comma),4096 gallery=16384 hallway=16
 HELDOUT_FLAGS := --outputDir=data/heldout --spp=$(HELDOUT_SPP) --passes=0 --halfBuffers \
 	--referenceSpp=$(REFERENCE_SPP_HELDOUT) --width=$(HELDOUT_WIDTH) --height=$(HELDOUT_HEIGHT)
 heldout-data: $(STAMP) llvm
-	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=random --variants=8 --firstVariant=1000
+	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=random --variants=8 --firstVariant=1001
 	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=gallery --variants=3 --firstVariant=0
 	$(PY) -m renderer dataset $(HELDOUT_FLAGS) --families=$(HELDOUT_XML) --variants=1 --firstVariant=0
 
 # References the table measured above 5e-4 at their first count, given the samples 1/N says they
 # need (renderer refine adds them to the ones there; measured at 128x128). narrow_opening: 0.016 at
 # 16,384, 0.0040 at 65,536 (1/N holds), so 655,360 for 0.0004 (some 2 h on the 2-core CPU; refine
-# resumes only between targets, so give it in steps when time is short). random_1000 (0.15 at
-# 4,096: fireflies) would need ~300x: not refined, left out of the table's converged summary.
-HELDOUT_REFINE := random_1003=8192,random_1004=8192,random_1006=16384,random_1007=16384,hallway_0000=32768,\
+# resumes only between targets, so give it in steps when time is short). The random variants are
+# 1001-1008: random_1000's reference (0.15 at 4,096 spp, caustic fireflies) would need ~300x, some
+# 6 h of this CPU, so that variant was replaced by the next one (issue 27: every reference <= 5e-4).
+HELDOUT_REFINE := random_1003=8192,random_1004=8192,random_1006=16384,random_1007=16384,random_1008=8192,hallway_0000=32768,\
 	glass_over_light_0000=32768,narrow_opening_0000=655360
 heldout-refine: $(STAMP) llvm heldout-data
 	$(PY) -m renderer refine --outputDir=data/heldout --references=$(subst $(space),,$(HELDOUT_REFINE))
