@@ -9,9 +9,11 @@ trained with phase 1 of the schedule only (each network on its own loss) for the
 steps, from the same seeds, on records of the same frames, and validated on the same patches every
 `validationEvery` steps. With --secondsPerConfig the budget is wall-clock time instead (issue 28:
 a batch of 16 costs more per step than one of 5): each run's steps are its seconds over its
-seconds per step, measured once on a few steps of a throw-away copy and kept in the run's
-budget.json (so a resumed run, on any CPU, keeps its steps, and a learning-rate schedule its
-horizon). --seeds trains each configuration once per seed (weight initialisation and batch order;
+configuration's seconds per step, measured on a few steps of a throw-away copy, every
+configuration's at the first call before any run trains (the machine in one state for all), and
+kept in budget.json (so a resumed run, on any CPU, keeps its steps, and a learning-rate schedule its
+horizon; the seeds of a configuration share its steps). `validationsPerRun` spreads a run's
+validations evenly over its steps instead of every `validationEvery`. --seeds trains each configuration once per seed (weight initialisation and batch order;
 the records are the same): run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the
 others, and results.md gives each configuration's mean and the spread of its seeds, the noise
 floor of every difference. A configuration that changes how records are made (the specular variance
@@ -290,20 +292,36 @@ def seconds_per_step(config: Config) -> float:
 
 def budget_steps(run: str, config: Config, command) -> int:
     """The steps of a run: --steps, or with --secondsPerConfig its seconds over the seconds per step
-    measured at the run's first call (budget.json keeps the measurement; a new --secondsPerConfig
-    rescales the same measurement)."""
+    of its configuration, measured once (budget.json in the folder of the configuration's first seed,
+    copied to each other seed's: the seeds of a configuration train the same steps, so their spread
+    is the seeds' alone; a new --secondsPerConfig rescales the same measurement)."""
     if not command.secondsPerConfig:
         return command.steps
-    path = os.path.join(config.checkpointDir, "budget.json")
+    first_seed = run_dir(split_run(run)[0], command)
+    path = os.path.join(first_seed, "budget.json")
     if os.path.exists(path):
         measured = json.load(open(path))
-    else:   # run() has made the configuration's records
+    else:   # the configuration's records are made (ensure_records)
         measured = {"secondsPerStep": seconds_per_step(config), "cpu": cpu_description()}
     measured |= {"secondsPerConfig": command.secondsPerConfig,
                  "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
-    make_folder(config.checkpointDir)
-    write_text_atomic(path, json.dumps(measured, indent=2) + "\n")
+    for folder in dict.fromkeys((first_seed, config.checkpointDir)):
+        make_folder(folder)
+        write_text_atomic(os.path.join(folder, "budget.json"), json.dumps(measured, indent=2) + "\n")
     return measured["steps"]
+
+
+def measure_budgets(names: list[str], command) -> None:
+    """With --secondsPerConfig, every configuration's step time measured before any run trains, so
+    all are measured on the machine in the same state (a later first call could share the CPU with
+    other work and get fewer steps). Makes the records of configurations that need their own."""
+    if not command.secondsPerConfig:
+        return
+    for name in names:
+        config = configuration(name, command)
+        if config.outputDir != command.recordsDir:
+            ensure_records(split_run(name)[0], config, command)
+        budget_steps(name, config, command)
 
 
 def run(name: str, command, seconds_left: float | None) -> bool:
@@ -314,7 +332,7 @@ def run(name: str, command, seconds_left: float | None) -> bool:
     if done.get("complete") and not command.secondsPerConfig and done.get("steps", 0) >= command.steps:
         return True   # complete for this budget; a larger --steps continues the run from its last checkpoint
     if config.outputDir != command.recordsDir:
-        ensure_records(name, config, command)
+        ensure_records(split_run(name)[0], config, command)
     config = configuration(name, command, budget_steps(name, config, command))
     if done.get("complete") and done.get("steps", 0) >= config.numIterations:
         return True
@@ -650,6 +668,7 @@ def main(command: Command, arguments: list[str]) -> int:
         configuration(name, command)   # unknown names fail before anything runs
     if not command.reportOnly:
         start = time.monotonic()
+        measure_budgets(names, command)
         for name in names:
             left = None if not command.maxSeconds else command.maxSeconds - (time.monotonic() - start)
             if left is not None and left <= 0:

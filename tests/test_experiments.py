@@ -172,3 +172,23 @@ def test_validations_per_run_spread_evenly_over_runs_of_different_lengths(data, 
     steps = {name: sorted({int(r["step"]) for r in rows if r["config"] == name}) for name in ("base", "batch-16")}
     assert steps == {"base": [2, 4], "batch-16": [1, 2]}, steps
     assert "2 validations a run" in open(data / "report" / "results.md").read()
+
+
+def test_a_seconds_budget_is_measured_once_per_configuration_before_any_run_trains(data, monkeypatch):
+    """--secondsPerConfig with --seeds=0,1: each configuration's step time measured once, all before
+    the first run trains; both seeds of a configuration get its steps (budget.json in each folder)."""
+    events = []
+
+    def measured(config):
+        events.append(("measure", config.trainBatchSize))
+        return 0.25 if config.trainBatchSize == 2 else 0.5
+
+    train = denoiser.train
+    monkeypatch.setattr(experiments, "seconds_per_step", measured)
+    monkeypatch.setattr(denoiser, "train", lambda config: events.append(("train", config.checkpointDir)) or train(config))
+    assert run_experiments(data, "--configs=base,batch-16", "--seeds=0,1", "--secondsPerConfig=1") == 0
+    assert [e[0] for e in events] == ["measure", "measure"] + ["train"] * 4, events
+    steps = {run: json.load(open(data / "runs" / run / "budget.json"))["steps"]
+             for run in ("base", "base-seed1", "batch-16", "batch-16-seed1")}
+    assert steps == {"base": 4, "base-seed1": 4, "batch-16": 2, "batch-16-seed1": 2}, steps
+    assert json.load(open(data / "runs" / "batch-16-seed1" / "training.json"))["steps"] == 2
