@@ -216,9 +216,10 @@ results: $(STAMP) llvm native test-data-2
 # 5e-4 (gallery_0001 0.0019 at 4096, hallway 0.0035 and tabletop 0.0010 at 2048) and for the lights
 # seen through glass or a narrow opening (guesses): check the table's "reference's own relMSE"
 # column (its summary names every reference above 5e-4) and render those again with more.
-# 128x128, the size docs/heldout/ and docs/heldout_exposure/ were made at (38 min to render and refine
-# on the 2-core CPU); HELDOUT_WIDTH / HELDOUT_HEIGHT change it (256x256 costs 4x; a dataset folder
-# refuses renders of another size, so move data/heldout aside first).
+# 128x128, the size docs/heldout/ and docs/heldout_exposure/ were made at (on the 2-core CPU 38 min
+# to render and refine all but narrow_opening, whose reference takes 2 h more); HELDOUT_WIDTH /
+# HELDOUT_HEIGHT change it (256x256 costs 4x; a dataset folder refuses renders of another size, so
+# move data/heldout aside first).
 HELDOUT_WIDTH ?= 128
 HELDOUT_HEIGHT ?= 128
 HELDOUT_SPP := 1,2,4,16,64
