@@ -280,8 +280,10 @@ experiments: $(STAMP) native records
 # issue 28's recipe, its levers at equal wall-clock time (RECIPE_SECONDS of training a run; the steps
 # follow from each configuration's step time, measured once), and issue 30's claims at the paper's
 # batch of 5 and 3,000 steps. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
+# A configuration that changes the records (kernel size, decomposition, patch size) makes its own
+# set from data/train3 when it trains, ~12 GB (27 GB at 97x97), deleted once its seeds are done.
 RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
-	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10
+	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10 --dropRecords
 # in the order they run (each configuration's seeds together): the levers most likely to matter first
 RECIPE_CONFIGS := base,batch-16,cosine,clip-1e-4,patch-97,no-augmentation,batch-32
 RECIPE_SECONDS ?= 3600

@@ -130,6 +130,8 @@ COMMAND.flag("string", "output", "docs/experiments", "Folder of runs.csv, curves
 COMMAND.flag("list", "base", [], "Overrides of the base for every configuration, as flag=value pairs "
              "(e.g. numKernels=50 to screen with a narrower network on a CPU without AMX).")
 COMMAND.flag("boolean", "reportOnly", False, "Only write the report from the runs so far.")
+COMMAND.flag("boolean", "dropRecords", False, "Delete a configuration's own training records once all its "
+             "runs are complete (a record set of the random scenes is ~12 GB; its validation records stay).")
 COMMAND.flag("string", "backgroundOf", "base", "Configuration whose weights the noise-free background check "
              "runs (results.md); empty: no check.")
 COMMAND.flag("boolean", "finalWeights", True, "Also evaluate every configuration's final weights on each "
@@ -257,14 +259,18 @@ def patches_per_frame(records_dir: str, config: Config, fallback: int) -> int:
     return fallback if samples is None else int(samples)
 
 
-def ensure_records(name: str, config: Config, command) -> None:
-    """Make the record sets of a configuration that needs its own (resumable, like --mode=data)."""
-    train_dir = command.trainDir
-    if name in SCENE_SHARES:
-        train_dir = scene_subset(command.trainDir, SCENE_SHARES[name], f"{command.trainDir}-{name}")
+def ensure_records(name: str, config: Config, command, train_dir: str | None = None,
+                   validation: bool = True) -> None:
+    """Make the record sets of a configuration that needs its own (resumable, like --mode=data):
+    its training records from `train_dir` (default --trainDir, or its share of the scenes) and,
+    with `validation`, its validation records where they are not the base's."""
+    if train_dir is None:
+        train_dir = command.trainDir
+        if name in SCENE_SHARES:
+            train_dir = scene_subset(command.trainDir, SCENE_SHARES[name], f"{command.trainDir}-{name}")
     # as many patches a frame as the base's record sets hold, so a configuration sees as much data
     sets = [(config.outputDir, train_dir, patches_per_frame(command.recordsDir, config, config.numPatchSamples))]
-    if config.validationDir != command.validationDir:
+    if validation and config.validationDir != command.validationDir:
         sets.append((config.validationDir, command.testDir, patches_per_frame(command.validationDir, config, 4)))
     # the records of every seed are the base seed's: seeds differ in initialisation and batch order only
     seed = base_overrides(command.base).get("seed", Config.defaults().seed)
@@ -272,7 +278,24 @@ def ensure_records(name: str, config: Config, command) -> None:
         data = config.replace(outputDir=folder, inputDir=os.path.join(source, "input"),
                               gtDir=os.path.join(source, "gt"), numPatchSamples=samples, seed=seed)
         # resumable and quick when complete: only frames not yet in a shard are read
-        utilities.GenerateTrainingData(data, framesPerShard=data.framesPerShard, wait=True)
+        utilities.GenerateTrainingData(data, framesPerShard=data.framesPerShard, progress=False, wait=True)
+
+
+def has_own_records(config: Config, command) -> bool:
+    return config.outputDir != command.recordsDir
+
+
+def drop_records(name: str, command) -> None:
+    """--dropRecords: delete the training records of a configuration whose runs (every seed) are all
+    complete, when they are its own (never the base's, never validation records: the report reads
+    those). A larger budget later makes them again (resumable)."""
+    import shutil   # only here
+
+    config = configuration(name, command)
+    if has_own_records(config, command) and os.path.isdir(config.outputDir):
+        shutil.rmtree(config.outputDir)
+        print(f"{name}: its runs are complete; its training records {config.outputDir} deleted (--dropRecords)",
+              flush=True)
 
 
 CALIBRATION_STEPS = (2, 6)   # steps of the throw-away copy: warm-up (tracing, the shuffle buffer), then timed
@@ -301,8 +324,8 @@ def budget_steps(run: str, config: Config, command) -> int:
     path = os.path.join(first_seed, "budget.json")
     if os.path.exists(path):
         measured = json.load(open(path))
-    else:   # the configuration's records are made (ensure_records)
-        measured = {"secondsPerStep": seconds_per_step(config), "cpu": cpu_description()}
+    else:
+        measured = {"secondsPerStep": measure_step_seconds(run, config, command), "cpu": cpu_description()}
     measured |= {"secondsPerConfig": command.secondsPerConfig,
                  "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
     for folder in dict.fromkeys((first_seed, config.checkpointDir)):
@@ -311,17 +334,60 @@ def budget_steps(run: str, config: Config, command) -> int:
     return measured["steps"]
 
 
+CALIBRATION_FRAMES = 8   # frames of the records a configuration is timed on before its own are made
+
+
+def frame_sample(train_dir: str, count: int, folder: str) -> str:
+    """A buffer folder (input/, gt/ of symbolic links) with the first `count` noisy frames of
+    train_dir by name and their references. Returns the folder."""
+    frames = utilities.list_frames(os.path.join(train_dir, "input"), os.path.join(train_dir, "gt"))[:count]
+    for sub in ("input", "gt"):
+        make_folder(os.path.join(folder, sub))
+    for noisy, reference in frames:
+        for path, sub in ((noisy, "input"), (reference, "gt")):
+            link = os.path.join(folder, sub, os.path.basename(path))
+            if not os.path.lexists(link):
+                os.symlink(os.path.abspath(path), link)
+    return folder
+
+
+def measure_step_seconds(run: str, config: Config, command) -> float:
+    """seconds_per_step of a run's configuration: on its records, or where it needs its own and they
+    are not made yet, on records of the same settings from CALIBRATION_FRAMES frames in a temporary
+    folder (the step time depends on the patches' shapes, not on which scenes they show; the full
+    set is made when the run trains, so only one configuration's own records are on disk at a time)."""
+    if not has_own_records(config, command) or os.path.exists(
+            os.path.join(config.outputDir, f"{config.dataName}.json")):
+        return seconds_per_step(config)
+    import tempfile   # only here: the calibration's records
+
+    with tempfile.TemporaryDirectory(prefix="kpcn-calibration-records-") as folder:
+        subset = frame_sample(command.trainDir, CALIBRATION_FRAMES, os.path.join(folder, "buffers"))
+        sample = config.replace(outputDir=os.path.join(folder, "records"))
+        ensure_records(split_run(run)[0], sample, command, train_dir=subset, validation=False)
+        return seconds_per_step(sample)
+
+
 def measure_budgets(names: list[str], command) -> None:
     """With --secondsPerConfig, every configuration's step time measured before any run trains, so
     all are measured on the machine in the same state (a later first call could share the CPU with
-    other work and get fewer steps). Makes the records of configurations that need their own."""
+    other work and get fewer steps)."""
     if not command.secondsPerConfig:
         return
     for name in names:
-        config = configuration(name, command)
-        if config.outputDir != command.recordsDir:
-            ensure_records(split_run(name)[0], config, command)
-        budget_steps(name, config, command)
+        budget_steps(name, configuration(name, command), command)
+
+
+def run_is_complete(name: str, command) -> bool:
+    """Whether a run has trained its whole budget (--steps, or its budget.json's steps)."""
+    folder = configuration(name, command).checkpointDir
+    summary, budget = (os.path.join(folder, f) for f in ("training.json", "budget.json"))
+    done = json.load(open(summary)) if os.path.exists(summary) else {}
+    if command.secondsPerConfig:
+        steps = json.load(open(budget))["steps"] if os.path.exists(budget) else None
+    else:
+        steps = command.steps
+    return bool(done.get("complete")) and steps is not None and done.get("steps", 0) >= steps
 
 
 def run(name: str, command, seconds_left: float | None) -> bool:
@@ -331,11 +397,11 @@ def run(name: str, command, seconds_left: float | None) -> bool:
     done = json.load(open(summary_path)) if os.path.exists(summary_path) else {}
     if done.get("complete") and not command.secondsPerConfig and done.get("steps", 0) >= command.steps:
         return True   # complete for this budget; a larger --steps continues the run from its last checkpoint
-    if config.outputDir != command.recordsDir:
-        ensure_records(split_run(name)[0], config, command)
     config = configuration(name, command, budget_steps(name, config, command))
     if done.get("complete") and done.get("steps", 0) >= config.numIterations:
         return True
+    if has_own_records(config, command):
+        ensure_records(split_run(name)[0], config, command)
     if seconds_left is not None:
         config = config.replace(maxTrainSeconds=max(1, int(seconds_left)))
     print(f"== {name}: {question(name)} ({config.numIterations} steps)", flush=True)
@@ -674,7 +740,11 @@ def main(command: Command, arguments: list[str]) -> int:
             if left is not None and left <= 0:
                 print("time limit reached; the same command resumes", flush=True)
                 break
-            run(name, command, left)
+            complete = run(name, command, left)
+            configuration_name = split_run(name)[0]
+            if complete and command.dropRecords and all(
+                    run_is_complete(other, command) for other in names if split_run(other)[0] == configuration_name):
+                drop_records(configuration_name, command)
     rows = write_report(names, command)
     results = os.path.join(command.output, "results.md")
     extra = "\n".join(final_weights_lines(names, command)) if command.finalWeights else ""

@@ -192,3 +192,30 @@ def test_a_seconds_budget_is_measured_once_per_configuration_before_any_run_trai
              for run in ("base", "base-seed1", "batch-16", "batch-16-seed1")}
     assert steps == {"base": 4, "base-seed1": 4, "batch-16": 2, "batch-16-seed1": 2}, steps
     assert json.load(open(data / "runs" / "batch-16-seed1" / "training.json"))["steps"] == 2
+
+
+def test_own_records_are_made_when_their_run_trains_and_dropped_when_every_seed_is_done(data, monkeypatch):
+    """--secondsPerConfig: a configuration with records of its own (delta-variance) is timed before
+    any run trains on a small record set of the same settings in a temporary folder, so its full set
+    is only made when it trains; --dropRecords deletes that training set once both seeds are
+    complete (the base's records and every validation set stay), and a repeated call trains nothing
+    and makes nothing again."""
+    timed = []
+
+    def measured(config):
+        sidecar = os.path.join(config.outputDir, f"{config.dataName}.json")
+        timed.append((config.outputDir, json.load(open(sidecar))["config"]["specularVarianceMode"]))
+        return 0.5
+
+    monkeypatch.setattr(experiments, "seconds_per_step", measured)
+    own = f"{data}/records-delta-variance"
+    flags = ("--seeds=0,1", "--secondsPerConfig=2", "--dropRecords")
+    assert run_experiments(data, *flags) == 0
+    assert [mode for _, mode in timed] == ["paper", "delta"] and timed[0][0] == f"{data}/records"
+    assert timed[1][0] != own and not os.path.exists(timed[1][0])   # a temporary set, gone
+    for run in ("delta-variance", "delta-variance-seed1"):
+        assert json.load(open(data / "runs" / run / "training.json"))["steps"] == 4
+    assert not os.path.exists(own) and os.path.isdir(f"{data}/val-delta-variance")
+    assert os.path.isdir(f"{data}/records") and (data / "report" / "results.md").exists()
+    monkeypatch.setattr(experiments.denoiser, "train", lambda config: pytest.fail("trained again"))
+    assert run_experiments(data, *flags) == 0 and not os.path.exists(own)
