@@ -509,6 +509,15 @@ def figures_at(rows: list[dict], step: int) -> dict | None:
     return figures
 
 
+def mean_and_spread(values: list[float]) -> tuple[float, float] | None:
+    """The mean of the seeds' figures and their spread, (largest - smallest) / smallest; None where
+    every figure is 0: a network the configuration does not have (no-decomposition's diffuse one)."""
+    if all(value == 0 for value in values):
+        return None
+    low = min(values)
+    return float(np.mean(values)), (max(values) - low) / low if low > 0 else float("inf")
+
+
 def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[str]:
     """Each configuration trained with several seeds: the mean of its runs' figures at their last
     steps and the spread of the seeds, (largest - smallest) / smallest; then each configuration
@@ -523,9 +532,8 @@ def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[
     if not groups:
         return []
     keys = (("diffuse", "diffuse L1"), ("specular", "specular L1"), ("relMSE", "relMSE"))
-    summary = {name: {key: (float(np.mean([f[key] for f in group])),
-                            (max(f[key] for f in group) - min(f[key] for f in group)) / min(f[key] for f in group))
-                      for key, _ in keys} for name, group in groups.items()}
+    summary = {name: {key: mean_and_spread([f[key] for f in group]) for key, _ in keys}
+               for name, group in groups.items()}
     lines = ["## Seeds: each configuration's mean and the spread of its seeds", "",
              "At each run's last step; spread = (largest - smallest) / smallest over the seeds. Against the base: "
              "the relative difference of the means, and in brackets the larger of the two configurations' "
@@ -534,10 +542,11 @@ def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[
              + " | ".join(f"{label} vs base" for _, label in keys) + " |",
              "|---|---|" + "---|" * (2 * len(keys))]
     for name, figures in summary.items():
-        cells = [f"{figures[key][0]:.4f} ({figures[key][1]:.0%})" for key, _ in keys]
+        cells = ["—" if figures[key] is None else f"{figures[key][0]:.4f} ({figures[key][1]:.0%})" for key, _ in keys]
         if "base" in summary and name != "base":
             base = summary["base"]
-            cells += [f"{figures[key][0] / base[key][0] - 1:+.0%} ({max(figures[key][1], base[key][1]):.0%})"
+            cells += ["—" if figures[key] is None or base[key] is None else
+                      f"{figures[key][0] / base[key][0] - 1:+.0%} ({max(figures[key][1], base[key][1]):.0%})"
                       for key, _ in keys]
         else:
             cells += [""] * len(keys)

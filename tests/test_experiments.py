@@ -219,3 +219,21 @@ def test_own_records_are_made_when_their_run_trains_and_dropped_when_every_seed_
     assert os.path.isdir(f"{data}/records") and (data / "report" / "results.md").exists()
     monkeypatch.setattr(experiments.denoiser, "train", lambda config: pytest.fail("trained again"))
     assert run_experiments(data, *flags) == 0 and not os.path.exists(own)
+
+
+def test_seed_table_of_a_configuration_without_a_diffuse_network():
+    """no-decomposition has one network: its diffuse L1 is 0 for every seed. The seeds' table gives
+    "—" there (no division by zero) and still compares its relMSE with the base's."""
+    def rows(config, diffuse, specular, relmse):
+        return [{"config": config, "network": network, "step": 10, "seconds": 5.0, "validation_L1": l1,
+                 "noisy_input_L1": 2 * l1, "validation_relMSE": relmse}
+                for network, l1 in (("diffuse", diffuse), ("specular", specular))]
+
+    runs = {"base": rows("base", 0.2, 0.1, 0.5), "base@1": rows("base@1", 0.3, 0.1, 0.4),
+            "no-decomposition": rows("no-decomposition", 0.0, 0.12, 0.6),
+            "no-decomposition@1": rows("no-decomposition@1", 0.0, 0.12, 0.8)}
+    lines = experiments.seed_lines(runs, {name: 10 for name in runs})
+    row = next(line for line in lines if line.startswith("| no-decomposition |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == "—" and cells[5] == "—", cells
+    assert cells[4] == "0.7000 (33%)" and cells[7] == f"{0.7 / 0.45 - 1:+.0%} (33%)", cells
