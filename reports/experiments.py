@@ -13,8 +13,8 @@ configuration's seconds per step, measured on a few steps of a throw-away copy, 
 configuration's at the first call before any run trains (the machine in one state for all), and
 kept in budget.json (so a resumed run, on any CPU, keeps its steps, and a learning-rate schedule its
 horizon; the seeds of a configuration share its steps). `validationsPerRun` spreads a run's
-validations evenly over its steps instead of every `validationEvery`. --seeds trains each configuration once per seed (weight initialisation and batch order;
-the records are the same): run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the
+validations evenly over its steps instead of every `validationEvery`. --seeds trains each
+configuration once per seed (weight initialisation and batch order; the records are the same): run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the
 others, and results.md gives each configuration's mean and the spread of its seeds, the noise
 floor of every difference. A configuration that changes how records are made (the specular variance
 mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
