@@ -14,8 +14,8 @@ configuration's at the first call before any run trains (the machine in one stat
 kept in budget.json (so a resumed run, on any CPU, keeps its steps, and a learning-rate schedule its
 horizon; the seeds of a configuration share its steps). `validationsPerRun` spreads a run's
 validations evenly over its steps instead of every `validationEvery`. --seeds trains each
-configuration once per seed (weight initialisation and batch order; the records are the same): run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the
-others, and results.md gives each configuration's mean and the spread of its seeds, the noise
+configuration once per seed (weight initialisation and batch order; the records are the same):
+run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the others, and results.md gives each configuration's mean and the spread of its seeds, the noise
 floor of every difference. A configuration that changes how records are made (the specular variance
 mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
 beside the others (data/records-<name>). Runs live in runsDir/<name> and resume like any training
