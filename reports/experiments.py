@@ -392,14 +392,9 @@ def run_is_complete(name: str, command) -> bool:
 
 def run(name: str, command, seconds_left: float | None) -> bool:
     """Train one run to its budget (or until seconds_left). True when it is complete."""
-    config = configuration(name, command)
-    summary_path = os.path.join(config.checkpointDir, "training.json")
-    done = json.load(open(summary_path)) if os.path.exists(summary_path) else {}
-    if done.get("complete") and not command.secondsPerConfig and done.get("steps", 0) >= command.steps:
-        return True   # complete for this budget; a larger --steps continues the run from its last checkpoint
-    config = configuration(name, command, budget_steps(name, config, command))
-    if done.get("complete") and done.get("steps", 0) >= config.numIterations:
-        return True
+    config = configuration(name, command, budget_steps(name, configuration(name, command), command))
+    if run_is_complete(name, command):
+        return True   # complete for this budget; a larger one continues the run from its last checkpoint
     if has_own_records(config, command):
         ensure_records(split_run(name)[0], config, command)
     if seconds_left is not None:
