@@ -242,13 +242,24 @@ def scene_subset(train_dir: str, share: float, folder: str) -> str:
             scenes.setdefault(match.group(1), []).append(match.group(2))
     chosen = {(family, index) for family, indices in scenes.items()
               for index in sorted(set(indices))[:max(1, round(share * len(set(indices))))]}
+    paths = {}
     for sub in ("input", "gt"):
+        names = sorted(os.listdir(os.path.join(train_dir, sub)))
+        matches = [(name, re.match(r"(.+)_(\d+)(_\d+spp)?\.exr$", name)) for name in names]
+        paths[sub] = [os.path.join(train_dir, sub, name) for name, match in matches
+                      if match and (match.group(1), match.group(2)) in chosen]
+    return link_buffers(paths, folder)
+
+
+def link_buffers(paths: dict[str, list[str]], folder: str) -> str:
+    """A buffer folder of symbolic links: folder/<sub>/<file name> to each path of paths[sub] (sub is
+    input or gt); links already there are kept, so a second call resumes. Returns the folder."""
+    for sub, sources in paths.items():
         make_folder(os.path.join(folder, sub))
-        for name in sorted(os.listdir(os.path.join(train_dir, sub))):
-            match = re.match(r"(.+)_(\d+)(_\d+spp)?\.exr$", name)
-            link = os.path.join(folder, sub, name)
-            if match and (match.group(1), match.group(2)) in chosen and not os.path.lexists(link):
-                os.symlink(os.path.abspath(os.path.join(train_dir, sub, name)), link)
+        for path in sources:
+            link = os.path.join(folder, sub, os.path.basename(path))
+            if not os.path.lexists(link):
+                os.symlink(os.path.abspath(path), link)
     return folder
 
 
@@ -341,14 +352,8 @@ def frame_sample(train_dir: str, count: int, folder: str) -> str:
     """A buffer folder (input/, gt/ of symbolic links) with the first `count` noisy frames of
     train_dir by name and their references. Returns the folder."""
     frames = utilities.list_frames(os.path.join(train_dir, "input"), os.path.join(train_dir, "gt"))[:count]
-    for sub in ("input", "gt"):
-        make_folder(os.path.join(folder, sub))
-    for noisy, reference in frames:
-        for path, sub in ((noisy, "input"), (reference, "gt")):
-            link = os.path.join(folder, sub, os.path.basename(path))
-            if not os.path.lexists(link):
-                os.symlink(os.path.abspath(path), link)
-    return folder
+    return link_buffers({"input": [noisy for noisy, _ in frames],
+                         "gt": list(dict.fromkeys(reference for _, reference in frames))}, folder)
 
 
 def measure_step_seconds(run: str, config: Config, command) -> float:

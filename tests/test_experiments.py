@@ -118,6 +118,21 @@ def test_half_the_scenes_of_each_family(tmp_path):
     assert len(os.listdir(f"{folder}/input")) == 8
 
 
+def test_frame_sample_links_the_first_frames_and_their_references(tmp_path):
+    for sub in ("input", "gt"):
+        (tmp_path / "train" / sub).mkdir(parents=True)
+    for index in range(3):
+        (tmp_path / "train" / "gt" / f"random_{index:04d}.exr").write_bytes(b"x")
+        for spp in (1, 4):
+            (tmp_path / "train" / "input" / f"random_{index:04d}_{spp}spp.exr").write_bytes(b"x")
+    folder = experiments.frame_sample(str(tmp_path / "train"), 3, str(tmp_path / "sample"))
+    assert sorted(os.listdir(f"{folder}/input")) == ["random_0000_1spp.exr", "random_0000_4spp.exr",
+                                                    "random_0001_1spp.exr"]
+    assert sorted(os.listdir(f"{folder}/gt")) == ["random_0000.exr", "random_0001.exr"]
+    assert os.path.realpath(f"{folder}/input/random_0001_1spp.exr") == str(
+        tmp_path / "train" / "input" / "random_0001_1spp.exr")
+
+
 def test_seeds_train_each_configuration_again_on_the_same_records(data):
     """--seeds=0,1: run `base` (seed 0) and `base@1` (folder base-seed1, seed 1) on the same records;
     other initial weights; results.md has the seeds' mean and spread."""
