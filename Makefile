@@ -39,7 +39,8 @@ benchmark: $(STAMP) llvm native
 benchmark-renderer: $(STAMP) llvm
 	$(PY) benchmarks/benchmark_renderer.py
 
-# One variant of every scene family, noisy (16 spp) and reference, as PNG contact sheets in docs/.
+# One variant of each of the six original scene families, noisy (16 spp) and reference, as PNG
+# contact sheets in docs/ (the random family: make contact-sheet-random).
 contact-sheet: $(STAMP) llvm
 	$(PY) -m renderer dataset --outputDir=out/contact_sheet --families=cornell,studio,caustics,textured,clutter,gallery \
 		--variants=1 --firstVariant=7 --spp=16 --referenceSpp=1024 --width=160 --height=120 --exposure=none
@@ -212,7 +213,7 @@ results: $(STAMP) llvm native test-data-2
 # random variants 1001-1008 (training and validation take variants below 1000 of --sceneSeed=0, so
 # none of theirs is one of these), the gallery family (3 variants) and the hand-written scenes of
 # renderer/xml_scenes (from no family). Reference counts: 4096 (docs/convergence.json's largest for
-# a family, the random ones unmeasured), more where data/test2's 256x256 references measured above
+# the families in this set, gallery and cornell; the random ones unmeasured), more where data/test2's 256x256 references measured above
 # 5e-4 (gallery_0001 0.0019 at 4096, hallway 0.0035 and tabletop 0.0010 at 2048) and for the lights
 # seen through glass or a narrow opening (guesses): check the table's "reference's own relMSE"
 # column (its summary names every reference above 5e-4) and render those again with more.
@@ -249,8 +250,8 @@ heldout-refine: $(STAMP) llvm heldout-data
 
 # The held-out table in docs/heldout/ (results.md, results.csv, a PNG per scene at 4 spp): noisy,
 # KPCN, DPCN (where weights/dpcn.weights.h5 exists), OIDN and NFOR (from 2 spp) with today's
-# weights, relMSE, edge relMSE, SSIM, PSNR and seconds. NFOR is the slow one: about 100 s a
-# 256x256 frame on the 2-core CPU (baselines/nfor.py), some 2 h for its 68 frames.
+# weights, relMSE, edge relMSE, SSIM, PSNR and seconds. NFOR is the slow one: about 6 s a 128x128
+# frame on the 2-core CPU (docs/heldout/results.md), some 7 min for its 68 frames (4x that at 256x256).
 heldout-table: $(STAMP) llvm native heldout-refine
 	$(PY) -m reports.compare --mode=table --inputDir=data/heldout/input --gtDir=data/heldout/gt \
 		--spp=$(HELDOUT_SPP) --imageSpp=4 --output=docs/heldout

@@ -259,7 +259,7 @@ _define("enum", "patchSampling", "sample-variance", ["sample-variance", "patch-v
 
 # --- Network (format §4) ------------------------------------------------------------------
 _define("enum", "model", "KPCN", ["KPCN", "DPCN"],
-                  "KPCN predicts a kernel per pixel (eq. 2-3); DPCN predicts the colour (eq. 1).")
+                  "KPCN predicts a kernel per pixel (eq. 2-3); DPCN predicts the colour (direct prediction, unnumbered).")
 _define("integer", "numLayers", 9, "Convolution layers per network (L).")
 _define("integer", "numKernels", 100, "Width (channels) of the hidden layers.")
 _define("integer", "kernelSize", 5, "Side of every convolution kernel.")
