@@ -519,34 +519,40 @@ def mean_and_spread(values: list[float]) -> tuple[float, float] | None:
 
 
 def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[str]:
-    """Each configuration trained with several seeds: the mean of its runs' figures at their last
-    steps and the spread of the seeds, (largest - smallest) / smallest; then each configuration
-    against the base: the relative difference of the means beside the larger of the two spreads (a
-    difference inside it is not a finding)."""
+    """Each configuration trained with several seeds: the mean of its runs' validation figures at their
+    last steps and the spread of the seeds (seed_table)."""
+    figures = {run: figures_at(runs[run], step) for run, step in last_steps.items()}
+    keys = (("diffuse", "diffuse L1"), ("specular", "specular L1"), ("relMSE", "relMSE"))
+    return seed_table("Seeds: each configuration's mean and the spread of its seeds",
+                      "At each run's last step", {run: f for run, f in figures.items() if f is not None}, keys)
+
+
+def seed_table(title: str, what: str, figures: dict[str, dict], keys: tuple[tuple[str, str], ...]) -> list[str]:
+    """A markdown table of the configurations with more than one seed among `figures` (run name ->
+    {key: value}): each key's mean over the seeds and their spread, (largest - smallest) / smallest;
+    then each configuration against the base: the relative difference of the means beside the larger
+    of the two spreads (a difference inside it is not a finding). [] where no configuration has two."""
     groups: dict[str, list[dict]] = {}
-    for run, step in last_steps.items():
-        figures = figures_at(runs[run], step)
-        if figures is not None:
-            groups.setdefault(split_run(run)[0], []).append(figures)
+    for run, values in figures.items():
+        groups.setdefault(split_run(run)[0], []).append(values)
     groups = {name: group for name, group in groups.items() if len(group) > 1}
     if not groups:
         return []
-    keys = (("diffuse", "diffuse L1"), ("specular", "specular L1"), ("relMSE", "relMSE"))
     summary = {name: {key: mean_and_spread([f[key] for f in group]) for key, _ in keys}
                for name, group in groups.items()}
-    lines = ["## Seeds: each configuration's mean and the spread of its seeds", "",
-             "At each run's last step; spread = (largest - smallest) / smallest over the seeds. Against the base: "
+    lines = [f"## {title}", "",
+             f"{what}; spread = (largest - smallest) / smallest over the seeds. Against the base: "
              "the relative difference of the means, and in brackets the larger of the two configurations' "
              "spreads; a difference inside its bracket does not separate the two.", "",
              "| config | seeds | " + " | ".join(f"{label} mean (spread)" for _, label in keys) + " | "
              + " | ".join(f"{label} vs base" for _, label in keys) + " |",
              "|---|---|" + "---|" * (2 * len(keys))]
-    for name, figures in summary.items():
-        cells = ["—" if figures[key] is None else f"{figures[key][0]:.4f} ({figures[key][1]:.0%})" for key, _ in keys]
+    for name, means in summary.items():
+        cells = ["—" if means[key] is None else f"{means[key][0]:.4f} ({means[key][1]:.0%})" for key, _ in keys]
         if "base" in summary and name != "base":
             base = summary["base"]
-            cells += ["—" if figures[key] is None or base[key] is None else
-                      f"{figures[key][0] / base[key][0] - 1:+.0%} ({max(figures[key][1], base[key][1]):.0%})"
+            cells += ["—" if means[key] is None or base[key] is None else
+                      f"{means[key][0] / base[key][0] - 1:+.0%} ({max(means[key][1], base[key][1]):.0%})"
                       for key, _ in keys]
         else:
             cells += [""] * len(keys)
@@ -635,7 +641,7 @@ def final_weights_lines(names: list[str], command) -> list[str]:
              "work in other spaces). Unlike the validation L1 above, which the brightest frames decide, this "
              "weighs every patch alike.", "",
              "| config | steps | diffuse ratio | specular ratio | final relMSE ratio |", "|---|---|---|---|---|"]
-    errors = {}
+    errors, ratios = {}, {}
     for name in names:
         result = absolute_errors(name, command)
         if result is None:
@@ -650,6 +656,14 @@ def final_weights_lines(names: list[str], command) -> list[str]:
             geometric[n] = float(np.exp(np.mean(np.log(np.maximum(ratio, 1e-6)))))
         lines.append(f"| {name} | {summary['steps']} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
                      f"{geometric['final']:.3f} |")
+        # a network the configuration does not have (no-decomposition's diffuse one) has ratio 1 on every
+        # patch: 0 in the seeds' table, which shows it as "—"
+        ratios[name] = {n: geometric[n] if any(np.array(result[n + "Noisy"]) > 0) else 0.0
+                        for n in NETWORKS + ("final",)}
+    lines += [""] + seed_table(
+        "The final weights by seed: each configuration's mean and the spread of its seeds",
+        "The geometric-mean ratios of the table above", ratios,
+        (("diffuse", "diffuse ratio"), ("specular", "specular ratio"), ("final", "final relMSE ratio")))[:-1]
     chosen = command.backgroundOf
     if chosen in errors:
         lines += ["", f"Where the validation L1 of `{chosen}` comes from: its mean absolute error per family "

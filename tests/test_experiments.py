@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import os
 
 import numpy as np
@@ -252,3 +253,34 @@ def test_seed_table_of_a_configuration_without_a_diffuse_network():
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[2] == "—" and cells[5] == "—", cells
     assert cells[4] == "0.7000 (33%)" and cells[7] == f"{0.7 / 0.45 - 1:+.0%} (33%)", cells
+
+
+def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, monkeypatch):
+    """The final-image ratio (the one figure comparable across kernel sizes, DPCN and no
+    decomposition) gets each configuration's mean over its seeds, their spread and the difference to
+    the base: geometric means over patches, per run."""
+    command = experiments.COMMAND
+    command.parse(["experiments", f"--runsDir={tmp_path}/runs", "--backgroundOf="])
+    final = {"base": (0.2, 0.8), "base@1": (0.25, 1.0), "no-decomposition": (0.3, 1.2), "no-decomposition@1": (0.3, 1.2)}
+
+    def errors(name, command):
+        low, high = final[name]   # two patches; the noisy input's relMSE is 1 on both
+        diffuse = [0.0, 0.0] if name.startswith("no-decomposition") else [0.1, 0.4]
+        return {"family": ["random", "random"], "diffuse": diffuse, "diffuseNoisy": [d * 2 for d in diffuse],
+                "specular": [0.1, 0.1], "specularNoisy": [0.4, 0.4], "final": [low, high], "finalNoisy": [1.0, 1.0]}
+
+    monkeypatch.setattr(experiments, "absolute_errors", errors)
+    for name in final:
+        folder = experiments.run_dir(name, command)
+        os.makedirs(folder)
+        json.dump({"steps": 10}, open(os.path.join(folder, "training.json"), "w"))
+    lines = experiments.final_weights_lines(list(final), command)
+    at = lines.index(next(line for line in lines if line.startswith("## The final weights by seed")))
+    base = next(line for line in lines[at:] if line.startswith("| base |"))
+    other = next(line for line in lines[at:] if line.startswith("| no-decomposition |"))
+    base_final = (0.4 + 0.5) / 2   # geometric means sqrt(0.2 * 0.8) and sqrt(0.25 * 1.0)
+    cells = [c.strip() for c in other.strip("|").split("|")]
+    assert cells[1] == "2" and cells[2] == "—" and cells[5] == "—", cells
+    assert cells[4] == f"{math.sqrt(0.36):.4f} (0%)", cells
+    assert cells[7] == f"{math.sqrt(0.36) / base_final - 1:+.0%} (25%)", cells
+    assert [c.strip() for c in base.strip("|").split("|")][4] == f"{base_final:.4f} (25%)"
