@@ -78,6 +78,10 @@ COMMAND.flag("boolean", "halfBuffers", False, "Also write the half buffers (form
              "whose --passes split in two (for NFOR, baselines/nfor.py); not into references.")
 COMMAND.flag("integer", "sceneSeed", 0, "Seed of the random family's scenes: variant V of seed S is one "
              "scene (recorded in dataset.json; other families ignore it).")
+COMMAND.flag("float", "gapRooms", 0.0, "The random family's share of room settings lit only through a gap (a door "
+             "ajar, a window, a skylight; renderer/random_scenes.py), drawn from a stream of its own: 0 (the "
+             "datasets so far) draws every variant as before, others change only the rooms chosen. Recorded in "
+             "dataset.json.", lower_bound=0.0, upper_bound=1.0)
 
 SETTINGS_FILE = "dataset.json"
 def jobs(families, variants, first_variant, spp_list):
@@ -145,10 +149,14 @@ def check_settings(output_dir: str, settings: dict) -> None:
                 existing = json.load(f)
         except (OSError, ValueError) as e:
             raise render.RenderError(f"{path}: unreadable dataset settings ({e})") from e
-        keys = ("width", "height", "referenceSpp", "passes", "renderer", "assets", "exposure", "sceneSeed")
-        existing.setdefault("exposure", "none")   # datasets made before the rule were left as rendered
-        existing.setdefault("sceneSeed", 0)       # and before the random family, with its one seed
-        different = {k: (existing.get(k), settings[k]) for k in keys if existing.get(k) != settings[k]}
+        keys = ("width", "height", "referenceSpp", "passes", "renderer", "assets", "exposure", "sceneSeed",
+                "gapRooms")
+        # what a dataset made before a key existed was made with: left as rendered (before the exposure
+        # rule), the random family's one seed, no rooms lit through a gap
+        before = {"exposure": "none", "sceneSeed": 0, "gapRooms": 0.0}
+        existing = before | existing
+        requested = {k: settings.get(k, before.get(k)) for k in keys}
+        different = {k: (existing.get(k), requested[k]) for k in keys if existing.get(k) != requested[k]}
         if different:
             raise render.RenderError(f"{path}: this dataset was made with other settings "
                                      f"(existing, requested): {different}; use another --outputDir")
@@ -174,7 +182,8 @@ def load_scene(family, variant, settings, assets_dir, output_dir=None):
     if output_dir is None:
         raise render.RenderError("the random family's renders need the dataset folder for their XML")
     return scenes.load(family, variant=variant, assets_dir=assets_dir,
-                       scene_path=scene_path(output_dir, family, variant), seed=settings.get("sceneSeed", 0))
+                       scene_path=scene_path(output_dir, family, variant), seed=settings.get("sceneSeed", 0),
+                       gap_rooms=settings.get("gapRooms", 0.0))
 
 
 def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_dir=None):
@@ -216,7 +225,7 @@ def render_job(family, variant, spp, scene_cache, settings, assets_dir, output_d
 
 def make_dataset(output_dir, families, variants, first_variant, spp_list, passes, reference_spp,
                  width, height, shard=0, num_shards=1, assets_dir=None, progress=True, exposure="auto",
-                 scene_seed=0, half_buffers=False) -> dict:
+                 scene_seed=0, half_buffers=False, gap_rooms=0.0) -> dict:
     """Render this shard's missing files. Returns {"rendered", "skipped", "seconds"}."""
     if not 0 <= shard < num_shards:
         raise render.RenderError(f"--shard must be in [0, --numShards) (got {shard} of {num_shards})")
@@ -234,7 +243,8 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
     settings = {"width": width, "height": height, "referenceSpp": reference_spp, "passes": passes,
                 "assets": scenes.Assets(assets_dir).identity,
                 "families": list(families), "spp": sorted(spp_list), "exposure": exposure,
-                "renderer": render.renderer_name(), "sceneSeed": int(scene_seed), "halfBuffers": bool(half_buffers)}
+                "renderer": render.renderer_name(), "sceneSeed": int(scene_seed), "halfBuffers": bool(half_buffers),
+                "gapRooms": float(gap_rooms)}
     make_folder(output_dir)
     check_settings(output_dir, settings)
 
@@ -259,7 +269,8 @@ def main(command: Command, arguments: list[str]) -> int:
         raise UsageError(f"--spp must be a comma-separated list of integers (got {','.join(f.spp)})") from e
     summary = make_dataset(f.outputDir, f.families, f.variants, f.firstVariant, spp_list, f.passes,
                            parse_reference_spp(f.referenceSpp), f.width, f.height, f.shard, f.numShards, f.assetsDir,
-                           exposure=f.exposure, scene_seed=f.sceneSeed, half_buffers=f.halfBuffers)
+                           exposure=f.exposure, scene_seed=f.sceneSeed, half_buffers=f.halfBuffers,
+                           gap_rooms=f.gapRooms)
     print(f"{f.outputDir}: rendered {summary['rendered']} files in {summary['seconds']:.0f} s, "
           f"skipped {summary['skipped']} already there")
     return 0

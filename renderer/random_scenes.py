@@ -20,6 +20,11 @@ training data covers what users render rather than nine hand-made set-ups:
   sky, a constant fill, area lights (rectangles, disks, spheres) from tiny (< 2 cm) to large
   (> 1 m, the scene is a few metres across) and sometimes in view, spot and point lights, and an
   emitter seen through a glass object;
+- **rooms lit through a gap** (`gap_rooms`, a share of the room settings; 0, none, in the datasets
+  made so far): a closed room with one opening, a door ajar (3-30 cm wide), a window or a skylight
+  (`GAP_KINDS`), lit only by the sky outside it, the sun aimed through it most of the time, so the
+  room is lit by what comes in and bounces (the held-out scene narrow_opening's case); whether a
+  room is one is drawn from a stream of its own, so the other variants draw exactly as without it;
 - **camera**: field of view 18-85 degrees, distance and look-at framed on the objects (or, one time
   in six, on one of them), and one time in four depth of field (`thinlens`).
 
@@ -53,8 +58,8 @@ from renderer.backend import RenderError, mitsuba, stream_seed
 
 __all__ = ["RandomScene", "family", "draw", "generate", "write", "scene_file", "preview_statistics",
            "acceptable", "object_coverage", "pattern", "FAMILY", "MAX_OBJECTS", "OBJECT_KINDS", "BSDF_KINDS",
-           "LIGHT_KINDS", "SETTINGS", "CONDUCTOR_PRESETS", "MAX_ATTEMPTS", "MIN_OBJECT_COVERAGE",
-           "PREVIEW_SIZE", "PREVIEW_SPP", "FILM_SIZE"]
+           "LIGHT_KINDS", "SETTINGS", "GAP_KINDS", "CONDUCTOR_PRESETS", "MAX_ATTEMPTS", "MIN_OBJECT_COVERAGE",
+           "PREVIEW_SIZE", "PREVIEW_SPP", "PREVIEW_SPP_THROUGH_GAP", "FILM_SIZE"]
 
 FAMILY = "random"
 MAX_OBJECTS = 30
@@ -68,9 +73,12 @@ _BSDF_WEIGHTS = (0.17, 0.08, 0.12, 0.07, 0.12, 0.08, 0.06, 0.05, 0.15, 0.10)
 TRANSMISSIVE = ("dielectric", "roughdielectric", "thindielectric")
 # what info["lights"] can hold: the kind of every emitter, and what it is like
 LIGHT_KINDS = ("envmap", "envmap_seen", "envmap_hidden", "sunsky", "directional", "constant",
-               "area", "area_tiny", "area_large", "area_seen", "spot", "point", "behind_glass")
+               "area", "area_tiny", "area_large", "area_seen", "spot", "point", "behind_glass", "through_gap")
 SETTINGS = ("ground", "backdrop", "room", "void")
 _SETTING_WEIGHTS = (0.45, 0.15, 0.22, 0.18)
+# the one opening of a room lit through a gap: a door ajar and a window in a side wall, a skylight
+GAP_KINDS = ("door", "window", "skylight")
+_GAP_WEIGHTS = (0.4, 0.4, 0.2)
 # Mitsuba's conductor presets (its spectral data), "none" being a perfect mirror
 CONDUCTOR_PRESETS = ("Ag", "Al", "Au", "Cu", "Cr", "Ni_palik", "W", "TiN", "Hg", "Mo", "Rh",
                      "V_palik", "Be", "CuO", "a-C", "Li", "Ir", "Ta", "none")
@@ -86,6 +94,8 @@ FILM_SIZE = (256, 256)          # the film of the written XML (the dataset rende
 # scenes, not per spp or seed); its statistics are taken on 2x2 block means.
 PREVIEW_SIZE = FILM_SIZE
 PREVIEW_SPP = 2
+# a room lit through a gap is lit by bounces: at 2 spp most of its pixels are still black
+PREVIEW_SPP_THROUGH_GAP = 32
 TEXTURE_SIZE = 256
 MAX_PARTS = 1500                # shapes of all clusters of a scene together
 _EXPOSURE_STEP = 0.25           # light scale in powers of 2^(1/4): stable against float noise
@@ -779,9 +789,12 @@ def _object_count(rng) -> int:
 # Drawing one scene
 # ================================================================================================
 
-def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScene:
+def _draw_once(rng, assets, variant: int, seed: int, attempt: int, gap_rooms: float = 0.0) -> RandomScene:
     d = _Draw(rng, assets)
     setting = str(rng.choice(SETTINGS, p=_SETTING_WEIGHTS))
+    # from a stream of its own, so that a share of 0 (or a variant not chosen) draws as before
+    through_gap = setting == "room" and gap_rooms > 0 and np.random.default_rng(
+        stream_seed("random-gap", int(seed), int(variant), int(attempt))).uniform() < gap_rooms
     n = _object_count(rng)
     kinds = [k for k in OBJECT_KINDS if k != "mesh" or d.meshes]
     weights = np.array([_OBJECT_WEIGHTS[OBJECT_KINDS.index(k)] for k in kinds])
@@ -887,6 +900,7 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
         d.shape("rectangle", wall, d.material(ground_kinds, ground_weights), setting=True)
         env_seen = False
     room = None
+    gap = None
     if setting == "room":
         # a box around the objects and the camera; the wall behind the camera is open half the time
         low = np.minimum(centres.min(0) - radii.max(), origin) - rng.uniform(0.3, 2.0, 3)
@@ -899,6 +913,9 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
             back = -view
             open_wall = int(np.argmax(np.abs(back * [1, 0, 1])))
             open_sign = float(np.sign(back[open_wall]))
+        if through_gap:   # every wall closed, one with an opening
+            open_wall = None
+            gap = _gap_opening(rng, low, high)
         wall_bsdf = d.material(ground_kinds, ground_weights)
         floor_bsdf = d.material(ground_kinds, ground_weights) if rng.uniform() < 0.7 else wall_bsdf
         walls = [(1, -1, floor_bsdf), (1, 1, wall_bsdf), (0, -1, wall_bsdf), (0, 1, wall_bsdf),
@@ -908,22 +925,30 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
                 continue
             normal = np.zeros(3)
             normal[axis] = -sign            # facing into the room
-            position = mid.copy()
-            position[axis] = mid[axis] + sign * ext[axis]
-            others = [i for i in range(3) if i != axis]
+            plane = mid[axis] + sign * ext[axis]
+            pieces = [(low, high)]
+            if gap is not None and (axis, sign) == (gap["axis"], gap["sign"]):
+                pieces = _around_opening(low, high, gap["low"], gap["high"], axis)
             orient = _align_z(normal)
-            # the rectangle's local x/y half sizes: the room's extents along the two other axes
             local_x, local_y = orient[:3, 0], orient[:3, 1]
-            sx = float(sum(abs(local_x[i]) * ext[i] for i in others))
-            sy = float(sum(abs(local_y[i]) * ext[i] for i in others))
-            d.shape("rectangle", _translate(position) @ orient @ _scale([sx, sy, 1]), bsdf, setting=True)
+            others = [i for i in range(3) if i != axis]
+            for piece_low, piece_high in pieces:
+                position, half_size = (piece_low + piece_high) / 2, (piece_high - piece_low) / 2
+                position[axis] = plane
+                # the rectangle's local x/y half sizes: the piece's extents along the two other axes
+                sx = float(sum(abs(local_x[i]) * half_size[i] for i in others))
+                sy = float(sum(abs(local_y[i]) * half_size[i] for i in others))
+                d.shape("rectangle", _translate(position) @ orient @ _scale([sx, sy, 1]), bsdf, setting=True)
         env_seen = False
-        room_open = open_wall is not None
+        room_open = open_wall is not None or gap is not None
 
     # --- lights ---------------------------------------------------------------------------------
     sky_open = setting != "room" or room_open
     sky = "none"
-    if sky_open:
+    if gap is not None:   # the only light: the sky outside the opening
+        sky = str(rng.choice(["envmap", "sunsky", "directional", "constant"], p=[0.35, 0.3, 0.25, 0.1]))
+        d.lights.add("through_gap")
+    elif sky_open:
         sky = str(rng.choice(["envmap", "sunsky", "directional", "constant", "none"],
                              p=[0.42, 0.2, 0.1, 0.1, 0.18] if setting != "void" else [0.5, 0.2, 0.05, 0.15, 0.1]))
         if sky == "envmap" and not d.envmaps:
@@ -941,6 +966,8 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
     elif sky == "sunsky":
         sun_elevation = math.radians(rng.uniform(4, 80))
         sun_azimuth = rng.uniform(0, 2 * np.pi)
+        if gap is not None and rng.uniform() < 0.7:
+            sun_elevation, sun_azimuth = _sun_through(rng, gap)
         sun = [math.cos(sun_elevation) * math.sin(sun_azimuth), math.sin(sun_elevation),
                math.cos(sun_elevation) * math.cos(sun_azimuth)]
         s = strength() / 2.0          # sunsky gives an irradiance of about 2 at scale 1
@@ -953,6 +980,8 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
     elif sky == "directional":   # a sun and a constant sky
         sun_elevation = math.radians(rng.uniform(8, 80))
         sun_azimuth = rng.uniform(0, 2 * np.pi)
+        if gap is not None and rng.uniform() < 0.7:
+            sun_elevation, sun_azimuth = _sun_through(rng, gap)
         towards = [-math.cos(sun_elevation) * math.sin(sun_azimuth), -math.sin(sun_elevation),
                    -math.cos(sun_elevation) * math.cos(sun_azimuth)]
         tint = np.array([1.0, rng.uniform(0.8, 1.0), rng.uniform(0.6, 1.0)])
@@ -970,6 +999,8 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
     local = int(rng.choice([0, 1, 2, 3, 4], p=[0.3, 0.35, 0.2, 0.1, 0.05]))
     if sky == "none" or setting == "room":
         local = max(local, 1)
+    if gap is not None:
+        local = 0
     centre_light = centre.copy()
     for i in range(local):
         kind = str(rng.choice(["area", "spot", "point"], p=[0.65, 0.22, 0.13]))
@@ -1035,7 +1066,7 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
                 _rgb("intensity", colour * power * reach ** 2, strength=True)]))
             d.lights.add("point")
 
-    if len(objects) < MAX_OBJECTS and rng.uniform() < 0.15:
+    if gap is None and len(objects) < MAX_OBJECTS and rng.uniform() < 0.15:
         _emitter_behind_glass(d, origin, view, half, distance, strength())
         objects.append(("glass", None, 0.0))
 
@@ -1044,8 +1075,75 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int) -> RandomScen
             "objects": sorted({k for k, _, _ in objects}), "bsdfs": sorted(d.bsdf_kinds),
             "textures": sorted(d.texture_kinds), "lights": sorted(d.lights), "camera": camera,
             "shapes": len(d.shapes), "attempt": attempt}
+    if gap is not None:   # only then: every other variant's XML text stays what it was
+        info["gap"] = {"kind": gap["kind"], "low": [round(float(x), 4) for x in gap["low"]],
+                       "high": [round(float(x), 4) for x in gap["high"]]}
     body = [sensor] + d.bsdfs + d.shapes + d.emitters
     return RandomScene(variant, seed, body, d.textures, info)
+
+
+def _gap_opening(rng, low, high) -> dict:
+    """The opening of a room lit through a gap (GAP_KINDS): {"kind", "axis", "sign" (the wall: the
+    room's face at low or high along axis), "low", "high" (the opening's corners, 3-vectors whose
+    axis coordinate is the wall's)}. Doors stand on the floor, windows and skylights keep 10 cm
+    from their wall's edges."""
+    kind = str(rng.choice(GAP_KINDS, p=_GAP_WEIGHTS))
+    if kind == "skylight":
+        axis, sign, across = 1, 1, (0, 2)
+    else:
+        axis = int(rng.choice([0, 2]))
+        sign, across = int(rng.choice([-1, 1])), (2 if axis == 0 else 0, 1)
+    size = high - low
+    extent = np.zeros(3)
+    if kind == "door":      # ajar: a tall slit
+        extent[across[0]] = _log_uniform(rng, 0.03, 0.3)
+        extent[1] = min(rng.uniform(1.8, 2.2), size[1] - 0.1)
+    elif kind == "window":
+        extent[across[0]] = rng.uniform(0.2, 1.2)
+        extent[1] = rng.uniform(0.2, 1.0)
+    else:
+        extent[0], extent[2] = _log_uniform(rng, 0.1, 0.8), _log_uniform(rng, 0.1, 0.8)
+    corner = low.copy()
+    for i in across:
+        extent[i] = min(extent[i], size[i] - 0.2)
+        corner[i] = rng.uniform(low[i] + 0.1, high[i] - 0.1 - extent[i])
+    if kind == "door":
+        corner[1] = low[1]
+    elif kind == "window":
+        corner[1] = rng.uniform(low[1] + min(0.4, size[1] - 0.1 - extent[1]), high[1] - 0.1 - extent[1])
+    corner[axis] = low[axis] if sign < 0 else high[axis]
+    opening_high = corner + extent
+    opening_high[axis] = corner[axis]
+    return {"kind": kind, "axis": axis, "sign": sign, "low": corner, "high": opening_high}
+
+
+def _around_opening(low, high, opening_low, opening_high, axis) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A wall (the room's face along `axis`, spanning low..high on the two other axes) less an
+    opening: up to four boxes (low, high corners) around it, the strips left and right of it over
+    the whole wall, below and above it between them."""
+    i, j = [k for k in range(3) if k != axis]
+    pieces = []
+    for a, b in ((low[i], opening_low[i]), (opening_high[i], high[i])):   # left and right
+        piece_low, piece_high = low.copy(), high.copy()
+        piece_low[i], piece_high[i] = a, b
+        pieces.append((piece_low, piece_high))
+    for a, b in ((low[j], opening_low[j]), (opening_high[j], high[j])):   # below and above
+        piece_low, piece_high = low.copy(), high.copy()
+        piece_low[i], piece_high[i] = opening_low[i], opening_high[i]
+        piece_low[j], piece_high[j] = a, b
+        pieces.append((piece_low, piece_high))
+    return [(a, b) for a, b in pieces if min(b[i] - a[i], b[j] - a[j]) > 1e-6]
+
+
+def _sun_through(rng, gap) -> tuple[float, float]:
+    """A sun (elevation, azimuth in radians; towards the sun [cos e sin a, sin e, cos e cos a]) that
+    shines in through the opening: outside the wall, within 50 degrees of its normal in azimuth."""
+    if gap["axis"] == 1:   # a skylight: a high sun
+        return math.radians(rng.uniform(45, 88)), rng.uniform(0, 2 * np.pi)
+    outward = np.zeros(3)
+    outward[gap["axis"]] = gap["sign"]
+    azimuth = math.atan2(outward[0], outward[2]) + math.radians(rng.uniform(-50, 50))
+    return math.radians(rng.uniform(8, 60)), azimuth
 
 
 def _up_for(direction):
@@ -1116,10 +1214,11 @@ def family(rng, assets) -> RandomScene:
     return _draw_once(rng, assets, -1, -1, 0)
 
 
-def draw(variant: int, seed: int = 0, assets=None) -> RandomScene:
+def draw(variant: int, seed: int = 0, assets=None, gap_rooms: float = 0.0) -> RandomScene:
     """The first draw of a variant, without rendering (NumPy only; Mitsuba reads an envmap's
-    mean once). `assets`: a scenes.Assets (meshes, envmaps, textures, directory); None: none."""
-    return _draw_once(_rng(variant, seed), assets, int(variant), int(seed), 0)
+    mean once). `assets`: a scenes.Assets (meshes, envmaps, textures, directory); None: none.
+    `gap_rooms`: the share of room settings lit through a gap (module docstring)."""
+    return _draw_once(_rng(variant, seed), assets, int(variant), int(seed), 0, gap_rooms)
 
 
 def preview_statistics(image: np.ndarray) -> dict:
@@ -1157,7 +1256,9 @@ def object_coverage(scene, sensor, n: int = 48) -> float:
 
 
 def _preview(scene: RandomScene, texture_dir: str, assets_dir: str | None) -> dict:
-    """Render the scene's preview (PREVIEW_SIZE at PREVIEW_SPP, the split integrator) and its statistics."""
+    """Render the scene's preview (PREVIEW_SIZE at PREVIEW_SPP, PREVIEW_SPP_THROUGH_GAP for a room lit
+    through a gap; the split integrator) and its statistics."""
+    spp = PREVIEW_SPP_THROUGH_GAP if scene.info.get("gap") else PREVIEW_SPP
     mi = mitsuba()
     _write_textures(scene, texture_dir)
     text = scene.xml(assets=os.path.abspath(assets_dir or "."), textures=os.path.abspath(texture_dir))
@@ -1174,14 +1275,14 @@ def _preview(scene: RandomScene, texture_dir: str, assets_dir: str | None) -> di
               "to_world": mi.ScalarTransform4f(np.array(params["to_world"].matrix, dtype=np.float64).reshape(4, 4)),
               "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"},
                        "pixel_format": "rgb", "component_format": "float32"},
-              "sampler": {"type": "independent", "sample_count": PREVIEW_SPP},
+              "sampler": {"type": "independent", "sample_count": spp},
               "near_clip": float(params["near_clip"]), "far_clip": float(params["far_clip"])}
     if "aperture_radius" in params:
         sensor["aperture_radius"] = float(np.array(params["aperture_radius"]).ravel()[0])
         sensor["focus_distance"] = float(np.array(params["focus_distance"]).ravel()[0])
     integrator = mi.load_dict({"type": "kpcn_split_path", "max_depth": -1, "moments": False})
     image = np.array(mi.render(loaded, sensor=mi.load_dict(sensor), integrator=integrator,
-                               spp=PREVIEW_SPP, seed=stream_seed("random-preview", scene.seed, scene.variant)),
+                               spp=spp, seed=stream_seed("random-preview", scene.seed, scene.variant)),
                      dtype=np.float64)
     blocks = image[: height // 2 * 2, : width // 2 * 2].reshape(height // 2, 2, width // 2, 2, -1).mean(axis=(1, 3))
     stats = preview_statistics(blocks[..., :3])
@@ -1191,14 +1292,14 @@ def _preview(scene: RandomScene, texture_dir: str, assets_dir: str | None) -> di
 
 
 def generate(variant: int, seed: int = 0, assets=None, texture_dir: str | None = None,
-             check: bool = True) -> RandomScene:
+             check: bool = True, gap_rooms: float = 0.0) -> RandomScene:
     """A variant checked by preview: draws from the variant's stream until a preview passes
     (`preview_statistics`: finite, the 90th percentile above 0, at least 35% of the pixels above
     2% of it), at most MAX_ATTEMPTS times (else the draw that lit most pixels), then scales its
     emitters so the 90th percentile is near a target between 0.3 and 1.2 (in steps of 2^(1/4)).
     texture_dir: where the previews' bitmaps go (default: a temporary folder). check=False: draw()."""
     if not check:
-        return draw(variant, seed, assets)
+        return draw(variant, seed, assets, gap_rooms)
     rng = _rng(variant, seed)        # attempt 0 is draw(variant, seed)
     target = 0.6 * 2 ** np.random.default_rng(stream_seed("random-exposure", int(seed), int(variant))).uniform(-1, 1)
     owned = texture_dir is None
@@ -1206,7 +1307,7 @@ def generate(variant: int, seed: int = 0, assets=None, texture_dir: str | None =
     best = None
     try:
         for attempt in range(MAX_ATTEMPTS):
-            scene = _draw_once(rng, assets, int(variant), int(seed), attempt)
+            scene = _draw_once(rng, assets, int(variant), int(seed), attempt, gap_rooms)
             stats = _preview(scene, texture_dir, getattr(assets, "directory", None))
             if best is None or stats["lit"] > best[1]["lit"]:
                 best = (scene, stats)
@@ -1257,10 +1358,10 @@ def write(scene: RandomScene, path: str, assets_dir: str | None) -> str:
     return path
 
 
-def scene_file(variant: int, seed: int, assets, path: str, reuse: bool = True) -> str:
+def scene_file(variant: int, seed: int, assets, path: str, reuse: bool = True, gap_rooms: float = 0.0) -> str:
     """The XML file of a variant at `path`: kept when it exists and `reuse` (a dataset renders
     what it wrote), else generated (checked by preview) and written. Returns path."""
     if reuse and os.path.isfile(path):
         return path
-    scene = generate(variant, seed, assets)       # previews in a temporary folder: no bitmaps of rejected draws
+    scene = generate(variant, seed, assets, gap_rooms=gap_rooms)       # previews in a temporary folder: no bitmaps of rejected draws
     return write(scene, path, getattr(assets, "directory", None))

@@ -515,24 +515,26 @@ def assets_identity(name: str, assets_dir: str | None = None) -> str:
 
 
 def load(name: str, variant: int = 0, assets_dir: str | None = None, scene_path: str | None = None,
-         seed: int = 0):
+         seed: int = 0, gap_rooms: float = 0.0):
     """The scene `name` (a family of FAMILIES, or a Mitsuba 3 XML file) as (scene, camera, label).
 
     camera: {"fov", "to_world", ...; "size": (width, height) of an XML scene's film}. For a family
     the variant's random draws come from stream_seed(name, variant). The `random` family is drawn
     from (variant, seed) and rendered from its XML file: `scene_path` (kept when it exists, as a
-    dataset renders what it wrote), else a temporary file removed once loaded. Raises RenderError
+    dataset renders what it wrote), else a temporary file removed once loaded; `gap_rooms`: its share
+    of rooms lit through a gap (random_scenes). Raises RenderError
     with the reason for an unknown name or a file Mitsuba cannot load.
     """
     mi = mitsuba()
     if name == random_scenes.FAMILY:
         assets = Assets(assets_dir)
         if scene_path is not None:
-            path = random_scenes.scene_file(variant, seed, assets, scene_path)
+            path = random_scenes.scene_file(variant, seed, assets, scene_path, gap_rooms=gap_rooms)
             scene, camera = _load_xml(path)
         else:
             with tempfile.TemporaryDirectory(prefix="kpcn-random-") as folder:
-                path = random_scenes.scene_file(variant, seed, assets, os.path.join(folder, "scene.xml"))
+                path = random_scenes.scene_file(variant, seed, assets, os.path.join(folder, "scene.xml"),
+                                                gap_rooms=gap_rooms)
                 scene, camera = _load_xml(path)   # Mitsuba has read every file it names
         return scene, camera, random_scene_label(variant, seed)
     if name in FAMILIES:

@@ -192,3 +192,100 @@ def test_another_scene_seed_is_another_dataset(mi, tmp_path):
         dataset.check_settings(out, {"width": 8, "height": 8, "referenceSpp": 4, "passes": 2, "renderer": "r",
                                      "assets": "a", "exposure": "none", "sceneSeed": 1, "families": ["random"],
                                      "spp": [2]})
+
+
+def gap_rooms(assets, count, share=1.0, first=0):
+    """The first `count` variants from `first` that `share` makes rooms lit through a gap."""
+    found = []
+    for variant in range(first, first + 400):
+        scene = random_scenes.draw(variant, 0, assets, gap_rooms=share)
+        if "gap" in scene.info:
+            found.append(scene)
+        if len(found) == count:
+            return found
+    pytest.fail(f"fewer than {count} rooms lit through a gap in 400 variants")
+
+
+def test_rooms_lit_through_a_gap_change_only_the_rooms_they_pick(assets):
+    """A share of 0 draws every variant as without the option; a share of 0.5 changes only the
+    variants it makes gap rooms (its own stream), and those are rooms with one opening lit by the
+    sky alone: no lamp, spot, point light or emitter behind glass inside."""
+    picked = 0
+    for variant in range(80):
+        plain = random_scenes.draw(variant, 0, assets)
+        assert random_scenes.draw(variant, 0, assets, gap_rooms=0.0).xml("/a", "t") == plain.xml("/a", "t")
+        half = random_scenes.draw(variant, 0, assets, gap_rooms=0.5)
+        if "gap" not in half.info:
+            assert half.xml("/a", "t") == plain.xml("/a", "t"), variant
+            continue
+        picked += 1
+        assert plain.info["setting"] == half.info["setting"] == "room"
+        assert "through_gap" in half.info["lights"]
+        assert not {"area", "spot", "point", "behind_glass"} & set(half.info["lights"]), half.info["lights"]
+        root = ElementTree.fromstring(half.xml("/a", "t"))
+        assert not [e for e in root.iter("emitter") if e.get("type") in ("area", "spot", "point")]
+    assert picked >= 2
+    kinds = {scene.info["gap"]["kind"] for scene in gap_rooms(assets, 12)}
+    assert kinds == set(random_scenes.GAP_KINDS), kinds
+
+
+def test_the_wall_around_an_opening_covers_the_wall_less_the_opening():
+    low, high = np.array([-2.0, 0.0, -1.0]), np.array([3.0, 2.5, 4.0])
+    opening_low, opening_high = np.array([-2.0, 0.0, 0.5]), np.array([-2.0, 2.0, 0.62])   # a door in x = -2
+    pieces = random_scenes._around_opening(low, high, opening_low, opening_high, axis=0)
+    area = sum((b[1] - a[1]) * (b[2] - a[2]) for a, b in pieces)
+    assert area == pytest.approx(2.5 * 5.0 - 2.0 * 0.12)
+    rng = np.random.default_rng(0)
+    for point in rng.uniform([0, -1.0], [2.5, 4.0], (2000, 2)):   # (y, z) on the wall
+        inside = [bool(np.all([a[1], a[2]] <= point) and np.all(point <= [b[1], b[2]])) for a, b in pieces]
+        in_opening = 0.0 <= point[0] <= 2.0 and 0.5 <= point[1] <= 0.62
+        assert sum(inside) == (0 if in_opening else 1), point   # each wall point in exactly one piece
+
+
+def test_a_room_lit_through_a_gap_is_closed_but_for_its_opening(mi, assets, tmp_path):
+    """Rays from the camera leave the room only through the opening, and rays aimed at the
+    opening's middle meet no wall."""
+    escaped_in_all = 0
+    for scene in gap_rooms(assets, 3, first=100):
+        path = random_scenes.write(scene, str(tmp_path / f"room_{scene.variant}.xml"), assets.directory)
+        loaded = mi.load_file(path)
+        origin = np.array(loaded.sensors()[0].world_transform().translation()).ravel()
+        gap = scene.info["gap"]
+        low, high = np.array(gap["low"]), np.array(gap["high"])
+        axis = int(np.argmin(high - low))      # the opening is flat along its wall's axis
+        directions = np.random.default_rng(1).normal(size=(20000, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        aimed = (low + high) / 2 - origin
+        directions = np.vstack([directions, aimed / np.linalg.norm(aimed)])
+
+        def cast(d):
+            rays = mi.Ray3f(mi.Point3f(*[np.full(len(d), c, np.float32) for c in origin]),
+                            mi.Vector3f(*[d[:, i].astype(np.float32) for i in range(3)]))
+            hit = loaded.ray_intersect(rays)
+            walls = mi.Bool(False)
+            for shape in loaded.shapes():
+                if shape.id().startswith("setting"):
+                    walls |= hit.shape == mi.ShapePtr(shape)
+            return np.array(hit.is_valid(), dtype=bool), np.array(walls, dtype=bool)
+
+        valid, wall = cast(directions)
+        escaped = directions[~valid]
+        escaped_in_all += len(escaped)
+        t = (low[axis] - origin[axis]) / escaped[:, axis]
+        crossing = origin + t[:, None] * escaped
+        others = [i for i in range(3) if i != axis]
+        assert np.all(t > 0)
+        assert np.all((crossing[:, others] >= low[others] - 1e-3) & (crossing[:, others] <= high[others] + 1e-3))
+        assert not wall[-1], "a wall where the opening should be"
+    assert escaped_in_all > 0
+
+
+def test_a_dataset_records_its_share_of_gap_rooms(tmp_path):
+    out = str(tmp_path / "data")
+    os.makedirs(out)
+    settings = {"width": 8, "height": 8, "referenceSpp": 4, "passes": 2, "renderer": "r", "assets": "a",
+                "exposure": "none", "sceneSeed": 0, "families": ["random"], "spp": [2]}
+    dataset.check_settings(out, settings)                       # made before the option: no gapRooms
+    dataset.check_settings(out, settings | {"gapRooms": 0.0})   # what it was made with
+    with pytest.raises(render.RenderError, match="gapRooms"):
+        dataset.check_settings(out, settings | {"gapRooms": 0.25})
