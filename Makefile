@@ -283,10 +283,15 @@ experiments: $(STAMP) native records
 # batch of 5 and 3,000 steps. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
 # A configuration that changes the records (kernel size, decomposition, patch size) makes its own
 # set from data/train3 when it trains, ~12 GB (27 GB at 97x97), deleted once its seeds are done.
+# Every configuration of both trains from scratch at 1e-4 with gradients clipped at norm 1 (RANDOM_BASE):
+# at the paper's 1e-5 the base, from scratch on these records, still validated worse than the noisy
+# input after 1,500 steps (ratio to noisy 2.2, the same without augmentation after 600: 1.5), while
+# at 1e-4 with clipping it was at 0.25 after 600 (docs/experiments/findings.md).
+RANDOM_BASE := --base=learningRate=1e-4,clipGradientNorm=1
 RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
-	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10 --dropRecords
+	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10 --dropRecords $(RANDOM_BASE)
 # in the order they run (each configuration's seeds together): the levers most likely to matter first
-RECIPE_CONFIGS := base,batch-16,cosine,clip-1e-4,patch-97,no-augmentation,batch-32
+RECIPE_CONFIGS := base,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
 RECIPE_SECONDS ?= 3600
 recipe: $(STAMP) native records-3
 	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --secondsPerConfig=$(RECIPE_SECONDS) \

@@ -87,6 +87,7 @@ CONFIGURATIONS: dict[str, tuple[str, dict]] = {
     # (median 1.3), specular 0.02-0.4 (median 0.1); 0.1 bounds the specular network's spikes
     "clip-1e-4": ("recipe: 10x the paper's rate with gradient-norm clipping at 0.1 (the 1e-4 collapse)",
                   {"learningRate": 1e-4, "clipGradientNorm": 0.1}),
+    "no-clip": ("recipe: no gradient-norm clipping (make recipe's base clips at norm 1)", {"clipGradientNorm": 0.0}),
     "no-augmentation": ("recipe: every patch at its rendered exposure (the base exposes by up to 4 stops)",
                         {"exposureAugmentation": 0}),
     # the loss sees the patch less the kernel's margin: 45^2 of 65^2 (48% of the convolutions' pixels)
@@ -604,6 +605,10 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
              "up to the step shown. The relMSE of one validation pass is "
              "dominated by a few dark, noisy pixels and can change tenfold from one pass to the next (see "
              "runs.csv), so the network L1s decide; relMSE differences under a factor of two are not findings.", ""]
+    if command.base:   # what every configuration, the base included, changes from the denoiser's defaults
+        lines += ["Every configuration here is the denoiser's defaults with " + ", ".join(
+            f"`{key}={value}`" for key, value in base_overrides(command.base).items())
+            + " (`--base`), then its own overrides.", ""]
     for title, at_step in ((f"At {common} steps (every configuration)", lambda name: common),
                            ("At the last step of each run", lambda name: last_steps[name])):
         lines += [f"## {title}", "",

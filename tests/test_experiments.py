@@ -61,6 +61,8 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     assert noisy["base"] == noisy["delta-variance"]
     table = open(data / "report" / "results.md").read()
     assert "| base | the defaults | 4 |" in table and "delta-variance" in table and "cores" in table
+    base_line = next(line for line in table.splitlines() if line.endswith("(`--base`), then its own overrides."))
+    assert "`numKernels=8`" in base_line   # the --base every configuration shares
     assert os.path.getsize(data / "report" / "curves.png") > 10_000
     # the final weights on every validation patch alike: three positive ratios per configuration
     final = [line for line in table.splitlines() if line.startswith("| base | 4 |")]
