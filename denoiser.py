@@ -47,7 +47,7 @@ from initialize import DENOISER, Config  # noqa: E402
 from kpcnlib import callbacks, frames  # noqa: E402
 from kpcnlib.bands import BufferBands, band_writer  # noqa: E402
 from kpcnlib.distribute import LOST_WORKER_ERRORS, is_chief, make_strategy  # noqa: E402
-from kpcnlib.errors import KpcnError, RecordsError, TrainingError, WeightsError  # noqa: E402
+from kpcnlib.errors import DivergedError, KpcnError, RecordsError, TrainingError, WeightsError  # noqa: E402
 from kpcnlib.export import ExportedDenoiser, export_saved_model  # noqa: E402
 from kpcnlib.exr import check_same_size, read_buffers  # noqa: E402
 from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
@@ -335,10 +335,10 @@ class Trainer:
         # phase 2 the final one; and both gradient norms.
         optimised = (losses[0], losses[1]) if step < config.numIterations else (losses[2],)
         if not all(math.isfinite(x) for x in optimised + tuple(losses[3:])):
-            raise TrainingError(
+            raise DivergedError(
                 f"non-finite loss or gradient at step {step} (diffuse {losses[0]}, specular {losses[1]}, final "
                 f"{losses[2]}; gradient norms {losses[3]}, {losses[4]}); stopped without saving, the last good "
-                f"checkpoint is {self.last_good_checkpoint()}")
+                f"checkpoint is {self.last_good_checkpoint()}", step)
         return losses
 
     def validate(self, validation: tf.data.Dataset, writer=None, step: int = 0) -> dict:

@@ -6,8 +6,8 @@ a programming error still shows its traceback.
 
 from __future__ import annotations
 
-__all__ = ["KpcnError", "BufferFileError", "OutputError", "RecordsError", "TrainingError", "WeightsError",
-           "NonFiniteInputWarning"]
+__all__ = ["KpcnError", "BufferFileError", "OutputError", "RecordsError", "TrainingError", "DivergedError",
+           "WeightsError", "NonFiniteInputWarning"]
 
 
 class KpcnError(Exception):
@@ -31,6 +31,15 @@ class RecordsError(KpcnError, ValueError):
 
 class TrainingError(KpcnError, RuntimeError):
     """Training cannot go on (non-finite loss, a run folder of another architecture, ...)."""
+
+
+class DivergedError(TrainingError):
+    """The optimised loss or a gradient norm became non-finite at `step`: the run diverged (its last
+    good checkpoint stands; nothing after it is saved)."""
+
+    def __init__(self, message: str, step: int):
+        super().__init__(message)
+        self.step = step
 
 
 class WeightsError(KpcnError, ValueError):

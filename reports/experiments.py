@@ -53,7 +53,7 @@ import metrics  # noqa: E402
 import utilities  # noqa: E402
 from initialize import Command, Config, cpu_flags  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
-from kpcnlib.errors import KpcnError  # noqa: E402
+from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic  # noqa: E402
 from kpcnlib.validation import patch_errors  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
@@ -388,6 +388,8 @@ def run_is_complete(name: str, command) -> bool:
     """Whether a run has trained its whole budget (--steps, or its budget.json's steps)."""
     folder = configuration(name, command).checkpointDir
     summary, budget = (os.path.join(folder, f) for f in ("training.json", "budget.json"))
+    if os.path.exists(os.path.join(folder, DIVERGED)):
+        return True   # a result: trained again from its last good checkpoint it would diverge again
     done = json.load(open(summary)) if os.path.exists(summary) else {}
     if command.secondsPerConfig:
         steps = json.load(open(budget))["steps"] if os.path.exists(budget) else None
@@ -396,8 +398,12 @@ def run_is_complete(name: str, command) -> bool:
     return bool(done.get("complete")) and steps is not None and done.get("steps", 0) >= steps
 
 
+DIVERGED = "diverged.json"   # in a run's folder: the step at which its training diverged, and the error
+
+
 def run(name: str, command, seconds_left: float | None) -> bool:
-    """Train one run to its budget (or until seconds_left). True when it is complete."""
+    """Train one run to its budget (or until seconds_left). True when it is complete, or diverged
+    (DIVERGED in its folder)."""
     config = configuration(name, command, budget_steps(name, configuration(name, command), command))
     if run_is_complete(name, command):
         return True   # complete for this budget; a larger one continues the run from its last checkpoint
@@ -406,7 +412,15 @@ def run(name: str, command, seconds_left: float | None) -> bool:
     if seconds_left is not None:
         config = config.replace(maxTrainSeconds=max(1, int(seconds_left)))
     print(f"== {name}: {question(name)} ({config.numIterations} steps)", flush=True)
-    summary = denoiser.train(config)
+    try:
+        summary = denoiser.train(config)
+    except DivergedError as e:
+        # a configuration that diverges is a finding (the paper's claim about DPCN is one), not the
+        # end of the other runs: recorded, reported, and not trained again (delete the file to retry)
+        write_text_atomic(os.path.join(config.checkpointDir, DIVERGED),
+                          json.dumps({"step": e.step, "error": str(e), "cpu": cpu_description()}, indent=2) + "\n")
+        print(f"{name}: diverged at step {e.step}; recorded in {DIVERGED}, the other runs go on", flush=True)
+        return True
     hardware = os.path.join(config.checkpointDir, "hardware.jsonl")
     with open(hardware, "a") as f:   # one line per call: which CPU trained which steps
         f.write(json.dumps({"cpu": cpu_description(), "steps": summary["steps"], "seconds": summary["seconds"]}) + "\n")
@@ -623,6 +637,13 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
                          f"{figures['diffuse']:.4f} ({figures['diffuse_noisy']:.4f}) | "
                          f"{figures['specular']:.4f} ({figures['specular_noisy']:.4f}) | {figures['relMSE']:.4f} |")
         lines.append("")
+    diverged = {name: json.load(open(path)) for name in names
+                if os.path.exists(path := os.path.join(run_dir(name, command), DIVERGED))}
+    if diverged:
+        lines += ["## Runs that diverged", "",
+                  "Their optimised loss or a gradient norm became non-finite; the tables above show them at their "
+                  "last validation before it, and they are not trained again.", ""]
+        lines += [f"- {name}: at step {record['step']}" for name, record in diverged.items()] + [""]
     lines += seed_lines(runs, last_steps)
     lines += replicate_lines(runs)
     lines += ["Hardware (per training call):", ""]

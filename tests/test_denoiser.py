@@ -697,8 +697,10 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(records):
     trainer.train(dataset, progress=False, stop_after_steps=3)
     good = trainer.manager.latest_checkpoint
     poisoned = dataset.map(lambda b: {**b, "diffGt": b["diffGt"] * np.float32(np.nan)})
-    with pytest.raises(errors.TrainingError, match=r"non-finite loss or gradient at step 3 .* last good checkpoint is .*ckpt-3"):
+    expected = r"non-finite loss or gradient at step 3 .* last good checkpoint is .*ckpt-3"
+    with pytest.raises(errors.DivergedError, match=expected) as caught:
         trainer.train(poisoned, progress=False)
+    assert caught.value.step == 3 and isinstance(caught.value, errors.TrainingError)
     assert trainer.manager.latest_checkpoint == good
 
 

@@ -286,3 +286,23 @@ def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, m
     assert cells[4] == f"{math.sqrt(0.36):.4f} (0%)", cells
     assert cells[7] == f"{math.sqrt(0.36) / base_final - 1:+.0%} (25%)", cells
     assert [c.strip() for c in base.strip("|").split("|")][4] == f"{base_final:.4f} (25%)"
+
+
+def test_a_run_that_diverges_is_recorded_and_the_others_go_on(data, monkeypatch):
+    """A non-finite loss in one run (DPCN's, say) is a result: recorded in its folder and in
+    results.md, the next configuration trains, and a second call trains neither again."""
+    train = denoiser.train
+
+    def diverging(config):
+        if "delta-variance" in config.checkpointDir:
+            raise experiments.DivergedError("non-finite loss or gradient at step 3", 3)
+        return train(config)
+
+    monkeypatch.setattr(experiments.denoiser, "train", diverging)
+    assert run_experiments(data, "--configs=delta-variance,base") == 0
+    record = json.load(open(data / "runs" / "delta-variance" / experiments.DIVERGED))
+    assert record["step"] == 3 and "non-finite" in record["error"]
+    assert json.load(open(data / "runs" / "base" / "training.json"))["complete"]
+    assert "- delta-variance: at step 3" in open(data / "report" / "results.md").read()
+    monkeypatch.setattr(experiments.denoiser, "train", lambda config: pytest.fail("trained again"))
+    assert run_experiments(data, "--configs=delta-variance,base") == 0
