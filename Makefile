@@ -286,10 +286,12 @@ experiments: $(STAMP) native records
 # Every configuration of both trains from scratch at 1e-4 with gradients clipped at norm 1 (RANDOM_BASE):
 # at the paper's 1e-5 the base, from scratch on these records, still validated worse than the noisy
 # input after 1,500 steps (ratio to noisy 2.2, the same without augmentation after 600: 1.5), while
-# at 1e-4 with clipping it was at 0.25 after 600 (docs/experiments/findings.md).
+# at 1e-4 with clipping it was at 0.25 after 600 (docs/experiments/findings.md). The shipped weights are
+# scored on the same validation patches in each results.md (--referenceWeights): what a run must beat.
 RANDOM_BASE := --base=learningRate=1e-4,clipGradientNorm=1
 RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
-	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10 --dropRecords $(RANDOM_BASE)
+	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10 --dropRecords $(RANDOM_BASE) \
+	--referenceWeights=weights/kpcn.weights.h5
 # in the order they run (each configuration's seeds together): the levers most likely to matter first
 RECIPE_CONFIGS := base,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
 RECIPE_SECONDS ?= 3600

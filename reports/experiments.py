@@ -137,6 +137,9 @@ COMMAND.flag("string", "backgroundOf", "base", "Configuration whose weights the 
              "runs (results.md); empty: no check.")
 COMMAND.flag("boolean", "finalWeights", True, "Also evaluate every configuration's final weights on each "
              "validation patch alike (results.md).")
+COMMAND.flag("string", "referenceWeights", "", "Weights (with their config beside) to score in the final weights' "
+             "table beside the configurations, on the base's validation patches: e.g. weights/kpcn.weights.h5, "
+             "what a configuration's run must beat to be worth shipping; empty: none.")
 COMMAND.flag("integer", "backgroundSpp", 16, "Sample count of the test frames of that check.", lower_bound=1)
 
 
@@ -668,20 +671,31 @@ def final_weights_lines(names: list[str], command) -> list[str]:
              "weighs every patch alike.", "",
              "| config | steps | diffuse ratio | specular ratio | final relMSE ratio |", "|---|---|---|---|---|"]
     errors, ratios = {}, {}
-    for name in names:
-        result = absolute_errors(name, command)
+    reference = []
+    if command.referenceWeights:   # scored like a run, its row first, outside the seeds' table
+        try:
+            # at the base's stops, as the runs are scored
+            reference = [(command.referenceWeights, weights_errors(command.referenceWeights, command.validationDir,
+                                                                   configuration("base", command).validationExposures))]
+        except KpcnError as e:   # weights of other settings than the base's validation patches
+            lines.append(f"(--referenceWeights not scored: {e})")
+    for name, result in reference + [(name, absolute_errors(name, command)) for name in names]:
         if result is None:
             continue
-        errors[name] = result
-        summary = json.load(open(os.path.join(run_dir(name, command), "training.json")))
+        is_reference = bool(reference) and name == reference[0][0]
+        steps = "—" if is_reference else json.load(open(os.path.join(run_dir(name, command), "training.json")))["steps"]
         geometric = {}
         for n in NETWORKS + ("final",):
             error, noisy = np.array(result[n]), np.array(result[n + "Noisy"])
             # a patch whose component is zero in both (no specular light) counts as ratio 1
             ratio = np.where(noisy > 0, error / np.maximum(noisy, 1e-30), 1.0)
             geometric[n] = float(np.exp(np.mean(np.log(np.maximum(ratio, 1e-6)))))
-        lines.append(f"| {name} | {summary['steps']} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
+        label = f"`{name}` (--referenceWeights)" if is_reference else name
+        lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
                      f"{geometric['final']:.3f} |")
+        if is_reference:
+            continue
+        errors[name] = result
         # a network the configuration does not have (no-decomposition's diffuse one) has ratio 1 on every
         # patch: 0 in the seeds' table, which shows it as "—"
         ratios[name] = {n: geometric[n] if any(np.array(result[n + "Noisy"]) > 0) else 0.0
@@ -719,8 +733,15 @@ def absolute_errors(name: str, command) -> dict | None:
     weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
     if not os.path.exists(weights):
         return None
+    return weights_errors(weights, record_dirs(name, command)[1])
+
+
+def weights_errors(weights: str, validation: str, exposures: str | None = None) -> dict:
+    """absolute_errors of any weights file on the validation records `validation`, at the stops of its
+    own config or `exposures` (validationExposures: weights validated at other stops than the runs')."""
     model, config = denoiser.load_model(weights)
-    validation = record_dirs(name, command)[1]
+    if exposures is not None:
+        config = config.replace(validationExposures=exposures)
     config = utilities.config_for_records(validation, config)   # patch-97 validates on the base's patches
     sidecar = utilities.load_sidecar(validation, config.dataName, config)
     frames = {f["id"]: f["noisy"] for shard in sidecar["shards"] for f in shard["frames"]}

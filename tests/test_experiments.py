@@ -73,6 +73,20 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     assert run_experiments(data) == 0
     assert list(csv.DictReader(open(data / "report" / "runs.csv"))) == rows
 
+    # weights from elsewhere (the shipped ones, say) scored beside them, at the runs' stops whatever
+    # their own config validates at: here the base's weights, validated at other stops, so the same
+    # ratios as the base's row
+    import shutil
+    reference = str(data / "elsewhere.weights.h5")
+    shutil.copy(data / "runs" / "base" / denoiser.WEIGHTS_NAME, reference)
+    own = json.load(open(denoiser.config_path_for_weights(str(data / "runs" / "base" / denoiser.WEIGHTS_NAME))))
+    own["flags"]["validationExposures"] = "-4,0,4"
+    json.dump(own, open(data / "elsewhere.config.json", "w"))
+    assert run_experiments(data, "--reportOnly", f"--referenceWeights={reference}") == 0
+    table = open(data / "report" / "results.md").read().splitlines()
+    scored = next(line for line in table if line.startswith(f"| `{reference}` (--referenceWeights) | — |"))
+    assert scored.split("|")[3:] == final[0].split("|")[3:]
+
 
 def test_unknown_configuration_or_base_flag_is_one_line(data, capsys):
     assert run_experiments(data, "--configs=base,nonsense") == 1
