@@ -11,7 +11,7 @@ import model as kpcn
 from initialize import Config
 from kpcnlib.errors import TrainingError
 
-__all__ = ["RATIO_FLOOR", "patch_errors", "reduce_patch_errors", "validate"]
+__all__ = ["RATIO_FLOOR", "patch_errors", "patch_ratios", "geometric_mean_ratio", "reduce_patch_errors", "validate"]
 
 # A patch's relMSE below this counts as this (a noise-free patch would make its ratio 0/0).
 RATIO_FLOOR = 1e-6
@@ -50,6 +50,20 @@ def patch_errors(model, config: Config, batch: dict) -> tuple[dict[str, np.ndarr
     return errors, out
 
 
+def patch_ratios(errors, noisy) -> np.ndarray:
+    """Each patch's error over the noisy input's, both floored at RATIO_FLOOR (a noise-free patch,
+    or a component a patch does not have, is 0/0: ratio 1)."""
+    return np.maximum(np.asarray(errors, np.float64), RATIO_FLOOR) / np.maximum(np.asarray(noisy, np.float64),
+                                                                                  RATIO_FLOOR)
+
+
+def geometric_mean_ratio(errors, noisy) -> float:
+    """The geometric mean over patches of patch_ratios: the figure no few bright or dark patches
+    decide (NaN for no patches)."""
+    ratio = patch_ratios(errors, noisy)
+    return float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
+
+
 def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     """Means over the patches (equal sizes, so the mean over every pixel) of `patch_errors`' values,
     and "relMSERatio": the geometric mean over the patches of relMSE / relMSENoisy (each floored at
@@ -58,8 +72,8 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     the ratio at each stop ({"-4": ..., "+0": ..., "+4": ...}) and "patches" the patches per stop."""
     values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()
               if name != "exposure"}
-    ratio = np.maximum(per_patch["relMSE"], RATIO_FLOOR) / np.maximum(per_patch["relMSENoisy"], RATIO_FLOOR)
-    values["relMSERatio"] = float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
+    ratio = patch_ratios(per_patch["relMSE"], per_patch["relMSENoisy"])
+    values["relMSERatio"] = geometric_mean_ratio(per_patch["relMSE"], per_patch["relMSENoisy"])
     values["patches"] = int(len(ratio))
     exposure = per_patch.get("exposure")
     stop_of = np.log2(exposure).round().astype(int) if exposure is not None else np.zeros(0, int)

@@ -55,7 +55,7 @@ from initialize import Command, Config, cpu_flags  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic  # noqa: E402
-from kpcnlib.validation import patch_errors  # noqa: E402
+from kpcnlib.validation import geometric_mean_ratio, patch_errors  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
 
 # name -> (question it answers, flag overrides). Suspects (a)-(f) and the paper's claims (issue 15).
@@ -685,11 +685,8 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         is_reference = bool(reference) and name == reference[0][0]
         steps = "—" if is_reference else json.load(open(os.path.join(run_dir(name, command), "training.json")))["steps"]
         geometric = {}
-        for n in NETWORKS + ("final",):
-            error, noisy = np.array(result[n]), np.array(result[n + "Noisy"])
-            # a patch whose component is zero in both (no specular light) counts as ratio 1
-            ratio = np.where(noisy > 0, error / np.maximum(noisy, 1e-30), 1.0)
-            geometric[n] = float(np.exp(np.mean(np.log(np.maximum(ratio, 1e-6)))))
+        for n in NETWORKS + ("final",):   # the ratio validation and shipping use (a zero component: 1)
+            geometric[n] = geometric_mean_ratio(result[n], result[n + "Noisy"])
         label = f"`{name}` (--referenceWeights)" if is_reference else name
         lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
                      f"{geometric['final']:.3f} |")

@@ -651,6 +651,16 @@ def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_nump
         values["relMSERatio"] * 10 ** (1 / len(expected)), rel=1e-6)
 
 
+def test_the_geometric_mean_ratio_floors_both_sides():
+    from kpcnlib.validation import RATIO_FLOOR, geometric_mean_ratio, patch_ratios
+
+    errors, noisy = [0.5, 0.0, 2e-7, 3.0], [1.0, 0.0, 1e-3, 3.0]   # halved, absent (0/0), below the floor, equal
+    expected = [0.5, 1.0, RATIO_FLOOR / 1e-3, 1.0]
+    np.testing.assert_allclose(patch_ratios(errors, noisy), expected)
+    assert geometric_mean_ratio(errors, noisy) == pytest.approx(np.prod(expected) ** 0.25)
+    assert np.isnan(geometric_mean_ratio([], []))
+
+
 def test_validation_of_a_huge_finite_output_is_finite(records):
     # A DPCN whose specular network predicts log colour 80 everywhere outputs exp(80) = 5.5e34: finite
     # in float32 (below the MAX_LOG_SPECULAR clamp), but its square is not. The relMSE is taken in
