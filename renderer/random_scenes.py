@@ -951,8 +951,8 @@ def _draw_once(rng, assets, variant: int, seed: int, attempt: int, gap_rooms: fl
     elif sky_open:
         sky = str(rng.choice(["envmap", "sunsky", "directional", "constant", "none"],
                              p=[0.42, 0.2, 0.1, 0.1, 0.18] if setting != "void" else [0.5, 0.2, 0.05, 0.15, 0.1]))
-        if sky == "envmap" and not d.envmaps:
-            sky = "sunsky"
+    if sky == "envmap" and not d.envmaps:   # assets without environment maps
+        sky = "sunsky"
     strength = lambda: _log_uniform(rng, 0.4, 2.5)   # noqa: E731  (irradiance at the objects)
     if sky == "envmap":
         path = str(rng.choice(d.envmaps))

@@ -229,6 +229,14 @@ def test_rooms_lit_through_a_gap_change_only_the_rooms_they_pick(assets):
     assert kinds == set(random_scenes.GAP_KINDS), kinds
 
 
+def test_rooms_lit_through_a_gap_draw_without_environment_maps(tmp_path):
+    """Assets without environment maps (an empty --assetsDir): a gap room's sky is then another."""
+    bare = scenes.Assets(str(tmp_path))
+    assert not bare.envmaps
+    for scene in gap_rooms(bare, 8):
+        assert "envmap" not in scene.info["lights"] and "through_gap" in scene.info["lights"]
+
+
 def test_the_wall_around_an_opening_covers_the_wall_less_the_opening():
     low, high = np.array([-2.0, 0.0, -1.0]), np.array([3.0, 2.5, 4.0])
     opening_low, opening_high = np.array([-2.0, 0.0, 0.5]), np.array([-2.0, 2.0, 0.62])   # a door in x = -2
