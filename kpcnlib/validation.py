@@ -60,7 +60,10 @@ def patch_ratios(errors, noisy) -> np.ndarray:
 def geometric_mean_ratio(errors, noisy) -> float:
     """The geometric mean over patches of patch_ratios: the figure no few bright or dark patches
     decide (NaN for no patches)."""
-    ratio = patch_ratios(errors, noisy)
+    return _geometric_mean(patch_ratios(errors, noisy))
+
+
+def _geometric_mean(ratio: np.ndarray) -> float:
     return float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
 
 
@@ -73,14 +76,13 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()
               if name != "exposure"}
     ratio = patch_ratios(per_patch["relMSE"], per_patch["relMSENoisy"])
-    values["relMSERatio"] = geometric_mean_ratio(per_patch["relMSE"], per_patch["relMSENoisy"])
+    values["relMSERatio"] = _geometric_mean(ratio)
     values["patches"] = int(len(ratio))
     exposure = per_patch.get("exposure")
     stop_of = np.log2(exposure).round().astype(int) if exposure is not None else np.zeros(0, int)
     stops = sorted(set(stop_of))
     if len(stops) > 1:   # patches seen at several exposures (--validationExposures): the ratio at each
-        log_ratio = np.log(ratio)
-        values["relMSERatioByStop"] = {f"{k:+d}": float(np.exp(np.mean(log_ratio[stop_of == k]))) for k in stops}
+        values["relMSERatioByStop"] = {f"{k:+d}": _geometric_mean(ratio[stop_of == k]) for k in stops}
         values["patches"] = int(len(ratio) // len(stops))
     return values
 
