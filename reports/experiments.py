@@ -670,33 +670,34 @@ def final_weights_lines(names: list[str], command) -> list[str]:
              "work in other spaces). Unlike the validation L1 above, which the brightest frames decide, this "
              "weighs every patch alike.", "",
              "| config | steps | diffuse ratio | specular ratio | final relMSE ratio |", "|---|---|---|---|---|"]
-    errors, ratios = {}, {}
-    reference = []
-    if command.referenceWeights:   # scored like a run, its row first, outside the seeds' table
-        try:
-            # at the base's stops, as the runs are scored
-            reference = [(command.referenceWeights, weights_errors(command.referenceWeights, command.validationDir,
-                                                                   configuration("base", command).validationExposures))]
-        except KpcnError as e:   # weights of other settings than the base's validation patches
-            lines.append(f"(--referenceWeights not scored: {e})")
-    for name, result in reference + [(name, absolute_errors(name, command)) for name in names]:
-        if result is None:
-            continue
-        is_reference = bool(reference) and name == reference[0][0]
-        steps = "—" if is_reference else json.load(open(os.path.join(run_dir(name, command), "training.json")))["steps"]
-        geometric = {}
-        for n in NETWORKS + ("final",):   # the ratio validation and shipping use (a zero component: 1)
-            geometric[n] = geometric_mean_ratio(result[n], result[n + "Noisy"])
-        label = f"`{name}` (--referenceWeights)" if is_reference else name
+    columns = NETWORKS + ("final",)
+
+    def row(label: str, steps, result: dict) -> dict:
+        """The table's row of one set of weights; returns its geometric-mean ratios (the ratio
+        validation and shipping use: a component absent from a patch counts 1)."""
+        geometric = {n: geometric_mean_ratio(result[n], result[n + "Noisy"]) for n in columns}
         lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
                      f"{geometric['final']:.3f} |")
-        if is_reference:
+        return geometric
+
+    if command.referenceWeights:   # its row first, outside the seeds' table, at the base's stops as the runs
+        try:
+            result = weights_errors(command.referenceWeights, command.validationDir,
+                                    configuration("base", command).validationExposures)
+            row(f"`{command.referenceWeights}` (--referenceWeights)", "—", result)
+        except KpcnError as e:   # weights of other settings than the base's validation patches
+            lines.append(f"(--referenceWeights not scored: {e})")
+    errors, ratios = {}, {}
+    for name in names:
+        result = absolute_errors(name, command)
+        if result is None:
             continue
         errors[name] = result
+        steps = json.load(open(os.path.join(run_dir(name, command), "training.json")))["steps"]
+        geometric = row(name, steps, result)
         # a network the configuration does not have (no-decomposition's diffuse one) has ratio 1 on every
         # patch: 0 in the seeds' table, which shows it as "—"
-        ratios[name] = {n: geometric[n] if any(np.array(result[n + "Noisy"]) > 0) else 0.0
-                        for n in NETWORKS + ("final",)}
+        ratios[name] = {n: geometric[n] if any(np.array(result[n + "Noisy"]) > 0) else 0.0 for n in columns}
     lines += [""] + seed_table(
         "The final weights by seed: each configuration's mean and the spread of its seeds",
         "The geometric-mean ratios of the table above", ratios,
