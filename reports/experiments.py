@@ -343,9 +343,12 @@ def budget_steps(run: str, config: Config, command) -> int:
         measured = {"secondsPerStep": measure_step_seconds(run, config, command), "cpu": cpu_description()}
     measured |= {"secondsPerConfig": command.secondsPerConfig,
                  "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
+    text = json.dumps(measured, indent=2) + "\n"
     for folder in dict.fromkeys((first_seed, config.checkpointDir)):
-        make_folder(folder)
-        write_text_atomic(os.path.join(folder, "budget.json"), json.dumps(measured, indent=2) + "\n")
+        budget = os.path.join(folder, "budget.json")
+        if not os.path.exists(budget) or open(budget).read() != text:   # written once per new budget
+            make_folder(folder)
+            write_text_atomic(budget, text)
     return measured["steps"]
 
 
@@ -389,7 +392,7 @@ def measure_budgets(names: list[str], command) -> None:
 
 def run_is_complete(name: str, command) -> bool:
     """Whether a run has trained its whole budget (--steps, or its budget.json's steps)."""
-    folder = configuration(name, command).checkpointDir
+    folder = run_dir(name, command)
     summary, budget = (os.path.join(folder, f) for f in ("training.json", "budget.json"))
     if os.path.exists(os.path.join(folder, DIVERGED)):
         return True   # a result: trained again from its last good checkpoint it would diverge again
@@ -407,7 +410,10 @@ DIVERGED = "diverged.json"   # in a run's folder: the step at which its training
 def run(name: str, command, seconds_left: float | None) -> bool:
     """Train one run to its budget (or until seconds_left). True when it is complete, or diverged
     (DIVERGED in its folder)."""
-    config = configuration(name, command, budget_steps(name, configuration(name, command), command))
+    config = configuration(name, command)
+    steps = budget_steps(name, config, command)
+    if steps != config.numIterations:   # a wall-clock budget: the same run at its measured steps
+        config = configuration(name, command, steps)
     if run_is_complete(name, command):
         return True   # complete for this budget; a larger one continues the run from its last checkpoint
     if has_own_records(config, command):

@@ -183,7 +183,10 @@ def test_a_seconds_budget_fixes_each_runs_steps_from_its_measured_step_time(data
     assert budget["steps"] == 4 and budget["secondsPerStep"] == 0.25 and "cores" in budget["cpu"]
     assert json.load(open(data / "runs" / "batch-16" / "budget.json"))["steps"] == 2   # 16 patches a step: 0.5 s
     assert json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 4
+    written = os.stat(data / "runs" / "base" / "budget.json").st_mtime_ns
     monkeypatch.setattr(experiments, "seconds_per_step", lambda config: pytest.fail("measured again"))
+    assert run_experiments(data, "--configs=base", "--secondsPerConfig=1") == 0   # complete: nothing to do
+    assert os.stat(data / "runs" / "base" / "budget.json").st_mtime_ns == written   # the same budget: not rewritten
     assert run_experiments(data, "--configs=base", "--secondsPerConfig=2") == 0
     assert json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 8
 
