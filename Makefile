@@ -277,7 +277,7 @@ experiments: $(STAMP) native records
 	$(PY) -m reports.experiments $(EXPERIMENT_FLAGS)
 
 
-# The same runner on the random scenes' records (make records-3), each configuration twice (seeds 0, 1):
+# The same runner on the random scenes' records (make records-3):
 # issue 28's recipe, its levers at equal wall-clock time (RECIPE_SECONDS of training a run; the steps
 # follow from each configuration's step time, measured once), and issue 30's claims at the paper's
 # batch of 5 and 3,000 steps. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
@@ -290,18 +290,21 @@ experiments: $(STAMP) native records
 # scored on the same validation patches in each results.md (--referenceWeights): what a run must beat.
 RANDOM_BASE := --base=learningRate=1e-4,clipGradientNorm=1
 RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
-	--validationDir=data/val_records3 --seeds=0,1 --validationsPerRun=10 --dropRecords $(RANDOM_BASE) \
-	--referenceWeights=weights/kpcn.weights.h5
-# in the order they run (each configuration's seeds together): the levers most likely to matter first
-RECIPE_CONFIGS := base,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
+	--validationDir=data/val_records3 --dropRecords $(RANDOM_BASE) --referenceWeights=weights/kpcn.weights.h5
+# In the order they run: the levers most likely to matter first. The base twice (seeds 0 and 1: the
+# spread every verdict is read against), each lever once: two seeds of every lever would take 19 h of
+# this CPU instead of 11 (an hour of training a run, plus 5 validations of ~95 s each).
+RECIPE_CONFIGS := base,base@1,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
 RECIPE_SECONDS ?= 3600
 recipe: $(STAMP) native records-3
-	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --secondsPerConfig=$(RECIPE_SECONDS) \
-		$(RANDOM_EXPERIMENTS) --runsDir=runs/recipe --output=docs/experiments/recipe $(EXPERIMENT_FLAGS)
+	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --seeds=0 --validationsPerRun=5 \
+		--secondsPerConfig=$(RECIPE_SECONDS) $(RANDOM_EXPERIMENTS) --runsDir=runs/recipe \
+		--output=docs/experiments/recipe $(EXPERIMENT_FLAGS)
 
+# issue 30 asks for two seeds of every claim
 CLAIM_CONFIGS := base,kernel-11,kernel-5,no-decomposition,dpcn
 claims: $(STAMP) native records-3
-	$(PY) -m reports.experiments --configs=$(CLAIM_CONFIGS) --steps=3000 \
+	$(PY) -m reports.experiments --configs=$(CLAIM_CONFIGS) --seeds=0,1 --validationsPerRun=10 --steps=3000 \
 		$(RANDOM_EXPERIMENTS) --runsDir=runs/claims --output=docs/experiments/claims $(EXPERIMENT_FLAGS)
 
 # 32 variants of the random scene family (renderer/random_scenes.py, issue 27) at 16 spp, their

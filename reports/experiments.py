@@ -15,8 +15,10 @@ kept in budget.json (so a resumed run, on any CPU, keeps its steps, and a learni
 horizon; the seeds of a configuration share its steps). `validationsPerRun` spreads a run's
 validations evenly over its steps instead of every `validationEvery`. --seeds trains each
 configuration once per seed (weight initialisation and batch order; the records are the same):
-run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the others, and results.md gives each configuration's mean and the spread of its seeds, the noise
-floor of every difference. A configuration that changes how records are made (the specular variance
+run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the others, and results.md
+gives each configuration's mean and the spread of its seeds, the noise floor of every difference.
+An entry of --configs that names its seed is that run alone (--configs=base,base@1,cosine --seeds=0:
+the base's spread measured once, cosine trained once and compared against it). A configuration that changes how records are made (the specular variance
 mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
 beside the others (data/records-<name>). Runs live in runsDir/<name> and resume like any training
 run; a complete one is not redone. Writes into --output:
@@ -110,7 +112,8 @@ CSV_COLUMNS = ("config", "network", "step", "seconds", "train_loss", "validation
                "validation_relMSE")
 
 COMMAND = Command("python -m reports.experiments", __doc__)
-COMMAND.flag("list", "configs", DEFAULT_CONFIGS, f"Configurations to train, of: {', '.join(CONFIGURATIONS)}.")
+COMMAND.flag("list", "configs", DEFAULT_CONFIGS, f"Configurations to train, of: {', '.join(CONFIGURATIONS)}; "
+             "name@seed for one run of that seed alone.")
 COMMAND.flag("integer", "steps", 1000, "Steps (batches of trainBatchSize patches) per configuration.", lower_bound=1)
 COMMAND.flag("integer", "validationEvery", 100, "Validate every this many steps.", lower_bound=1)
 COMMAND.flag("integer", "validationsPerRun", 0, "Validate this many times a run, evenly over its steps, instead "
@@ -166,12 +169,17 @@ def split_run(run: str) -> tuple[str, int | None]:
 
 
 def run_names(command) -> list[str]:
-    """The runs of --configs x --seeds, each configuration's seeds together; seed 0 is the plain name."""
+    """The runs of --configs x --seeds, each configuration's seeds together; seed 0 is the plain name.
+    An entry that names its seed (base@1) is that one run, whatever --seeds says."""
     seeds = [s.strip() for s in command.seeds if s.strip()]
     if not seeds or not all(s.isdigit() for s in seeds):
         raise KpcnError(f"--seeds: whole numbers from 0 (got {','.join(command.seeds)})")
-    names = [n.strip() for n in command.configs if n.strip()]
-    return [name if int(seed) == 0 else f"{name}@{int(seed)}" for name in names for seed in seeds]
+    runs = []
+    for entry in (n.strip() for n in command.configs if n.strip()):
+        name, seed = split_run(entry)
+        for chosen in ([seed] if seed is not None else [int(s) for s in seeds]):
+            runs.append(name if chosen == 0 else f"{name}@{chosen}")
+    return list(dict.fromkeys(runs))
 
 
 def run_dir(run: str, command) -> str:
@@ -552,27 +560,30 @@ def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[
 
 
 def seed_table(title: str, what: str, figures: dict[str, dict], keys: tuple[tuple[str, str], ...]) -> list[str]:
-    """A markdown table of the configurations with more than one seed among `figures` (run name ->
-    {key: value}): each key's mean over the seeds and their spread, (largest - smallest) / smallest;
-    then each configuration against the base: the relative difference of the means beside the larger
-    of the two spreads (a difference inside it is not a finding). [] where no configuration has two."""
+    """A markdown table of the configurations among `figures` (run name -> {key: value}) once one of
+    them has more than one seed: each key's mean over the seeds and their spread, (largest - smallest)
+    / smallest ("—" for one seed); then each configuration against the base: the relative difference
+    of the means beside the larger of the two spreads, a configuration of one seed beside the base's
+    (a difference inside it is not a finding). [] where no configuration has two seeds."""
     groups: dict[str, list[dict]] = {}
     for run, values in figures.items():
         groups.setdefault(split_run(run)[0], []).append(values)
-    groups = {name: group for name, group in groups.items() if len(group) > 1}
-    if not groups:
+    if not any(len(group) > 1 for group in groups.values()):
         return []
     summary = {name: {key: mean_and_spread([f[key] for f in group]) for key, _ in keys}
                for name, group in groups.items()}
     lines = [f"## {title}", "",
-             f"{what}; spread = (largest - smallest) / smallest over the seeds. Against the base: "
-             "the relative difference of the means, and in brackets the larger of the two configurations' "
-             "spreads; a difference inside its bracket does not separate the two.", "",
+             f"{what}; spread = (largest - smallest) / smallest over the seeds (— for one seed). Against "
+             "the base: the relative difference of the means, and in brackets the larger of the two "
+             "configurations' spreads (for a configuration of one seed, the base's); a difference inside its "
+             "bracket does not separate the two.", "",
              "| config | seeds | " + " | ".join(f"{label} mean (spread)" for _, label in keys) + " | "
              + " | ".join(f"{label} vs base" for _, label in keys) + " |",
              "|---|---|" + "---|" * (2 * len(keys))]
     for name, means in summary.items():
-        cells = ["—" if means[key] is None else f"{means[key][0]:.4f} ({means[key][1]:.0%})" for key, _ in keys]
+        single = len(groups[name]) == 1   # one seed: no spread of its own (mean_and_spread gives 0)
+        cells = ["—" if means[key] is None else f"{means[key][0]:.4f} ({'—' if single else f'{means[key][1]:.0%}'})"
+                 for key, _ in keys]
         if "base" in summary and name != "base":
             base = summary["base"]
             cells += ["—" if means[key] is None or base[key] is None else

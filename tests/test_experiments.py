@@ -274,6 +274,24 @@ def test_seed_table_of_a_configuration_without_a_diffuse_network():
     assert cells[4] == "0.7000 (33%)" and cells[7] == f"{0.7 / 0.45 - 1:+.0%} (33%)", cells
 
 
+def test_a_configuration_of_one_seed_is_compared_with_the_base_against_the_bases_spread():
+    """--configs=base,base@1,cosine --seeds=0: the base twice, cosine once; cosine's row has no spread
+    of its own and its difference to the base stands beside the base's spread."""
+    command = experiments.COMMAND
+    command.parse(["experiments", "--configs=base,base@1,cosine,base@0", "--seeds=0"])
+    assert experiments.run_names(command) == ["base", "base@1", "cosine"]
+    command.parse(["experiments", "--configs=base@1,cosine", "--seeds=0,2"])
+    assert experiments.run_names(command) == ["base@1", "cosine", "cosine@2"]
+    figures = {"base": {"final": 0.2}, "base@1": {"final": 0.25}, "cosine": {"final": 0.18}}
+    lines = experiments.seed_table("t", "w", figures, (("final", "final"),))
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+             for line in lines if line.startswith("| ")}
+    assert cells["base"][1:3] == ["2", "0.2250 (25%)"], cells
+    assert cells["cosine"][1:4] == ["1", "0.1800 (—)", f"{0.18 / 0.225 - 1:+.0%} (25%)"], cells
+    assert experiments.seed_table("t", "w", {"base": {"final": 0.2}, "cosine": {"final": 0.1}},
+                                  (("final", "final"),)) == []   # no spread measured: no verdicts
+
+
 def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, monkeypatch):
     """The final-image ratio (the one figure comparable across kernel sizes, DPCN and no
     decomposition) gets each configuration's mean over its seeds, their spread and the difference to
