@@ -9,6 +9,9 @@ constant batch of network inputs, the gradient of a sum of their outputs, no ker
 loss, optimiser or data): training's patches/s over the bare figure is issue 31's training ratio
 (target >= 0.9).
 
+Validation: kpcnlib.validation.validate on the same records, eager at the training batch against
+traced at utilities.VALIDATION_BATCH_SIZE (what training validates with).
+
 Evaluation: denoise_image on a synthetic image at the default tile size; prints seconds and the
 peak resident memory of the process (target: < 4 GB for any image size; tiles bound it).
 
@@ -37,6 +40,7 @@ import utilities  # noqa: E402
 from benchmarks.benchmark_network import cpu_model  # noqa: E402
 from initialize import Command, Config, resolve_precision  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
+from kpcnlib.validation import validate  # noqa: E402
 from reports.stability import synthetic_frame  # noqa: E402
 
 
@@ -85,6 +89,30 @@ def bare_forward_backward_seconds(model, config: Config, steps: int, repeats: in
     return float(np.median(runs))
 
 
+def validation_seconds(model, config: Config) -> None:
+    """Prints a validation's seconds on the benchmark's records (kpcnlib.validation.validate, as
+    training runs it), eager at the training batch (how validation ran before its forward was
+    traced) and traced at utilities.VALIDATION_BATCH_SIZE; each after one pass that warms it up."""
+    figures = {}
+    for label, eager, batch in (("eager, batches of the training's", True, config.trainBatchSize),
+                                ("traced, batches of VALIDATION_BATCH_SIZE", False, utilities.VALIDATION_BATCH_SIZE)):
+        batches = list(utilities.InputExr(config.outputDir, config, training=False, batchSize=batch)[0])
+        tf.config.run_functions_eagerly(eager)
+        try:
+            validate(model, config, batches)   # warm-up: the trace (traced from the second call on)
+            validate(model, config, batches)
+            start = time.perf_counter()
+            validate(model, config, batches)
+            figures[label] = time.perf_counter() - start
+        finally:
+            tf.config.run_functions_eagerly(False)
+        patches = sum(int(b["frame"].shape[0]) for b in batches)
+        print(f"  validation, {label} ({batch}): {figures[label]:.1f} s for {patches} patches "
+              f"({patches / figures[label]:.1f} patches/s)")
+    eager, traced = figures.values()
+    print(f"  validation: traced {eager / traced:.2f}x as fast as eager")
+
+
 def main(command: Command, arguments: list[str]) -> int:
     if command.evalOnly:
         return evaluate_only(command)
@@ -119,6 +147,7 @@ def main(command: Command, arguments: list[str]) -> int:
                   f"{100 * summary['dataWaitSeconds'] / seconds:.1f}% of the time (target >= 7 patches/s; "
                   f"filling the shuffle buffer first took {summary['dataStartSeconds']:.1f} s); "
                   f"{bare / (seconds / steps):.2f}x the bare forward + backward's patches/s (target >= 0.9)")
+        validation_seconds(trainer.model, config)
 
     # Evaluation in fresh processes, so the peak memory is that of evaluation alone.
     for tile in [t for t in command.evalTiles if t != "none"]:

@@ -3,6 +3,8 @@ shipping decides on (reports/ship.py: new weights must lower "relMSERatio")."""
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import tensorflow as tf
 
@@ -10,11 +12,27 @@ import metrics
 import model as kpcn
 from initialize import Config
 from kpcnlib.errors import TrainingError
+from kpcnlib.streaming import TracedFromTheSecondCall
 
 __all__ = ["RATIO_FLOOR", "patch_errors", "patch_ratios", "geometric_mean_ratio", "reduce_patch_errors", "validate"]
 
 # A patch's relMSE below this counts as this (a noise-free patch would make its ratio 0/0).
 RATIO_FLOOR = 1e-6
+
+FORWARDS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def forward(model):
+    """model(batch, training=False), traced from its second call on (the last, smaller batch of a
+    validation shares the trace: reduce_retracing). Eager, the two networks' 18 convolutions and the
+    kernel application run op by op: at batches of 5 patches of 65^2 the forward took 1.6x as long
+    as traced; with the larger batches of utilities.VALIDATION_BATCH_SIZE a validation is 1.7x as
+    fast as before (benchmarks/benchmark_training.py prints both)."""
+    if model not in FORWARDS:
+        model_ref = weakref.ref(model)
+        FORWARDS[model] = TracedFromTheSecondCall(lambda batch: model_ref()(batch, training=False),
+                                                  reduce_retracing=True)
+    return FORWARDS[model]
 
 
 def patch_errors(model, config: Config, batch: dict) -> tuple[dict[str, np.ndarray], dict]:
@@ -27,7 +45,7 @@ def patch_errors(model, config: Config, batch: dict) -> tuple[dict[str, np.ndarr
     space (albedo-divided diffuse, log specular), "diffuseNoisy", "specularNoisy": the same of the
     noisy input, which is what an identity kernel gets."""
     c = config.outputChannels
-    out = model(batch, training=False)
+    out = forward(model)(batch)
     # a patch seen s times brighter (utilities.AddDataExr; 1 as rendered) is scored after scaling
     # back: the relMSE of output / s against the rendered reference, the diffuse L1 / s
     exposure = (tf.cast(batch["exposure"], tf.float32) if "exposure" in batch

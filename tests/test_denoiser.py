@@ -651,6 +651,33 @@ def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_nump
         values["relMSERatio"] * 10 ** (1 / len(expected)), rel=1e-6)
 
 
+def test_traced_validation_in_large_batches_equals_eager_validation_and_follows_new_weights(records):
+    """validate's forward is traced from its second call on and batched by VALIDATION_BATCH_SIZE:
+    per patch the same figures as the eager forward at batches of 2, and after the weights change
+    (as they do between a run's validations) the trace computes with the new ones."""
+    trainer = denoiser.Trainer(records)
+
+    def per_patch(batch, eager):
+        tf.config.run_functions_eagerly(eager)
+        try:
+            return validate(trainer.model, records, U.InputExr(records.outputDir, records, training=False,
+                                                               batchSize=batch)[0], per_patch=True)["perPatch"]
+        finally:
+            tf.config.run_functions_eagerly(False)
+
+    for _ in range(2):   # the first call runs eagerly, the second through the trace
+        traced = per_patch(None, eager=False)
+    eager = per_patch(2, eager=True)
+    assert len(traced["relMSE"]) == len(eager["relMSE"]) > 2
+    for key in ("relMSE", "diffuse", "specular"):
+        np.testing.assert_allclose(traced[key], eager[key], rtol=1e-5)
+    rng = np.random.default_rng(3)
+    trainer.model.set_weights([w + rng.normal(0, 0.05, w.shape).astype(w.dtype) for w in trainer.model.get_weights()])
+    moved, eager_moved = per_patch(None, eager=False), per_patch(2, eager=True)
+    np.testing.assert_allclose(moved["relMSE"], eager_moved["relMSE"], rtol=1e-5)
+    assert not np.allclose(moved["relMSE"], traced["relMSE"], rtol=1e-3)
+
+
 def test_the_geometric_mean_ratio_floors_both_sides():
     from kpcnlib.validation import RATIO_FLOOR, geometric_mean_ratio, patch_ratios
 
