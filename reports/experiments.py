@@ -109,7 +109,7 @@ RECORD_KEYS = ("reconPatchSize", "specularVarianceMode", "decomposition")
 SAMPLING_KEYS = ("patchSampling", "patchSize")
 NETWORKS = ("diffuse", "specular")
 CSV_COLUMNS = ("config", "network", "step", "seconds", "train_loss", "validation_L1", "noisy_input_L1",
-               "validation_relMSE")
+               "validation_relMSE", "validation_relMSE_ratio")
 
 COMMAND = Command("python -m reports.experiments", __doc__)
 COMMAND.flag("list", "configs", DEFAULT_CONFIGS, f"Configurations to train, of: {', '.join(CONFIGURATIONS)}; "
@@ -455,6 +455,7 @@ def rows_of_run(name: str, run_dir: str) -> list[dict]:
     scalars = {tag: dict(points) for tag, points in read_scalars(log_dir).items()}
     seconds = sorted(scalars.get("time/train_seconds", {}).items())
     rows = []
+    ratios = scalars.get("validation/relMSE_ratio_to_noisy", {})
     for step, relmse in sorted(scalars.get("validation/relMSE", {}).items()):
         # seconds at the step: the time logged at the last summary at or before it
         elapsed = max((s for t, s in seconds if t <= step), default=float("nan"))
@@ -463,7 +464,10 @@ def rows_of_run(name: str, run_dir: str) -> list[dict]:
                          "train_loss": scalars.get(f"loss/{network}", {}).get(step, float("nan")),
                          "validation_L1": scalars[f"validation/{network}_L1"][step],
                          "noisy_input_L1": scalars[f"validation/{network}_L1_noisy_input"][step],
-                         "validation_relMSE": relmse})
+                         "validation_relMSE": relmse,
+                         # the geometric mean over patches of the final image's relMSE over the noisy
+                         # one's (kpcnlib.validation; logged since the ratio existed, NaN before)
+                         "validation_relMSE_ratio": ratios.get(step, float("nan"))})
     return rows
 
 
@@ -493,8 +497,9 @@ def plot(rows: list[dict], path: str) -> None:
     names = list(dict.fromkeys(row["config"] for row in rows))
     metrics = [("validation_L1", "diffuse", "diffuse network: validation L1"),
                ("validation_L1", "specular", "specular network: validation L1"),
-               ("validation_relMSE", "diffuse", "final image: validation relMSE")]
-    figure, axes = plt.subplots(2, 3, figsize=(17, 8))
+               ("validation_relMSE", "diffuse", "final image: validation relMSE"),
+               ("validation_relMSE_ratio", "diffuse", "final image: relMSE ratio to noisy (geometric mean)")]
+    figure, axes = plt.subplots(2, 4, figsize=(22, 8))
     for column, (metric, network, title) in enumerate(metrics):
         for row_index, x_key in enumerate(("step", "seconds")):
             ax = axes[row_index][column]
@@ -533,7 +538,9 @@ def figures_at(rows: list[dict], step: int) -> dict | None:
     if not steps or steps[-1] != step:
         return None
     figures = {"seconds": max(r["seconds"] for r in rows if r["step"] == step),
-               "relMSE": median([r["validation_relMSE"] for r in rows if r["step"] in steps and r["network"] == "diffuse"])}
+               "relMSE": median([r["validation_relMSE"] for r in rows if r["step"] in steps and r["network"] == "diffuse"]),
+               "relMSERatio": median([r["validation_relMSE_ratio"] for r in rows
+                                      if r["step"] in steps and r["network"] == "diffuse"])}
     for network in NETWORKS:
         mine = [r for r in rows if r["step"] in steps and r["network"] == network]
         figures[network] = median([r["validation_L1"] for r in mine])
@@ -554,7 +561,8 @@ def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int]) -> list[
     """Each configuration trained with several seeds: the mean of its runs' validation figures at their
     last steps and the spread of the seeds (seed_table)."""
     figures = {run: figures_at(runs[run], step) for run, step in last_steps.items()}
-    keys = (("diffuse", "diffuse L1"), ("specular", "specular L1"), ("relMSE", "relMSE"))
+    keys = (("diffuse", "diffuse L1"), ("specular", "specular L1"), ("relMSE", "relMSE"),
+            ("relMSERatio", "relMSE ratio"))
     return seed_table("Seeds: each configuration's mean and the spread of its seeds",
                       "At each run's last step", {run: f for run, f in figures.items() if f is not None}, keys)
 
@@ -634,11 +642,14 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
     lines = ["# Experiments at an equal budget", "",
              f"Phase 1 only, batches of {Config.defaults().trainBatchSize} patches, the same seeds and validation "
              "patches for every configuration (`python -m reports.experiments`; CPU below). Validation L1 of each "
-             "network in its own space (the noisy input's in brackets: what an identity kernel scores) and relMSE "
-             f"of the final image, each the median of the last {SMOOTHING} validations ({validation_schedule(command)}) "
+             "network in its own space (the noisy input's in brackets: what an identity kernel scores), relMSE "
+             "of the final image, and its relMSE ratio (the geometric mean over patches of the final image's "
+             "relMSE over the noisy image's: 1 = no denoising; every patch weighs alike, and it is the one figure "
+             "comparable across KPCN, DPCN, kernel sizes and no decomposition, whose networks work in other "
+             f"spaces), each the median of the last {SMOOTHING} validations ({validation_schedule(command)}) "
              "up to the step shown. The relMSE of one validation pass is "
              "dominated by a few dark, noisy pixels and can change tenfold from one pass to the next (see "
-             "runs.csv), so the network L1s decide; relMSE differences under a factor of two are not findings.", ""]
+             "runs.csv): relMSE differences under a factor of two are not findings; the L1s and the ratio decide.", ""]
     if command.base:   # what every configuration, the base included, changes from the denoiser's defaults
         lines += ["Every configuration here is the denoiser's defaults with " + ", ".join(
             f"`{key}={value}`" for key, value in base_overrides(command.base).items())
@@ -646,16 +657,17 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
     for title, at_step in ((f"At {common} steps (every configuration)", lambda name: common),
                            ("At the last step of each run", lambda name: last_steps[name])):
         lines += [f"## {title}", "",
-                  "| config | question | steps | seconds | diffuse L1 (noisy) | specular L1 (noisy) | relMSE |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| config | question | steps | seconds | diffuse L1 (noisy) | specular L1 (noisy) | relMSE | "
+                  "relMSE ratio |", "|---|---|---|---|---|---|---|---|"]
         for name in names:
             figures = figures_at(runs[name], at_step(name)) if name in last_steps else None
             if figures is None:
-                lines.append(f"| {name} | {question(name)} | not run | | | | |")
+                lines.append(f"| {name} | {question(name)} | not run | | | | | |")
                 continue
             lines.append(f"| {name} | {question(name)} | {at_step(name)} | {figures['seconds']:.0f} | "
                          f"{figures['diffuse']:.4f} ({figures['diffuse_noisy']:.4f}) | "
-                         f"{figures['specular']:.4f} ({figures['specular_noisy']:.4f}) | {figures['relMSE']:.4f} |")
+                         f"{figures['specular']:.4f} ({figures['specular_noisy']:.4f}) | {figures['relMSE']:.4f} | "
+                         f"{figures['relMSERatio']:.4f} |")
         lines.append("")
     diverged = {name: json.load(open(path)) for name in names
                 if os.path.exists(path := os.path.join(run_dir(name, command), DIVERGED))}

@@ -67,6 +67,9 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     # the final weights on every validation patch alike: three positive ratios per configuration
     final = [line for line in table.splitlines() if line.startswith("| base | 4 |")]
     assert len(final) == 1 and all(float(v) > 0 for v in final[0].strip("|").split("|")[2:])
+    # the curves' relMSE ratio at the last step is the final weights' (the same patches and figure)
+    last = next(r for r in rows if r["config"] == "base" and r["step"] == "4" and r["network"] == "diffuse")
+    assert float(last["validation_relMSE_ratio"]) == pytest.approx(float(final[0].strip("|").split("|")[4]), abs=1e-3)
 
     # complete runs are not trained again
     monkeypatch.setattr(denoiser, "train", lambda *a, **k: pytest.fail("a complete run was trained again"))
@@ -261,7 +264,7 @@ def test_seed_table_of_a_configuration_without_a_diffuse_network():
     "—" there (no division by zero) and still compares its relMSE with the base's."""
     def rows(config, diffuse, specular, relmse):
         return [{"config": config, "network": network, "step": 10, "seconds": 5.0, "validation_L1": l1,
-                 "noisy_input_L1": 2 * l1, "validation_relMSE": relmse}
+                 "noisy_input_L1": 2 * l1, "validation_relMSE": relmse, "validation_relMSE_ratio": relmse / 4}
                 for network, l1 in (("diffuse", diffuse), ("specular", specular))]
 
     runs = {"base": rows("base", 0.2, 0.1, 0.5), "base@1": rows("base@1", 0.3, 0.1, 0.4),
@@ -270,8 +273,9 @@ def test_seed_table_of_a_configuration_without_a_diffuse_network():
     lines = experiments.seed_lines(runs, {name: 10 for name in runs})
     row = next(line for line in lines if line.startswith("| no-decomposition |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[2] == "—" and cells[5] == "—", cells
-    assert cells[4] == "0.7000 (33%)" and cells[7] == f"{0.7 / 0.45 - 1:+.0%} (33%)", cells
+    assert cells[2] == "—" and cells[6] == "—", cells   # diffuse L1, and against the base's
+    assert cells[4] == "0.7000 (33%)" and cells[8] == f"{0.7 / 0.45 - 1:+.0%} (33%)", cells   # relMSE
+    assert cells[5] == "0.1750 (33%)" and cells[9] == f"{0.7 / 0.45 - 1:+.0%} (33%)", cells   # relMSE ratio
 
 
 def test_a_configuration_of_one_seed_is_compared_with_the_base_against_the_bases_spread():
