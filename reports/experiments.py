@@ -481,7 +481,7 @@ def write_report(names: list[str], command) -> list[dict]:
     write_text_atomic(os.path.join(command.output, "runs.csv"), text.getvalue())
     # one figure for the suspects of the stall, one for the paper's claims; the base in both
     for figure_name, kind in (("curves.png", "suspect"), ("claims.png", "claim")):
-        group = [r for r in rows if r["config"] == "base" or kind_of(r["config"]) == kind]
+        group = [r for r in rows if split_run(r["config"])[0] == "base" or kind_of(r["config"]) == kind]
         if group:
             plot(group, os.path.join(command.output, figure_name))
     write_text_atomic(os.path.join(command.output, "results.md"), results_table(rows, names, command))
@@ -494,7 +494,11 @@ def kind_of(name: str) -> str:
 
 
 def plot(rows: list[dict], path: str) -> None:
+    """The validation curves of the runs in `rows`: one colour a configuration, its seeds 1, 2, ...
+    dotted beside seed 0's solid line."""
     names = list(dict.fromkeys(row["config"] for row in rows))
+    configurations = list(dict.fromkeys(split_run(name)[0] for name in names))
+    colours = {name: f"C{configurations.index(split_run(name)[0]) % 10}" for name in names}
     metrics = [("validation_L1", "diffuse", "diffuse network: validation L1"),
                ("validation_L1", "specular", "specular network: validation L1"),
                ("validation_relMSE", "diffuse", "final image: validation relMSE"),
@@ -507,11 +511,21 @@ def plot(rows: list[dict], path: str) -> None:
                 points = [(r[x_key], r[metric]) for r in rows if r["config"] == name and r["network"] == network
                           and r[metric] > 0]   # no-decomposition's diffuse component is zero
                 if points:
-                    ax.semilogy(*zip(*points), "o-", markersize=3, label=name)
-            if metric == "validation_L1":   # what an identity kernel scores: the noisy input
-                noisy = [(r[x_key], r["noisy_input_L1"]) for r in rows if r["network"] == network
-                         and r["config"] == names[0]]
-                ax.semilogy(*zip(*noisy), "k--", linewidth=0.8, label="noisy input")
+                    ax.semilogy(*zip(*points), "o-" if split_run(name)[1] is None else "o:", color=colours[name],
+                                markersize=3, label=name)
+            if metric == "validation_L1":   # what an identity kernel scores: the noisy input, once per
+                # set of validation patches (a kernel size crops its own region: its noisy L1 is its own)
+                shown = set()
+                for name in names:
+                    noisy = [(r[x_key], r["noisy_input_L1"]) for r in rows if r["network"] == network
+                             and r["config"] == name]
+                    level = round(noisy[0][1], 6) if noisy else None
+                    if level is None or level in shown or level <= 0:
+                        continue
+                    first = not shown
+                    shown.add(level)
+                    ax.semilogy(*zip(*noisy), "--", color="k" if first else colours[name], linewidth=0.8,
+                                label="noisy input" + ("" if first else f" ({split_run(name)[0]})"))
             ax.set_xlabel("step (batch of 5 patches)" if x_key == "step" else "training seconds")
             ax.set_title(title)
             ax.grid(True, which="both", alpha=0.3)
