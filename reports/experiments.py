@@ -746,7 +746,7 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         "The geometric-mean ratios of the table above", ratios,
         (("diffuse", "diffuse ratio"), ("specular", "specular ratio"), ("final", "final relMSE ratio")))[:-1]
     chosen = command.backgroundOf
-    if chosen in errors:
+    if chosen in errors and len(set(errors[chosen]["family"])) > 1:   # one family (the random scenes): nothing to split
         lines += ["", f"Where the validation L1 of `{chosen}` comes from: its mean absolute error per family "
                   "(the noisy input's in brackets) and each family's share of the mean over all patches.", "",
                   "| family | patches | diffuse L1 (noisy) | share | specular L1 (noisy) | share |",

@@ -325,6 +325,14 @@ def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, m
     assert cells[4] == f"{math.sqrt(0.36):.4f} (0%)", cells
     assert cells[7] == f"{math.sqrt(0.36) / base_final - 1:+.0%} (25%)", cells
     assert [c.strip() for c in base.strip("|").split("|")][4] == f"{base_final:.4f} (25%)"
+    # the split of the base's L1 by family: only where the patches come from more than one
+    command.parse(["experiments", f"--runsDir={tmp_path}/runs", "--backgroundOf=base"])
+    assert not any("per family" in line for line in experiments.final_weights_lines(list(final), command))
+    one_family = errors
+    monkeypatch.setattr(experiments, "absolute_errors",
+                        lambda name, command: one_family(name, command) | {"family": ["gallery", "studio"]})
+    lines = experiments.final_weights_lines(list(final), command)
+    assert any("per family" in line for line in lines) and any(line.startswith("| studio | 1 |") for line in lines)
 
 
 def test_a_run_that_diverges_is_recorded_and_the_others_go_on(data, monkeypatch):
