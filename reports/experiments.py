@@ -139,7 +139,7 @@ COMMAND.flag("boolean", "dropRecords", False, "Delete a configuration's own trai
 COMMAND.flag("string", "backgroundOf", "base", "Configuration whose weights the noise-free background check "
              "runs (results.md); empty: no check.")
 COMMAND.flag("boolean", "finalWeights", True, "Also evaluate every configuration's final weights on each "
-             "validation patch alike (results.md).")
+             "validation patch alike and on the whole frames of --testDir (results.md).")
 COMMAND.flag("string", "referenceWeights", "", "Weights (with their config beside) to score in the final weights' "
              "table beside the configurations, on the base's validation patches: e.g. weights/kpcn.weights.h5, "
              "what a configuration's run must beat to be worth shipping; empty: none.")
@@ -766,6 +766,61 @@ def final_weights_lines(names: list[str], command) -> list[str]:
     return lines + [""]
 
 
+def whole_frame_errors(name: str, command) -> dict | None:
+    """A run's final weights on every whole frame of --testDir (the frames the validation patches
+    come from), at each of its spp, denoised as the command line does (reports.compare.results_table:
+    tiles, auto exposure, converged passthrough): {"spp": [...], "relMSE": [...], "relMSENoisy":
+    [...]}, one entry a frame. Unlike the patches, every configuration is scored on the same pixels
+    (a kernel size crops its patches to a region of its own). None without weights or frames."""
+    import tempfile   # only here: results_table's images, not kept
+
+    from reports.compare import results_table   # only here: it imports this module
+    weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
+    input_dir, gt_dir = os.path.join(command.testDir, "input"), os.path.join(command.testDir, "gt")
+    if not os.path.exists(weights) or not os.path.isdir(input_dir):
+        return None
+    spps = sorted({int(found.group(1)) for noisy, _ in utilities.list_frames(input_dir, gt_dir)
+                   if (found := re.search(r"_(\d+)spp\.exr$", noisy))})
+    if not spps:
+        return None
+    with tempfile.TemporaryDirectory(prefix="kpcn-whole-frames-") as folder:
+        rows = results_table(input_dir, gt_dir, spps, weights, folder, methods=["KPCN"], seen_families=[])
+    noisy = {(r["scene"], r["spp"]): r["relMSE"] for r in rows if r["method"] == "noisy"}
+    mine = [r for r in rows if r["method"] == "KPCN"]   # the run's weights, whatever their model
+    return {"spp": [r["spp"] for r in mine], "relMSE": [r["relMSE"] for r in mine],
+            "relMSENoisy": [noisy[(r["scene"], r["spp"])] for r in mine]}
+
+
+def whole_frame_lines(names: list[str], command) -> list[str]:
+    """The table of whole_frame_errors: per run and spp the geometric mean over frames of the
+    final image's relMSE over the noisy input's, then all frames together, and its seeds' table."""
+    results = {name: result for name in names if (result := whole_frame_errors(name, command)) is not None}
+    if not results:
+        return []
+    spps = sorted({spp for result in results.values() for spp in result["spp"]})
+    lines = ["## The final weights on whole validation frames", "",
+             f"Every frame of `{command.testDir}` denoised whole by each run's final weights, as `denoiser.py` "
+             "denoises a file (tiles, auto exposure, converged passthrough): the geometric mean over frames of "
+             "the final image's relMSE over the noisy input's, per spp and over all frames. Every configuration "
+             "is scored on the same pixels here (a kernel size crops its validation patches to a region of "
+             "its own).", "",
+             "| config | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
+             "|---|---|" + "---|" * (len(spps) + 1)]
+    overall = {}
+    for name, result in results.items():
+        spp = np.array(result["spp"])
+        cells = []
+        for value in spps:
+            chosen = spp == value
+            cells.append(f"{geometric_mean_ratio(np.array(result['relMSE'])[chosen], np.array(result['relMSENoisy'])[chosen]):.3f}"
+                         if chosen.any() else "—")
+        overall[name] = {"frames": geometric_mean_ratio(result["relMSE"], result["relMSENoisy"])}
+        lines.append(f"| {name} | {len(spp)} | " + " | ".join(cells) + f" | {overall[name]['frames']:.3f} |")
+    return lines + [""] + seed_table(
+        "The whole frames by seed: each configuration's mean and the spread of its seeds",
+        "The all-frames ratio of the table above", overall, (("frames", "whole-frame ratio"),))
+
+
 def absolute_errors(name: str, command) -> dict | None:
     """A configuration's final weights on every validation patch: {"family", "diffuse", "specular",
     "diffuseNoisy", "specularNoisy", "final", "finalNoisy"}, lists of the patch's family, the mean
@@ -858,7 +913,8 @@ def main(command: Command, arguments: list[str]) -> int:
                 drop_records(configuration_name, command)
     rows = write_report(names, command)
     results = os.path.join(command.output, "results.md")
-    extra = "\n".join(final_weights_lines(names, command)) if command.finalWeights else ""
+    extra = "\n".join(final_weights_lines(names, command) + whole_frame_lines(names, command)) \
+        if command.finalWeights else ""
     if command.backgroundOf:
         extra += "\n" + background_check(command)
     if extra:

@@ -71,6 +71,24 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     last = next(r for r in rows if r["config"] == "base" and r["step"] == "4" and r["network"] == "diffuse")
     assert float(last["validation_relMSE_ratio"]) == pytest.approx(float(final[0].strip("|").split("|")[4]), abs=1e-3)
 
+    # the final weights on the whole test frames: each frame denoised as the command line does, its
+    # relMSE over the noisy input's, geometric mean over frames (the same pixels for every configuration)
+    import metrics
+    from kpcnlib import exr, tiling
+    model, config = denoiser.load_model(str(data / "runs" / "base" / denoiser.WEIGHTS_NAME), "auto")
+    ratios = []
+    for noisy_path, reference_path in U.list_frames(str(data / "test" / "input"), str(data / "test" / "gt")):
+        noisy = exr.read_buffers(noisy_path)
+        layers, reference = noisy.layers, exr.read_buffers(reference_path).layers["default"]
+        out = tiling.denoise_image(model, config, layers, exposure="auto", converged_passthrough=tiling.passthrough_applies(
+            True, noisy.attributes))["default"]
+        ratios.append(metrics.relmse(out, reference) / metrics.relmse(layers["default"], reference))
+    whole = next(line for line in table.splitlines() if line.startswith("| base | 2 |"))
+    cells = [c.strip() for c in whole.strip("|").split("|")]   # config, frames, 4 spp, all frames
+    # (within rounding: bfloat16 on AMX, eager on a model's first call and traced after, fuses differently)
+    assert cells[2] == cells[3] and float(cells[3]) == pytest.approx(np.exp(np.mean(np.log(ratios))), rel=1e-2)
+    assert "## The final weights on whole validation frames" in table
+
     # complete runs are not trained again
     monkeypatch.setattr(denoiser, "train", lambda *a, **k: pytest.fail("a complete run was trained again"))
     assert run_experiments(data) == 0
