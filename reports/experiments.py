@@ -766,56 +766,102 @@ def final_weights_lines(names: list[str], command) -> list[str]:
     return lines + [""]
 
 
+WHOLE_FRAMES = "whole_frames.json"   # in a run's folder: whole_frame_errors of each checkpoint, kept
+
+
+def checkpoint_weights(name: str, command, folder: str) -> list[tuple[int, str, float]]:
+    """The run's last SMOOTHING checkpoints (the steps of the curves' last validations; the trainer
+    keeps three) written as weights files into `folder`, each with the run's config beside it:
+    [(step, weights path, the checkpoint's modification time)], oldest first."""
+    import shutil
+
+    import tensorflow as tf
+
+    run = run_dir(name, command)
+    state = tf.train.get_checkpoint_state(os.path.join(run, "checkpoints"))
+    if state is None or not os.path.exists(os.path.join(run, denoiser.WEIGHTS_NAME)):
+        return []
+    model, _ = denoiser.load_model(os.path.join(run, denoiser.WEIGHTS_NAME))
+    chosen = []
+    for path in list(state.all_model_checkpoint_paths)[-SMOOTHING:]:
+        step = int(path.rsplit("-", 1)[1])   # the trainer saves ckpt-<step>
+        tf.train.Checkpoint(model=model).restore(path).expect_partial()   # the weights, not the optimisers
+        weights = os.path.join(folder, f"ckpt-{step}.weights.h5")
+        model.save_weights(weights)
+        shutil.copy(denoiser.config_path_for_weights(os.path.join(run, denoiser.WEIGHTS_NAME)),
+                    denoiser.config_path_for_weights(weights))
+        chosen.append((step, weights, os.path.getmtime(path + ".index")))
+    return chosen
+
+
 def whole_frame_errors(name: str, command) -> dict | None:
-    """A run's final weights on every whole frame of --testDir (the frames the validation patches
-    come from), at each of its spp, denoised as the command line does (reports.compare.results_table:
-    tiles, auto exposure, converged passthrough): {"spp": [...], "relMSE": [...], "relMSENoisy":
-    [...]}, one entry a frame. Unlike the patches, every configuration is scored on the same pixels
-    (a kernel size crops its patches to a region of its own). None without weights or frames."""
-    import tempfile   # only here: results_table's images, not kept
+    """A run's weights at each of its last SMOOTHING checkpoints on every whole frame of --testDir (the
+    frames the validation patches come from), at each of its spp, denoised as the command line does
+    (reports.compare.results_table: tiles, auto exposure, converged passthrough): {step: {"spp": [...],
+    "relMSE": [...], "relMSENoisy": [...]}}, one entry a frame. Unlike the patches, every configuration
+    is scored on the same pixels (a kernel size crops its patches to a region of its own). Kept in the
+    run's WHOLE_FRAMES, so a report scores only checkpoints it has not seen. None without
+    checkpoints or frames."""
+    import tempfile   # only here: the checkpoints' weights and results_table's images, not kept
 
     from reports.compare import results_table   # only here: it imports this module
-    weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
     input_dir, gt_dir = os.path.join(command.testDir, "input"), os.path.join(command.testDir, "gt")
-    if not os.path.exists(weights) or not os.path.isdir(input_dir):
+    if not os.path.isdir(input_dir):
         return None
     spps = sorted({int(found.group(1)) for noisy, _ in utilities.list_frames(input_dir, gt_dir)
                    if (found := re.search(r"_(\d+)spp\.exr$", noisy))})
-    if not spps:
-        return None
+    cache_path = os.path.join(run_dir(name, command), WHOLE_FRAMES)
+    cache = json.load(open(cache_path)) if os.path.exists(cache_path) else {}
+    if cache.get("testDir") != command.testDir:
+        cache = {"testDir": command.testDir, "checkpoints": {}}
+    scored = {}
     with tempfile.TemporaryDirectory(prefix="kpcn-whole-frames-") as folder:
-        rows = results_table(input_dir, gt_dir, spps, weights, folder, methods=["KPCN"], seen_families=[])
-    noisy = {(r["scene"], r["spp"]): r["relMSE"] for r in rows if r["method"] == "noisy"}
-    mine = [r for r in rows if r["method"] == "KPCN"]   # the run's weights, whatever their model
-    return {"spp": [r["spp"] for r in mine], "relMSE": [r["relMSE"] for r in mine],
-            "relMSENoisy": [noisy[(r["scene"], r["spp"])] for r in mine]}
+        for step, weights, written in checkpoint_weights(name, command, folder):
+            entry = cache["checkpoints"].get(str(step))
+            if entry is None or entry["written"] != written:   # new, or written again by a resumed run
+                rows = results_table(input_dir, gt_dir, spps, weights, os.path.join(folder, str(step)),
+                                     methods=["KPCN"], seen_families=[])
+                noisy = {(r["scene"], r["spp"]): r["relMSE"] for r in rows if r["method"] == "noisy"}
+                mine = [r for r in rows if r["method"] == "KPCN"]   # the run's weights, whatever their model
+                entry = {"written": written, "spp": [r["spp"] for r in mine], "relMSE": [r["relMSE"] for r in mine],
+                         "relMSENoisy": [noisy[(r["scene"], r["spp"])] for r in mine]}
+            scored[str(step)] = entry
+    if not scored:
+        return None
+    write_text_atomic(cache_path, json.dumps({"testDir": command.testDir, "checkpoints": scored}) + "\n")
+    return {int(step): entry for step, entry in scored.items()}
 
 
 def whole_frame_lines(names: list[str], command) -> list[str]:
-    """The table of whole_frame_errors: per run and spp the geometric mean over frames of the
-    final image's relMSE over the noisy input's, then all frames together, and its seeds' table."""
+    """The table of whole_frame_errors: per run and spp the geometric mean over frames of the final
+    image's relMSE over the noisy input's, the median over its last checkpoints; then all frames
+    together, and its seeds' table."""
     results = {name: result for name in names if (result := whole_frame_errors(name, command)) is not None}
     if not results:
         return []
-    spps = sorted({spp for result in results.values() for spp in result["spp"]})
-    lines = ["## The final weights on whole validation frames", "",
-             f"Every frame of `{command.testDir}` denoised whole by each run's final weights, as `denoiser.py` "
-             "denoises a file (tiles, auto exposure, converged passthrough): the geometric mean over frames of "
-             "the final image's relMSE over the noisy input's, per spp and over all frames. Every configuration "
-             "is scored on the same pixels here (a kernel size crops its validation patches to a region of "
-             "its own).", "",
-             "| config | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
-             "|---|---|" + "---|" * (len(spps) + 1)]
+    spps = sorted({spp for result in results.values() for entry in result.values() for spp in entry["spp"]})
+    lines = ["## The weights on whole validation frames", "",
+             f"Every frame of `{command.testDir}` denoised whole by each run's weights at its last {SMOOTHING} "
+             "checkpoints (the steps of its last validations), as `denoiser.py` denoises a file (tiles, auto "
+             "exposure, converged passthrough): the geometric mean over frames of the final image's relMSE over "
+             "the noisy input's, per spp and over all frames, each the median over those checkpoints (a run at a "
+             "constant rate moves between them). Every configuration is scored on the same pixels here (a "
+             "kernel size crops its validation patches to a region of its own).", "",
+             "| config | checkpoints | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
+             "|---|---|---|" + "---|" * (len(spps) + 1)]
     overall = {}
+
+    def ratio(entry: dict, spp: int | None) -> float:
+        chosen = [i for i, s in enumerate(entry["spp"]) if spp is None or s == spp]
+        return geometric_mean_ratio([entry["relMSE"][i] for i in chosen], [entry["relMSENoisy"][i] for i in chosen])
+
     for name, result in results.items():
-        spp = np.array(result["spp"])
-        cells = []
-        for value in spps:
-            chosen = spp == value
-            cells.append(f"{geometric_mean_ratio(np.array(result['relMSE'])[chosen], np.array(result['relMSENoisy'])[chosen]):.3f}"
-                         if chosen.any() else "—")
-        overall[name] = {"frames": geometric_mean_ratio(result["relMSE"], result["relMSENoisy"])}
-        lines.append(f"| {name} | {len(spp)} | " + " | ".join(cells) + f" | {overall[name]['frames']:.3f} |")
+        cells = [f"{median([ratio(e, spp) for e in result.values()]):.3f}"
+                 if any(spp in e["spp"] for e in result.values()) else "—" for spp in spps]
+        overall[name] = {"frames": median([ratio(e, None) for e in result.values()])}
+        frames = len(next(iter(result.values()))["spp"])
+        lines.append(f"| {name} | {', '.join(str(step) for step in result)} | {frames} | " + " | ".join(cells)
+                     + f" | {overall[name]['frames']:.3f} |")
     return lines + [""] + seed_table(
         "The whole frames by seed: each configuration's mean and the spread of its seeds",
         "The all-frames ratio of the table above", overall, (("frames", "whole-frame ratio"),))

@@ -71,23 +71,37 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     last = next(r for r in rows if r["config"] == "base" and r["step"] == "4" and r["network"] == "diffuse")
     assert float(last["validation_relMSE_ratio"]) == pytest.approx(float(final[0].strip("|").split("|")[4]), abs=1e-3)
 
-    # the final weights on the whole test frames: each frame denoised as the command line does, its
-    # relMSE over the noisy input's, geometric mean over frames (the same pixels for every configuration)
+    # the weights at the last checkpoints (steps 2 and 4 here) on the whole test frames: each frame
+    # denoised as the command line does, its relMSE over the noisy input's, geometric mean over
+    # frames, median over the checkpoints (the same pixels for every configuration)
     import metrics
     from kpcnlib import exr, tiling
-    model, config = denoiser.load_model(str(data / "runs" / "base" / denoiser.WEIGHTS_NAME), "auto")
-    ratios = []
-    for noisy_path, reference_path in U.list_frames(str(data / "test" / "input"), str(data / "test" / "gt")):
-        noisy = exr.read_buffers(noisy_path)
-        layers, reference = noisy.layers, exr.read_buffers(reference_path).layers["default"]
-        out = tiling.denoise_image(model, config, layers, exposure="auto", converged_passthrough=tiling.passthrough_applies(
-            True, noisy.attributes))["default"]
-        ratios.append(metrics.relmse(out, reference) / metrics.relmse(layers["default"], reference))
-    whole = next(line for line in table.splitlines() if line.startswith("| base | 2 |"))
-    cells = [c.strip() for c in whole.strip("|").split("|")]   # config, frames, 4 spp, all frames
+    whole = next(line for line in table.splitlines() if line.startswith("| base | 2, 4 | 2 |"))
+    cells = [c.strip() for c in whole.strip("|").split("|")]   # config, checkpoints, frames, 4 spp, all frames
+    means = []
+    for step in (2, 4):
+        folder = data / f"ckpt{step}"
+        folder.mkdir()
+        weights = dict((s_, w) for s_, w, _ in experiments.checkpoint_weights("base", parsed(data), str(folder)))[step]
+        model, config = denoiser.load_model(weights, "auto")
+        ratios = []
+        for noisy_path, reference_path in U.list_frames(str(data / "test" / "input"), str(data / "test" / "gt")):
+            noisy = exr.read_buffers(noisy_path)
+            layers, reference = noisy.layers, exr.read_buffers(reference_path).layers["default"]
+            out = tiling.denoise_image(model, config, layers, exposure="auto", converged_passthrough=tiling.passthrough_applies(
+                True, noisy.attributes))["default"]
+            ratios.append(metrics.relmse(out, reference) / metrics.relmse(layers["default"], reference))
+        means.append(np.exp(np.mean(np.log(ratios))))
+    assert means[0] != pytest.approx(means[1], rel=1e-2)   # two checkpoints, two figures: their median is the mean
     # (within rounding: bfloat16 on AMX, eager on a model's first call and traced after, fuses differently)
-    assert cells[2] == cells[3] and float(cells[3]) == pytest.approx(np.exp(np.mean(np.log(ratios))), rel=1e-2)
-    assert "## The final weights on whole validation frames" in table
+    assert cells[3] == cells[4] and float(cells[4]) == pytest.approx(np.mean(means), rel=1e-2), (cells, means)
+    assert "## The weights on whole validation frames" in table
+    # kept in the run's folder: a second report scores nothing again
+    from reports import compare
+    monkeypatch.setattr(compare, "results_table", lambda *a, **k: pytest.fail("scored again"))
+    again = experiments.whole_frame_lines(["base"], parsed_with_test(data))
+    assert next(line for line in again if line.startswith("| base |")) == whole
+    monkeypatch.undo()
 
     # complete runs are not trained again
     monkeypatch.setattr(denoiser, "train", lambda *a, **k: pytest.fail("a complete run was trained again"))
@@ -210,6 +224,12 @@ def test_a_seconds_budget_fixes_each_runs_steps_from_its_measured_step_time(data
     assert os.stat(data / "runs" / "base" / "budget.json").st_mtime_ns == written   # the same budget: not rewritten
     assert run_experiments(data, "--configs=base", "--secondsPerConfig=2") == 0
     assert json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 8
+
+
+def parsed_with_test(data):
+    command = parsed(data)
+    command.testDir = f"{data}/test"
+    return command
 
 
 def parsed(data):
