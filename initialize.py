@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import platform
 import sys
 import textwrap
 from typing import Any, Callable
@@ -188,6 +189,19 @@ def cpu_flags() -> set[str]:
     except OSError:
         pass
     return set()
+
+
+def cpu_description() -> str:
+    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed)."""
+    model = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    flags = cpu_flags()
+    extras = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX512-BF16", "avx512_bf16")) if flag in flags]
+    return f"{model}, {os.cpu_count()} cores" + (f", {' and '.join(extras)}" if extras else ", no AMX")
 
 
 def resolve_precision(precision: str, flags_of_cpu: set[str] | None = None, gpu: bool | None = None) -> str:

@@ -58,7 +58,7 @@ from kpcnlib.exposure import expose, exposure_for  # noqa: E402
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic  # noqa: E402
 from kpcnlib.numeric import finite  # noqa: E402
 from renderer import render, scenes  # noqa: E402
-from reports.experiments import cpu_description  # noqa: E402
+from initialize import cpu_description  # noqa: E402
 from reports.ship import family_of, training_families  # noqa: E402
 
 SHIPPED_DPCN = os.path.join(os.path.dirname(SHIPPED_WEIGHTS), "dpcn.weights.h5")

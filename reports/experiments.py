@@ -36,8 +36,8 @@ import dataclasses
 import io
 import json
 import os
-import platform
 import re
+import shutil
 import sys
 import time
 from statistics import median
@@ -49,11 +49,12 @@ if __name__ == "__main__":   # a command: TensorFlow loaded with its start-up li
 
 import matplotlib.pyplot as plt  # noqa: E402  (the imports below load TensorFlow)
 import numpy as np  # noqa: E402
+import tensorflow as tf  # noqa: E402
 
 import denoiser  # noqa: E402
 import metrics  # noqa: E402
 import utilities  # noqa: E402
-from initialize import Command, Config, cpu_flags  # noqa: E402
+from initialize import Command, Config, cpu_description  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic  # noqa: E402
@@ -144,19 +145,6 @@ COMMAND.flag("string", "referenceWeights", "", "Weights (with their config besid
              "table beside the configurations, on the base's validation patches: e.g. weights/kpcn.weights.h5, "
              "what a configuration's run must beat to be worth shipping; empty: none.")
 COMMAND.flag("integer", "backgroundSpp", 16, "Sample count of the test frames of that check.", lower_bound=1)
-
-
-def cpu_description() -> str:
-    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed)."""
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
-    except OSError:
-        pass
-    flags = cpu_flags()
-    extras = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX512-BF16", "avx512_bf16")) if flag in flags]
-    return f"{model}, {os.cpu_count()} cores" + (f", {' and '.join(extras)}" if extras else ", no AMX")
 
 
 def split_run(run: str) -> tuple[str, int | None]:
@@ -773,10 +761,6 @@ def checkpoint_weights(name: str, command, folder: str) -> list[tuple[int, str, 
     """The run's last SMOOTHING checkpoints (the steps of the curves' last validations; the trainer
     keeps three) written as weights files into `folder`, each with the run's config beside it:
     [(step, weights path, the checkpoint's modification time)], oldest first."""
-    import shutil
-
-    import tensorflow as tf
-
     run = run_dir(name, command)
     state = tf.train.get_checkpoint_state(os.path.join(run, "checkpoints"))
     if state is None or not os.path.exists(os.path.join(run, denoiser.WEIGHTS_NAME)):
@@ -804,7 +788,7 @@ def whole_frame_errors(name: str, command) -> dict | None:
     checkpoints or frames."""
     import tempfile   # only here: the checkpoints' weights and results_table's images, not kept
 
-    from reports.compare import results_table   # only here: it imports this module
+    from reports.compare import results_table   # only here: a report's tables import nothing of it at load
     input_dir, gt_dir = os.path.join(command.testDir, "input"), os.path.join(command.testDir, "gt")
     if not os.path.isdir(input_dir):
         return None

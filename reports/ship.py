@@ -40,7 +40,7 @@ from initialize import Command, Config  # noqa: E402
 from kpcnlib import files  # noqa: E402
 from kpcnlib.errors import KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, write_text_atomic  # noqa: E402
-from reports.experiments import cpu_description  # noqa: E402
+from initialize import cpu_description  # noqa: E402
 
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
