@@ -18,8 +18,8 @@ configuration once per seed (weight initialisation and batch order; the records 
 run <name> for seed 0, <name>@<seed> (folder <name>-seed<seed>) for the others, and results.md
 gives each configuration's mean and the spread of its seeds, the noise floor of every difference.
 An entry of --configs that names its seed is that run alone (--configs=base,base@1,cosine --seeds=0:
-the base's spread measured once, cosine trained once and compared against it). A configuration that changes how records are made (the specular variance
-mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
+the base's spread measured once, cosine trained once and compared against it). A configuration
+that changes how records are made (the specular variance mode, the kernel size, ...) gets its own record sets, made here from the same buffer files and kept
 beside the others (data/records-<name>). Runs live in runsDir/<name> and resume like any training
 run; a complete one is not redone. Writes into --output:
   runs.csv     config, network, step, seconds, train loss, validation L1 of the network and of its
@@ -757,24 +757,29 @@ def final_weights_lines(names: list[str], command) -> list[str]:
 WHOLE_FRAMES = "whole_frames.json"   # in a run's folder: whole_frame_errors of each checkpoint, kept
 
 
-def checkpoint_weights(name: str, command, folder: str) -> list[tuple[int, str, float]]:
+def checkpoint_weights(name: str, command, folder: str, wanted=lambda step, written: True
+                       ) -> list[tuple[int, str | None, float]]:
     """The run's last SMOOTHING checkpoints (the steps of the curves' last validations; the trainer
-    keeps three) written as weights files into `folder`, each with the run's config beside it:
-    [(step, weights path, the checkpoint's modification time)], oldest first."""
+    keeps three): [(step, weights path, the checkpoint's modification time)], oldest first. Those
+    for which wanted(step, written) is true are written as weights files into `folder`, each with
+    the run's config beside it; the others get None for a path (the model is loaded only if one is
+    wanted)."""
     run = run_dir(name, command)
+    final = os.path.join(run, denoiser.WEIGHTS_NAME)
     state = tf.train.get_checkpoint_state(os.path.join(run, "checkpoints"))
-    if state is None or not os.path.exists(os.path.join(run, denoiser.WEIGHTS_NAME)):
+    if state is None or not os.path.exists(final):
         return []
-    model, _ = denoiser.load_model(os.path.join(run, denoiser.WEIGHTS_NAME))
-    chosen = []
+    model, chosen = None, []
     for path in list(state.all_model_checkpoint_paths)[-SMOOTHING:]:
-        step = int(path.rsplit("-", 1)[1])   # the trainer saves ckpt-<step>
-        tf.train.Checkpoint(model=model).restore(path).expect_partial()   # the weights, not the optimisers
-        weights = os.path.join(folder, f"ckpt-{step}.weights.h5")
-        model.save_weights(weights)
-        shutil.copy(denoiser.config_path_for_weights(os.path.join(run, denoiser.WEIGHTS_NAME)),
-                    denoiser.config_path_for_weights(weights))
-        chosen.append((step, weights, os.path.getmtime(path + ".index")))
+        step, written = int(path.rsplit("-", 1)[1]), os.path.getmtime(path + ".index")   # the trainer saves ckpt-<step>
+        weights = None
+        if wanted(step, written):
+            model = model or denoiser.load_model(final)[0]
+            tf.train.Checkpoint(model=model).restore(path).expect_partial()   # the weights, not the optimisers
+            weights = os.path.join(folder, f"ckpt-{step}.weights.h5")
+            model.save_weights(weights)
+            shutil.copy(denoiser.config_path_for_weights(final), denoiser.config_path_for_weights(weights))
+        chosen.append((step, weights, written))
     return chosen
 
 
@@ -798,11 +803,16 @@ def whole_frame_errors(name: str, command) -> dict | None:
     cache = json.load(open(cache_path)) if os.path.exists(cache_path) else {}
     if cache.get("testDir") != command.testDir:
         cache = {"testDir": command.testDir, "checkpoints": {}}
+    def known(step: int, written: float) -> dict | None:   # scored before, and not written again since by a resumed run
+        entry = cache["checkpoints"].get(str(step))
+        return entry if entry is not None and entry["written"] == written else None
+
     scored = {}
     with tempfile.TemporaryDirectory(prefix="kpcn-whole-frames-") as folder:
-        for step, weights, written in checkpoint_weights(name, command, folder):
-            entry = cache["checkpoints"].get(str(step))
-            if entry is None or entry["written"] != written:   # new, or written again by a resumed run
+        for step, weights, written in checkpoint_weights(name, command, folder,
+                                                         lambda step, written: known(step, written) is None):
+            entry = known(step, written)
+            if entry is None:
                 rows = results_table(input_dir, gt_dir, spps, weights, os.path.join(folder, str(step)),
                                      methods=["KPCN"], seen_families=[])
                 noisy = {(r["scene"], r["spp"]): r["relMSE"] for r in rows if r["method"] == "noisy"}
@@ -812,7 +822,8 @@ def whole_frame_errors(name: str, command) -> dict | None:
             scored[str(step)] = entry
     if not scored:
         return None
-    write_text_atomic(cache_path, json.dumps({"testDir": command.testDir, "checkpoints": scored}) + "\n")
+    if scored != cache["checkpoints"]:   # written when a checkpoint was scored (or dropped), not every report
+        write_text_atomic(cache_path, json.dumps({"testDir": command.testDir, "checkpoints": scored}) + "\n")
     return {int(step): entry for step, entry in scored.items()}
 
 

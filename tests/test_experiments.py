@@ -99,8 +99,11 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     # kept in the run's folder: a second report scores nothing again
     from reports import compare
     monkeypatch.setattr(compare, "results_table", lambda *a, **k: pytest.fail("scored again"))
+    monkeypatch.setattr(denoiser, "load_model", lambda *a, **k: pytest.fail("a scored checkpoint exported again"))
+    kept = os.stat(data / "runs" / "base" / experiments.WHOLE_FRAMES).st_mtime_ns
     again = experiments.whole_frame_lines(["base"], parsed_with_test(data))
     assert next(line for line in again if line.startswith("| base |")) == whole
+    assert os.stat(data / "runs" / "base" / experiments.WHOLE_FRAMES).st_mtime_ns == kept   # nothing new: not rewritten
     monkeypatch.undo()
 
     # complete runs are not trained again
