@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
+import threading
 from typing import Protocol
 
 import Imath
@@ -21,7 +23,7 @@ from kpcnlib.exr import (ALL_LAYERS, REQUIRED_NOISY_LAYERS, assemble_layer, chec
                          warn_nonfinite)
 from kpcnlib.files import atomic_output
 
-__all__ = ["BandSource", "layer_bands", "BufferBands", "ArraySource", "band_writer"]
+__all__ = ["BandSource", "interrupts_deferred", "layer_bands", "BufferBands", "ArraySource", "band_writer"]
 
 
 class BandSource(Protocol):
@@ -36,6 +38,28 @@ class BandSource(Protocol):
 
 
 LAYER_BAND = 256   # lines read at a time by layer_bands
+
+
+@contextlib.contextmanager
+def interrupts_deferred():
+    """Hold a Ctrl-C (SIGINT) that arrives inside the block until the block ends, then deliver it.
+
+    OpenEXR 3.5's legacy reader builds its header() from Python objects (Imath's classes) without
+    checking their calls for an exception, so a KeyboardInterrupt raised inside one crashes the process
+    (a segmentation fault in 7 of 80 tries of a loop of InputFile + header() interrupted at random,
+    none of 80 with this guard). Python runs signal handlers in the main thread only, so elsewhere
+    there is nothing to hold."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = []
+    previous = signal.signal(signal.SIGINT, lambda number, frame: held.append(number))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if held:
+            signal.raise_signal(signal.SIGINT)   # now, to the handler it had (KeyboardInterrupt, or none)
 
 
 def layer_bands(source: BandSource, layer: str, band: int = LAYER_BAND):
@@ -60,8 +84,9 @@ class BufferBands:
         check_scanline_chunks(path)   # before the scanline reader, which a damaged chunk can crash
         try:
             # the scanline-range reader of OpenEXR's Python binding (its legacy API)
-            self._file = OpenEXR.InputFile(path)
-            header = self._file.header()
+            with interrupts_deferred():
+                self._file = OpenEXR.InputFile(path)
+                header = self._file.header()
         except Exception as e:  # OpenEXR raises several types for bad files
             raise BufferFileError(f"{path}: cannot be read as OpenEXR ({e})") from e
         window = header["dataWindow"]
@@ -83,8 +108,9 @@ class BufferBands:
         try:
             # every channel in one call: OpenEXR decompresses each chunk of lines once for all of
             # them (one call per channel decompressed it once per channel: 22x the time, measured)
-            data = self._file.channels(names, Imath.PixelType(Imath.PixelType.FLOAT),
-                                       self._y0 + y0, self._y0 + y1 - 1)
+            with interrupts_deferred():
+                data = self._file.channels(names, Imath.PixelType(Imath.PixelType.FLOAT),
+                                           self._y0 + y0, self._y0 + y1 - 1)
         except Exception as e:  # a truncated or damaged file fails here, band by band
             raise BufferFileError(f"{self.path}: cannot read lines {y0}-{y1 - 1} of "
                                   f"{', '.join(repr(layer) for layer in wanted)} ({e})") from e

@@ -1,6 +1,8 @@
 """Buffer files and the 27-channel input, against NumPy references written from docs/format.md."""
 
 import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 import tensorflow as tf
 
 import utilities as U
+from conftest import ROOT
 from helpers import random_layers
 from kpcnlib.bands import ArraySource, BufferBands, band_writer, layer_bands
 from kpcnlib import errors, tiling
@@ -393,6 +396,52 @@ def test_bands_of_a_buffer_file_are_the_slices_of_the_whole(tmp_path):
         BufferBands(str(tmp_path / "b.exr"))
     with pytest.raises(errors.BufferFileError, match="c.exr: no such file"):
         BufferBands(str(tmp_path / "c.exr"))
+
+
+INTERRUPTED_INSIDE_HEADER = """
+import signal, sys
+import OpenEXR
+from kpcnlib.bands import BufferBands
+finished = []
+
+class InterruptedInsideHeader:   # the legacy reader, with a Ctrl-C while it is inside header()
+    def __init__(self, path):
+        self.file = real(path)
+
+    def header(self):
+        signal.raise_signal(signal.SIGINT)
+        header = self.file.header()
+        finished.append(True)
+        return header
+
+    def channels(self, *arguments):
+        return self.file.channels(*arguments)
+
+real, OpenEXR.InputFile = OpenEXR.InputFile, InterruptedInsideHeader
+try:
+    BufferBands(sys.argv[1])
+    print("no interrupt")
+except KeyboardInterrupt:
+    print("interrupted after the header" if finished else "interrupted inside the header")
+OpenEXR.InputFile = real
+print(BufferBands(sys.argv[1]).rows(0, 6)["albedo"].shape)
+try:
+    signal.raise_signal(signal.SIGINT)
+except KeyboardInterrupt:
+    print("Python's handler again")
+"""
+
+
+def test_a_ctrl_c_while_a_header_is_read_comes_after_it(tmp_path):
+    # OpenEXR's legacy header() crashes the process when a KeyboardInterrupt is raised inside it (the
+    # Python objects it builds), so BufferBands holds the interrupt until the header is read, then
+    # delivers it. In a process of its own: without that, this one would crash.
+    path = str(tmp_path / "a.exr")
+    write_buffers(path, random_layers(6, 5, seed=2))
+    result = subprocess.run([sys.executable, "-c", INTERRUPTED_INSIDE_HEADER, path], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines() == ["interrupted after the header", "(6, 5, 3)", "Python's handler again"]
 
 
 def test_layer_bands_cover_a_layer_top_to_bottom_reading_only_it():
