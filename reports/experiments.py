@@ -27,6 +27,9 @@ run; a complete one is not redone. Writes into --output:
   curves.png   the validation metrics against steps and against training seconds (suspects)
   claims.png   the same for the paper's claims
   results.md   the final figures of each configuration and the CPUs they ran on
+  runs/        <run>.json for each complete run: what the report reads of its folder (figures, logs'
+               rows, final and whole-frame errors), so that a report, and the decision not to train it
+               again, survive the folder (a new machine); a record of other settings is not used
 """
 
 from __future__ import annotations
@@ -331,21 +334,30 @@ def budget_steps(run: str, config: Config, command) -> int:
     is the seeds' alone; a new --secondsPerConfig rescales the same measurement)."""
     if not command.secondsPerConfig:
         return command.steps
-    first_seed = run_dir(split_run(run)[0], command)
-    path = os.path.join(first_seed, "budget.json")
-    if os.path.exists(path):
-        measured = json.load(open(path))
-    else:
+    measured = measured_budget(run, command)
+    if measured is None:
         measured = {"secondsPerStep": measure_step_seconds(run, config, command), "cpu": cpu_description()}
-    measured |= {"secondsPerConfig": command.secondsPerConfig,
-                 "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
+        measured |= {"secondsPerConfig": command.secondsPerConfig,
+                     "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
     text = json.dumps(measured, indent=2) + "\n"
-    for folder in dict.fromkeys((first_seed, config.checkpointDir)):
+    for folder in dict.fromkeys((run_dir(split_run(run)[0], command), config.checkpointDir)):
         budget = os.path.join(folder, "budget.json")
         if not os.path.exists(budget) or open(budget).read() != text:   # written once per new budget
             make_folder(folder)
             write_text_atomic(budget, text)
     return measured["steps"]
+
+
+def measured_budget(run: str, command) -> dict | None:
+    """The budget.json of a run's configuration at --secondsPerConfig, without measuring: its first
+    seed's folder's, or where that folder is gone, its record's; None where neither has one."""
+    first_seed = split_run(run)[0]
+    path = os.path.join(run_dir(first_seed, command), "budget.json")
+    measured = json.load(open(path)) if os.path.exists(path) else recorded_file(first_seed, command, "budget.json")
+    if measured is None:
+        return None
+    return measured | {"secondsPerConfig": command.secondsPerConfig,
+                       "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
 
 
 CALIBRATION_FRAMES = 8   # frames of the records a configuration is timed on before its own are made
@@ -387,14 +399,14 @@ def measure_budgets(names: list[str], command) -> None:
 
 
 def run_is_complete(name: str, command) -> bool:
-    """Whether a run has trained its whole budget (--steps, or its budget.json's steps)."""
-    folder = run_dir(name, command)
-    summary, budget = (os.path.join(folder, f) for f in ("training.json", "budget.json"))
-    if os.path.exists(os.path.join(folder, DIVERGED)):
+    """Whether a run has trained its whole budget (--steps, or its budget.json's steps), in its folder
+    or, where the folder is gone, by its record (run_json)."""
+    if run_json(name, command, DIVERGED) is not None:
         return True   # a result: trained again from its last good checkpoint it would diverge again
-    done = json.load(open(summary)) if os.path.exists(summary) else {}
+    done = run_json(name, command, "training.json") or {}
     if command.secondsPerConfig:
-        steps = json.load(open(budget))["steps"] if os.path.exists(budget) else None
+        budget = run_json(name, command, "budget.json")
+        steps = budget["steps"] if budget is not None else None
     else:
         steps = command.steps
     return bool(done.get("complete")) and steps is not None and done.get("steps", 0) >= steps
@@ -461,7 +473,7 @@ def rows_of_run(name: str, run_dir: str) -> list[dict]:
 
 def write_report(names: list[str], command) -> list[dict]:
     make_folder(command.output)
-    rows = [row for name in names for row in rows_of_run(name, run_dir(name, command))]
+    rows = [row for name in names for row in run_rows(name, command)]
     text = io.StringIO()
     writer = csv.DictWriter(text, CSV_COLUMNS, lineterminator="\n")
     writer.writeheader()
@@ -671,8 +683,7 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
                          f"{figures['specular']:.4f} ({figures['specular_noisy']:.4f}) | {figures['relMSE']:.4f} | "
                          f"{figures['relMSERatio']:.4f} |")
         lines.append("")
-    diverged = {name: json.load(open(path)) for name in names
-                if os.path.exists(path := os.path.join(run_dir(name, command), DIVERGED))}
+    diverged = {name: record for name in names if (record := run_json(name, command, DIVERGED)) is not None}
     if diverged:
         lines += ["## Runs that diverged", "",
                   "Their optimised loss or a gradient norm became non-finite; the tables above show them at their "
@@ -682,9 +693,8 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
     lines += replicate_lines(runs)
     lines += ["Hardware (per training call):", ""]
     for name in names:
-        path = os.path.join(run_dir(name, command), "hardware.jsonl")
-        if os.path.exists(path):
-            calls = [json.loads(line) for line in open(path) if line.strip()]
+        calls = run_hardware(name, command)
+        if calls:
             cpus = sorted({c["cpu"] for c in calls})
             lines.append(f"- {name}: {'; '.join(cpus)} ({len(calls)} call(s))")
     return "\n".join(lines) + "\n"
@@ -724,7 +734,7 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         if result is None:
             continue
         errors[name] = result
-        steps = json.load(open(os.path.join(run_dir(name, command), "training.json")))["steps"]
+        steps = run_json(name, command, "training.json")["steps"]
         geometric = row(name, steps, result)
         # a network the configuration does not have (no-decomposition's diffuse one) has ratio 1 on every
         # patch: 0 in the seeds' table, which shows it as "—"
@@ -794,6 +804,11 @@ def whole_frame_errors(name: str, command) -> dict | None:
     import tempfile   # only here: the checkpoints' weights and results_table's images, not kept
 
     from reports.compare import results_table   # only here: a report's tables import nothing of it at load
+    if not is_local(name, command):   # the folder gone: what its record kept, for the same frames
+        kept = run_json(name, command, WHOLE_FRAMES)
+        if kept is None or kept["testDir"] != command.testDir:
+            return None
+        return {int(step): entry for step, entry in kept["checkpoints"].items()}
     input_dir, gt_dir = os.path.join(command.testDir, "input"), os.path.join(command.testDir, "gt")
     if not os.path.isdir(input_dir):
         return None
@@ -866,11 +881,25 @@ def absolute_errors(name: str, command) -> dict | None:
     """A configuration's final weights on every validation patch: {"family", "diffuse", "specular",
     "diffuseNoisy", "specularNoisy", "final", "finalNoisy"}, lists of the patch's family, the mean
     absolute errors of each network and of its noisy input, and the relMSE of the final image and
-    of the noisy one (kpcnlib.validation.patch_errors); None when the run has no weights yet."""
+    of the noisy one (kpcnlib.validation.patch_errors); None when the run has no weights yet.
+    Kept in the run's FINAL_WEIGHTS (for these weights and validation records), and so in its
+    record: a report scores the weights once."""
+    validation = record_dirs(name, command)[1]
+    kept = run_json(name, command, FINAL_WEIGHTS)
+    if not is_local(name, command):   # the folder gone: what its record kept, for the same patches
+        return kept["errors"] if kept is not None and kept["validationDir"] == validation else None
     weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
     if not os.path.exists(weights):
         return None
-    return weights_errors(weights, record_dirs(name, command)[1])
+    written = os.path.getmtime(weights)
+    if kept is not None and kept["written"] == written and kept["validationDir"] == validation:
+        return kept["errors"]
+    # as JSON keeps them (each float32 by its shortest repr), so a report from the file prints the same
+    errors = {key: values if key == "family" else [float(str(np.float32(v))) for v in values]
+              for key, values in weights_errors(weights, validation).items()}
+    write_text_atomic(os.path.join(run_dir(name, command), FINAL_WEIGHTS),
+                      json.dumps({"written": written, "validationDir": validation, "errors": errors}) + "\n")
+    return errors
 
 
 def weights_errors(weights: str, validation: str, exposures: str | None = None) -> dict:
@@ -905,6 +934,10 @@ def background_check(command) -> str:
     against the noisy value (which is the exact value there), and the largest relative change."""
     name = command.backgroundOf
     weights = os.path.join(run_dir(name, command), denoiser.WEIGHTS_NAME)
+    if not is_local(name, command):   # the folder gone: the check its record kept, of the same frames
+        kept = (kept_record(name, command) or {}).get("background")
+        if kept is not None and kept["testDir"] == command.testDir and kept["spp"] == command.backgroundSpp:
+            return kept["text"]
     if not os.path.exists(weights):
         return f"(no noise-free background check: {weights} does not exist yet)\n"
     model, config = denoiser.load_model(weights)
@@ -933,6 +966,102 @@ def background_check(command) -> str:
     return "\n".join(lines) + "\n"
 
 
+# --- a run's record: the report's view of a complete run, kept with the report -------------------
+# A run's folder (checkpoints, logs: some 100 MB) lives on the machine that trained it; a machine
+# can be replaced between sessions with all of runs/. So each complete run's figures are also kept
+# in --output (committed with results.md): where its folder is gone, the report reads the record and
+# the run is not trained again, as long as its configuration is the same.
+
+RECORDS = "runs"   # folder in --output: <run>.json for each complete run
+FINAL_WEIGHTS = "final_weights.json"   # in a run's folder: absolute_errors of its final weights, kept
+RECORD_FILES = ("config.json", "training.json", "budget.json", DIVERGED, WHOLE_FRAMES, FINAL_WEIGHTS)
+
+
+def record_path(name: str, command) -> str:
+    return os.path.join(command.output, RECORDS, f"{name}.json")
+
+
+def is_local(name: str, command) -> bool:
+    """Whether the run has its folder here: trained or started here (config.json, training.json or
+    DIVERGED in it; a budget.json alone may come from the record)."""
+    return any(os.path.exists(os.path.join(run_dir(name, command), f)) for f in ("config.json", "training.json", DIVERGED))
+
+
+def recorded_file(name: str, command, filename: str) -> dict | None:
+    """One file (RECORD_FILES) of a run's record as it is, of whatever configuration, or None."""
+    path = record_path(name, command)
+    return json.load(open(path))["files"].get(filename) if os.path.exists(path) else None
+
+
+def same_flags(recorded: dict, config: Config) -> bool:
+    """Whether a recorded run's flags are `config`'s: all of them but maxTrainSeconds (one call's
+    limit); a flag added since the record takes its default."""
+    defaults = dataclasses.asdict(Config.defaults())
+    now = json.loads(json.dumps(dataclasses.asdict(config)))   # as JSON keeps them (tuples as lists)
+    return all(recorded.get(key, defaults[key]) == value for key, value in now.items() if key != "maxTrainSeconds")
+
+
+def kept_record(name: str, command) -> dict | None:
+    """The run's record in --output when it was trained as the command would train it now (its flags,
+    its budget); None when there is none, or it is of other settings (then the run trains again)."""
+    path = record_path(name, command)
+    if not os.path.exists(path):
+        return None
+    record = json.load(open(path))
+    steps = command.steps
+    if command.secondsPerConfig:
+        budget = measured_budget(name, command)
+        if budget is None:
+            return None
+        steps = budget["steps"]
+    return record if same_flags(record["files"]["config.json"]["flags"], configuration(name, command, steps)) else None
+
+
+def run_json(name: str, command, filename: str) -> dict | None:
+    """A JSON file of a run's folder (RECORD_FILES), or where the folder is gone, the same file from
+    the run's record; None where neither has it."""
+    if is_local(name, command):
+        path = os.path.join(run_dir(name, command), filename)
+        return json.load(open(path)) if os.path.exists(path) else None
+    record = kept_record(name, command)
+    return None if record is None else record["files"].get(filename)
+
+
+def run_rows(name: str, command) -> list[dict]:
+    """rows_of_run from the run's logs, or where its folder is gone, from its record."""
+    if is_local(name, command):
+        return rows_of_run(name, run_dir(name, command))
+    return (kept_record(name, command) or {}).get("rows", [])
+
+
+def run_hardware(name: str, command) -> list[dict]:
+    """The run's hardware.jsonl, one entry per training call (its folder's, or its record's)."""
+    if is_local(name, command):
+        path = os.path.join(run_dir(name, command), "hardware.jsonl")
+        return [json.loads(line) for line in open(path) if line.strip()] if os.path.exists(path) else []
+    return (kept_record(name, command) or {}).get("hardware", [])
+
+
+def keep_record(name: str, command, background: str | None = None) -> None:
+    """Write the record of a run complete in its folder: its RECORD_FILES, runs.csv rows and hardware
+    (and `background`, its noise-free check, for the --backgroundOf run); rewritten only on a change."""
+    if not is_local(name, command) or not run_is_complete(name, command):
+        return
+    folder = run_dir(name, command)
+    record = {"files": {f: json.load(open(os.path.join(folder, f))) for f in RECORD_FILES
+                        if os.path.exists(os.path.join(folder, f))},
+              "rows": rows_of_run(name, folder), "hardware": run_hardware(name, command)}
+    path = record_path(name, command)
+    if background is not None:
+        record["background"] = {"testDir": command.testDir, "spp": command.backgroundSpp, "text": background}
+    elif os.path.exists(path) and "background" in (earlier := json.load(open(path))):
+        record["background"] = earlier["background"]   # recorded after its training: the report's check kept
+    text = json.dumps(record, sort_keys=True) + "\n"
+    if not os.path.exists(path) or open(path).read() != text:
+        make_folder(os.path.dirname(path))
+        write_text_atomic(path, text)
+
+
 def main(command: Command, arguments: list[str]) -> int:
     if arguments:
         raise KpcnError(f"unexpected arguments {arguments}")
@@ -948,6 +1077,11 @@ def main(command: Command, arguments: list[str]) -> int:
                 print("time limit reached; the same command resumes", flush=True)
                 break
             complete = run(name, command, left)
+            if complete:   # its figures scored and recorded now, not at the report: a lost machine keeps them
+                if command.finalWeights:
+                    absolute_errors(name, command)
+                    whole_frame_errors(name, command)
+                keep_record(name, command)
             configuration_name = split_run(name)[0]
             if complete and command.dropRecords and all(
                     run_is_complete(other, command) for other in names if split_run(other)[0] == configuration_name):
@@ -956,10 +1090,13 @@ def main(command: Command, arguments: list[str]) -> int:
     results = os.path.join(command.output, "results.md")
     extra = "\n".join(final_weights_lines(names, command) + whole_frame_lines(names, command)) \
         if command.finalWeights else ""
-    if command.backgroundOf:
-        extra += "\n" + background_check(command)
+    background = background_check(command) if command.backgroundOf else None
+    if background is not None:
+        extra += "\n" + background
     if extra:
         write_text_atomic(results, open(results).read() + "\n" + extra)
+    for name in names:   # after the report, whose figures the records keep
+        keep_record(name, command, background if name == command.backgroundOf else None)
     print(f"{command.output}: {len(rows)} rows of {len(names)} configurations")
     return 0
 

@@ -394,3 +394,43 @@ def test_a_run_that_diverges_is_recorded_and_the_others_go_on(data, monkeypatch)
     assert "- delta-variance: at step 3" in open(data / "report" / "results.md").read()
     monkeypatch.setattr(experiments.denoiser, "train", lambda config: pytest.fail("trained again"))
     assert run_experiments(data, "--configs=delta-variance,base") == 0
+
+
+def test_a_run_whose_folder_is_gone_is_reported_from_its_record_and_not_trained_again(data, monkeypatch):
+    """A machine replaced between sessions takes runs/ with it: each complete run's figures are kept in
+    --output (report/runs/<run>.json), so the report is the same without the folders and nothing
+    trains or scores again; a record of other settings is not used."""
+    import shutil
+    from reports import compare
+    # recorded as each run completes, scored on its final weights and whole frames, before the report
+    real_report = experiments.write_report
+    monkeypatch.setattr(experiments, "write_report", lambda *a: pytest.fail("the session ended"))
+    with pytest.raises(pytest.fail.Exception):
+        run_experiments(data)
+    report = data / "report"
+    assert sorted(os.listdir(report / experiments.RECORDS)) == ["base.json", "delta-variance.json"]
+    record = json.load(open(report / experiments.RECORDS / "base.json"))
+    assert {experiments.FINAL_WEIGHTS, experiments.WHOLE_FRAMES, "training.json"} <= set(record["files"])
+    assert [row["step"] for row in record["rows"]] == [2, 2, 4, 4] and "background" not in record
+    monkeypatch.setattr(experiments, "write_report", real_report)
+    assert run_experiments(data) == 0
+    assert "background" in json.load(open(report / experiments.RECORDS / "base.json"))   # the report's check added
+    written = {name: open(report / name).read() for name in ("runs.csv", "results.md")}
+    kept = os.stat(report / experiments.RECORDS / "base.json").st_mtime_ns
+    assert run_experiments(data, "--reportOnly") == 0   # nothing new: the records are not rewritten
+    assert os.stat(report / experiments.RECORDS / "base.json").st_mtime_ns == kept
+    shutil.move(data / "runs", data / "lost")   # the new machine
+    for module, function in ((denoiser, "train"), (denoiser, "load_model"), (experiments, "weights_errors"),
+                             (compare, "results_table")):
+        monkeypatch.setattr(module, function, lambda *a, _f=function, **k: pytest.fail(f"{_f} called"))
+    assert run_experiments(data) == 0
+    assert {name: open(report / name).read() for name in written} == written
+    assert "| base | 2, 4 | 2 |" in written["results.md"] and "Noise-free pixels through the `base`" in written["results.md"]
+    monkeypatch.undo()
+    # other settings (a larger budget): the run trains again, from scratch, as its checkpoints are gone
+    calls = []
+    real = denoiser.train
+    monkeypatch.setattr(denoiser, "train", lambda config, **k: calls.append(config.numIterations) or real(config, **k))
+    assert run_experiments(data, "--configs=base", "--steps=6") == 0
+    assert calls == [6] and json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 6
+    assert not os.path.exists(data / "runs" / "delta-variance")
