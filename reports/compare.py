@@ -195,11 +195,13 @@ def nfor_denoise(layers: dict[str, np.ndarray]) -> tuple[np.ndarray, float] | No
 
 def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: str, output_dir: str, tile_size=None,
                   dpcn_weights: str | None = None, image_spp: int | None = None,
-                  seen_families: list[str] | None = None, methods: list[str] | None = None) -> list[dict]:
+                  seen_families: list[str] | None = None, methods: list[str] | None = None,
+                  pngs: bool = True) -> list[dict]:
     """Metrics (metrics.all_metrics: relMSE, edge relMSE, SSIM, PSNR) and seconds of the noisy input
     and each method of METHODS for every `<name>_<spp>spp.exr` of input_dir, at each spp; writes
     results.csv, results.md and, at image_spp (default: the first spp), one PNG per scene: the
     images, a zoomed inset and per-pixel error maps.
+    pngs=False writes none (the figures alone: they take two thirds of the time on 128x128 frames).
 
     methods: of METHODS, default all available (DPCN with dpcn_weights); the noisy input is always
     in. NFOR runs on the frames with half buffers at NFOR_MIN_SPP spp or more; other frames get no
@@ -250,7 +252,7 @@ def results_table(input_dir: str, gt_dir: str, spp: int | list[int], weights: st
             if "NFOR" in methods and spp_value >= NFOR_MIN_SPP and (result := nfor_denoise(noisy.layers)):
                 images["NFOR"], seconds["NFOR"] = result
             errors = {m: metrics.all_metrics(image, reference) for m, image in images.items()}
-            if spp_value == image_spp:
+            if pngs and spp_value == image_spp:
                 inset_png(os.path.join(output_dir, f"{scene}.png"), images, reference, errors)
             family = family_of(scene)
             seen = None if seen_families is None else family in seen_families

@@ -829,7 +829,7 @@ def whole_frame_errors(name: str, command) -> dict | None:
             entry = known(step, written)
             if entry is None:
                 rows = results_table(input_dir, gt_dir, spps, weights, os.path.join(folder, str(step)),
-                                     methods=["KPCN"], seen_families=[])
+                                     methods=["KPCN"], seen_families=[], pngs=False)
                 noisy = {(r["scene"], r["spp"]): r["relMSE"] for r in rows if r["method"] == "noisy"}
                 mine = [r for r in rows if r["method"] == "KPCN"]   # the run's weights, whatever their model
                 entry = {"written": written, "spp": [r["spp"] for r in mine], "relMSE": [r["relMSE"] for r in mine],

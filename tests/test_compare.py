@@ -65,6 +65,11 @@ def test_results_table_lists_every_scene_spp_and_method(tmp_path, tiny_weights):
     with open(f"{tmp_path}/out/results.csv") as f:
         assert len(list(csv.DictReader(f))) == 16
     assert os.path.exists(f"{tmp_path}/out/a_0001.png")
+    # without the figures (the experiments' whole frames): the same figures, no PNG
+    again = compare.results_table(f"{tmp_path}/input", f"{tmp_path}/gt", [16, 4], tiny_weights, f"{tmp_path}/bare",
+                                  dpcn_weights=tiny_weights, seen_families=["a"], pngs=False)
+    assert [r["relMSE"] for r in again] == pytest.approx([r["relMSE"] for r in rows], rel=1e-2)
+    assert not [name for name in os.listdir(f"{tmp_path}/bare") if name.endswith(".png")]
 
 
 def test_a_reference_with_non_finite_pixels_is_refused_by_name(tmp_path, tiny_weights):
