@@ -60,7 +60,7 @@ import utilities  # noqa: E402
 from initialize import Command, Config, cpu_description  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
-from kpcnlib.files import atomic_output, make_folder, write_text_atomic  # noqa: E402
+from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
 from kpcnlib.validation import geometric_mean_ratio, patch_errors  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
 
@@ -723,8 +723,7 @@ def final_weights_lines(names: list[str], command) -> list[str]:
 
     if command.referenceWeights:   # its row first, outside the seeds' table, at the base's stops as the runs
         try:
-            result = weights_errors(command.referenceWeights, command.validationDir,
-                                    configuration("base", command).validationExposures)
+            result = reference_errors(command)
             row(f"`{command.referenceWeights}` (--referenceWeights)", "—", result)
         except KpcnError as e:   # weights of other settings than the base's validation patches
             lines.append(f"(--referenceWeights not scored: {e})")
@@ -894,12 +893,37 @@ def absolute_errors(name: str, command) -> dict | None:
     written = os.path.getmtime(weights)
     if kept is not None and kept["written"] == written and kept["validationDir"] == validation:
         return kept["errors"]
-    # as JSON keeps them (each float32 by its shortest repr), so a report from the file prints the same
-    errors = {key: values if key == "family" else [float(str(np.float32(v))) for v in values]
-              for key, values in weights_errors(weights, validation).items()}
+    errors = as_kept(weights_errors(weights, validation))
     write_text_atomic(os.path.join(run_dir(name, command), FINAL_WEIGHTS),
                       json.dumps({"written": written, "validationDir": validation, "errors": errors}) + "\n")
     return errors
+
+
+REFERENCE = "reference.json"   # in --output's RECORDS: absolute_errors of --referenceWeights, kept
+
+
+def reference_errors(command) -> dict:
+    """weights_errors of --referenceWeights on the base's validation patches at the base's stops, kept in
+    --output (REFERENCE in RECORDS) for those weights (their SHA-256), patches and stops, like a run's
+    record: scored once, and shown where the validation records are gone with the machine."""
+    exposures = configuration("base", command).validationExposures
+    key = {"weights": command.referenceWeights, "sha256": file_digest(command.referenceWeights),
+           "validationDir": command.validationDir, "exposures": exposures}
+    path = os.path.join(command.output, RECORDS, REFERENCE)
+    kept = json.load(open(path)) if os.path.exists(path) else {}
+    if kept.get("key") == key:
+        return kept["errors"]
+    errors = as_kept(weights_errors(command.referenceWeights, command.validationDir, exposures))
+    make_folder(os.path.dirname(path))
+    write_text_atomic(path, json.dumps({"key": key, "errors": errors}) + "\n")
+    return errors
+
+
+def as_kept(errors: dict) -> dict:
+    """weights_errors as JSON keeps them (each float32 by its shortest repr), so that a report from
+    a kept file prints what the first one printed."""
+    return {key: values if key == "family" else [float(str(np.float32(v))) for v in values]
+            for key, values in errors.items()}
 
 
 def weights_errors(weights: str, validation: str, exposures: str | None = None) -> dict:

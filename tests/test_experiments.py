@@ -415,15 +415,22 @@ def test_a_run_whose_folder_is_gone_is_reported_from_its_record_and_not_trained_
     monkeypatch.setattr(experiments, "write_report", real_report)
     assert run_experiments(data) == 0
     assert "background" in json.load(open(report / experiments.RECORDS / "base.json"))   # the report's check added
+    # weights scored beside the runs (--referenceWeights: the shipped ones, say) are kept too
+    reference = str(data / "elsewhere.weights.h5")
+    shutil.copy(data / "runs" / "base" / denoiser.WEIGHTS_NAME, reference)
+    shutil.copy(data / "runs" / "base" / "model.config.json", data / "elsewhere.config.json")
+    assert run_experiments(data, "--reportOnly", f"--referenceWeights={reference}") == 0
     written = {name: open(report / name).read() for name in ("runs.csv", "results.md")}
-    kept = os.stat(report / experiments.RECORDS / "base.json").st_mtime_ns
-    assert run_experiments(data, "--reportOnly") == 0   # nothing new: the records are not rewritten
-    assert os.stat(report / experiments.RECORDS / "base.json").st_mtime_ns == kept
+    assert f"| `{reference}` (--referenceWeights) | — |" in written["results.md"]
+    kept = [os.stat(report / experiments.RECORDS / name).st_mtime_ns for name in ("base.json", experiments.REFERENCE)]
+    assert run_experiments(data, "--reportOnly", f"--referenceWeights={reference}") == 0   # nothing new: not rewritten
+    assert [os.stat(report / experiments.RECORDS / name).st_mtime_ns
+            for name in ("base.json", experiments.REFERENCE)] == kept
     shutil.move(data / "runs", data / "lost")   # the new machine
     for module, function in ((denoiser, "train"), (denoiser, "load_model"), (experiments, "weights_errors"),
                              (compare, "results_table")):
         monkeypatch.setattr(module, function, lambda *a, _f=function, **k: pytest.fail(f"{_f} called"))
-    assert run_experiments(data) == 0
+    assert run_experiments(data, f"--referenceWeights={reference}") == 0
     assert {name: open(report / name).read() for name in written} == written
     assert "| base | 2, 4 | 2 |" in written["results.md"] and "Noise-free pixels through the `base`" in written["results.md"]
     monkeypatch.undo()
