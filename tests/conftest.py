@@ -26,4 +26,4 @@ def layers():
 
 def pytest_configure(config):
     # run by default; `-m "not slow"` leaves them out (each says how long it takes)
-    config.addinivalue_line("markers", "slow: a test of 30 s or more on the 2-core CPU")
+    config.addinivalue_line("markers", "slow: one of the slowest tests, 9-170 s each on the 2-core CPU")
