@@ -88,7 +88,11 @@ def test_the_valid_last_layers_give_the_all_same_networks_outputs_on_the_kernels
         x = tf.constant(rng.uniform(0, 1, (2, 31, 29, 27)).astype(np.float32))
         same = all_same_network(network, x).numpy()
         t = config.outputTrim
-        np.testing.assert_allclose(network(x).numpy(), same[:, t:31 - t, t:29 - t], rtol=1e-5, atol=1e-5)
+        # float32 sums of 2,500 products a layer, nine layers deep, to outputs of up to ~1e4: their rounding
+        # depends on the CPU's kernels (AVX2 against AVX-512 orders them differently: 2e-3 apart on an
+        # output of 81, 19 of 87,318, on an AMD EPYC), so the tolerance is relative to the outputs' scale
+        scale = np.abs(same).max()
+        np.testing.assert_allclose(network(x).numpy(), same[:, t:31 - t, t:29 - t], rtol=1e-5, atol=1e-6 * scale)
         colour = x[..., :3]
         r = k // 2
         expected = (softmax_weighted_average(colour, same) if model == "KPCN" else same[:, r:31 - r, r:29 - r])
