@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-dpcn-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments recipe claims export notebook clean-venv
+.PHONY: demo test llvm native benchmark benchmark-renderer contact-sheet train-data test-data records train-data-2 val-data-2 test-data-2 records-2 train-data-3 val-data-3 records-3 train-3 ship-3 train-dpcn-3 train-2 ship-2 train-dpcn train train-continue results heldout-data heldout-refine heldout-table heldout-exposure experiments recipe claims-data claims-records claims export notebook clean-venv
 
 $(STAMP): requirements.txt $(wildcard requirements/*.txt)
 	$(PYTHON) -m venv $(VENV)
@@ -301,11 +301,36 @@ recipe: $(STAMP) native records-3
 		--secondsPerConfig=$(RECIPE_SECONDS) $(RANDOM_EXPERIMENTS) --runsDir=runs/recipe \
 		--output=docs/experiments/recipe $(EXPERIMENT_FLAGS)
 
-# issue 30 asks for two seeds of every claim
+# Issue 30's claims: two seeds of every claim, 3,000 steps at the paper's batch of 5, on data a session
+# renders itself: each session starts on a new machine without data/ or runs/ (twice so far), and only
+# what is committed survives, i.e. the complete runs' records in docs/experiments/claims/runs/ (the
+# report reads them and does not train those runs again). 3,000 steps of 5 see 15,000 patches; the
+# first CLAIMS_TRAIN_VARIANTS random variants give 64 x 7 x 15 = 6,720 (each seen ~2.2 times) and render
+# in ~40 min on the AMX Xeon, where a run then takes about an hour (~1 s a step, 10 validations on
+# the 672 patches of CLAIMS_VAL_VARIANTS variants of the validation range). The scenes are those of
+# train-data-3 and val-data-3 (the same variants, rendered alike), in folders of their own so the set
+# does not grow with what else a session renders.
 CLAIM_CONFIGS := base,kernel-11,kernel-5,no-decomposition,dpcn
-claims: $(STAMP) native records-3
+CLAIMS_TRAIN_VARIANTS := 64
+CLAIMS_VAL_VARIANTS := 12
+claims-data: $(STAMP) llvm
+	$(PY) -m renderer dataset --outputDir=data/claims/val $(RANDOM_FLAGS) --variants=$(CLAIMS_VAL_VARIANTS) \
+		--firstVariant=900
+	$(PY) -m renderer dataset --outputDir=data/claims/train $(RANDOM_FLAGS) --variants=$(CLAIMS_TRAIN_VARIANTS) \
+		--firstVariant=0
+
+claims-records: $(STAMP) claims-data
+	$(PY) denoiser.py --mode=data --inputDir=data/claims/train/input --gtDir=data/claims/train/gt \
+		--outputDir=data/claims/records --numPatchSamples=$(RANDOM_PATCHES)
+	$(PY) denoiser.py --mode=data --inputDir=data/claims/val/input --gtDir=data/claims/val/gt \
+		--outputDir=data/claims/val_records --numPatchSamples=8
+
+claims: $(STAMP) native claims-records
 	$(PY) -m reports.experiments --configs=$(CLAIM_CONFIGS) --seeds=0,1 --validationsPerRun=10 --steps=3000 \
-		$(RANDOM_EXPERIMENTS) --runsDir=runs/claims --output=docs/experiments/claims $(EXPERIMENT_FLAGS)
+		--trainDir=data/claims/train --testDir=data/claims/val --recordsDir=data/claims/records \
+		--validationDir=data/claims/val_records --dropRecords $(RANDOM_BASE) \
+		--referenceWeights=weights/kpcn.weights.h5 --runsDir=runs/claims --output=docs/experiments/claims \
+		$(EXPERIMENT_FLAGS)
 
 # 32 variants of the random scene family (renderer/random_scenes.py, issue 27) at 16 spp, their
 # colour, split, albedo, normal and depth layers as one PNG in docs/ (the scenes' XML files are in
