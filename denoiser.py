@@ -62,6 +62,7 @@ __all__ = ["ARCHITECTURE_KEYS", "WEIGHTS_NAME", "config_path_for_weights", "Trai
 ARCHITECTURE_KEYS = ("model", "numLayers", "numKernels", "kernelSize", "reconPatchSize", "inputChannels",
                      "outputChannels")
 WEIGHTS_NAME = "model.weights.h5"
+CHECKPOINTS_NAME = "checkpoints"   # the folder of a run's training checkpoints
 
 
 def weights_stem(weights: str) -> str:
@@ -139,7 +140,7 @@ class Trainer:
         # workers save too, each into a folder of its own that is removed at the end; all of them
         # restore from the chief's checkpoints (the run folder is on storage they share).
         self.chief = is_chief(self.strategy)
-        self.checkpoint_dir = os.path.join(config.checkpointDir, "checkpoints")
+        self.checkpoint_dir = os.path.join(config.checkpointDir, CHECKPOINTS_NAME)
         self._worker_dir = None if self.chief else tempfile.mkdtemp(prefix="kpcn-worker-checkpoints-")
         self.manager = tf.train.CheckpointManager(self.checkpoint, self._worker_dir or self.checkpoint_dir,
                                                   max_to_keep=3)

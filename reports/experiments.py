@@ -128,7 +128,9 @@ COMMAND.flag("integer", "secondsPerConfig", 0, "Budget of each run in training s
              "--steps); its steps are fixed at the first call (budget.json).", lower_bound=0)
 COMMAND.flag("list", "seeds", ["0"], "Seeds: each configuration trained once per seed (run <name>@<seed>).")
 COMMAND.flag("integer", "maxSeconds", 0, "Stop after this many seconds in all (0: no limit); the same command "
-             "resumes.", lower_bound=0)
+             "resumes. A run that would start from nothing is not started when less time is left than the "
+             "longest run this call trained from nothing took (with its scoring): it could not complete.",
+             lower_bound=0)
 COMMAND.flag("string", "trainDir", "data/train", "Buffer files of training (input/, gt/), for new record sets.")
 COMMAND.flag("string", "testDir", "data/test", "Buffer files of validation (input/, gt/), for new record sets.")
 COMMAND.flag("string", "recordsDir", "data/records", "Training records of the base settings (make records).")
@@ -775,7 +777,7 @@ def checkpoint_weights(name: str, command, folder: str, wanted=lambda step, writ
     wanted)."""
     run = run_dir(name, command)
     final = os.path.join(run, denoiser.WEIGHTS_NAME)
-    state = tf.train.get_checkpoint_state(os.path.join(run, "checkpoints"))
+    state = tf.train.get_checkpoint_state(os.path.join(run, denoiser.CHECKPOINTS_NAME))
     if state is None or not os.path.exists(final):
         return []
     model, chosen = None, []
@@ -1095,17 +1097,29 @@ def main(command: Command, arguments: list[str]) -> int:
     if not command.reportOnly:
         start = time.monotonic()
         measure_budgets(names, command)
+        longest = 0.0   # wall seconds of the longest run this call trained from nothing to complete
         for name in names:
             left = None if not command.maxSeconds else command.maxSeconds - (time.monotonic() - start)
             if left is not None and left <= 0:
                 print("time limit reached; the same command resumes", flush=True)
                 break
+            fresh = not run_is_complete(name, command) and not tf.train.latest_checkpoint(
+                os.path.join(run_dir(name, command), denoiser.CHECKPOINTS_NAME))
+            if fresh and left is not None and left < longest:
+                # it could not complete: a session's machine may not be there to resume it, and the
+                # steps of a run that never completes are not in any record
+                print(f"{name}: not started, {left:.0f} s left and a run of this call took {longest:.0f} s; "
+                      "the same command resumes", flush=True)
+                break
+            run_start = time.monotonic()
             complete = run(name, command, left)
             if complete:   # its figures scored and recorded now, not at the report: a lost machine keeps them
                 if command.finalWeights:
                     absolute_errors(name, command)
                     whole_frame_errors(name, command)
                 keep_record(name, command)
+                if fresh:
+                    longest = max(longest, time.monotonic() - run_start)
             configuration_name = split_run(name)[0]
             if complete and command.dropRecords and all(
                     run_is_complete(other, command) for other in names if split_run(other)[0] == configuration_name):

@@ -441,3 +441,29 @@ def test_a_run_whose_folder_is_gone_is_reported_from_its_record_and_not_trained_
     assert run_experiments(data, "--configs=base", "--steps=6") == 0
     assert calls == [6] and json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 6
     assert not os.path.exists(data / "runs" / "delta-variance")
+
+
+def test_a_run_that_could_not_complete_in_the_time_left_is_not_started(data, monkeypatch, capsys):
+    """--maxSeconds: a run that would start from nothing is not started when less time is left than a
+    run of this call took (its steps would be lost with the machine); a run with a checkpoint resumes."""
+    import types
+    clock = [0.0]
+    monkeypatch.setattr(experiments, "time", types.SimpleNamespace(monotonic=lambda: clock[0]))
+    real = denoiser.train
+
+    def train(config, **k):   # every call of training takes 100 s of the fake clock
+        clock[0] += 100
+        return real(config, **k)
+
+    monkeypatch.setattr(denoiser, "train", train)
+    assert run_experiments(data, "--maxSeconds=150", "--finalWeights=false", "--backgroundOf=") == 0
+    assert "delta-variance: not started, 50 s left and a run of this call took 100 s" in capsys.readouterr().out
+    assert not os.path.exists(data / "runs" / "delta-variance")
+    # a run with a checkpoint goes on whatever is left: its steps stay in its folder
+    assert run_experiments(data, "--configs=delta-variance", "--steps=2", "--finalWeights=false",
+                           "--backgroundOf=") == 0
+    clock[0] = 0.0
+    assert run_experiments(data, "--configs=frame-order,delta-variance", "--maxSeconds=150", "--finalWeights=false",
+                           "--backgroundOf=") == 0   # frame-order trains from nothing in 100 s, 50 s are left
+    assert json.load(open(data / "runs" / "frame-order" / "training.json"))["steps"] == 4
+    assert json.load(open(data / "runs" / "delta-variance" / "training.json"))["steps"] == 4
