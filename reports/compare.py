@@ -31,6 +31,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 if __name__ == "__main__":   # a command: Mitsuba (--mode=timing renders) before TensorFlow, which loads quietly
@@ -470,20 +471,20 @@ def exposure_markdown(rows: list[dict], stops: tuple[int, ...]) -> str:
 COLD_METHOD = "KPCN, one image from the command line"
 
 
-def command_line_denoise(layers: dict[str, np.ndarray], spp: int, weights: str, work_dir: str) -> tuple[np.ndarray, float]:
+def command_line_denoise(layers: dict[str, np.ndarray], spp: int, weights: str) -> tuple[np.ndarray, float]:
     """What a user pays for one image: `python denoiser.py --input=... --output=...` in a new process
-    (interpreter start, imports, model load, tracing, denoising, writing), timed from outside.
+    (interpreter start, imports, model load, tracing, denoising, writing), timed from outside, in a
+    temporary folder (its files are not results: 4.6 MB at 256x256 once sat in docs/timing/).
     Returns (the denoised image it wrote, wall seconds)."""
-    folder = os.path.join(work_dir, "command_line")
-    make_folder(folder)
-    noisy, output = os.path.join(folder, "noisy.exr"), os.path.join(folder, "denoised.exr")
-    exr.write_buffers(noisy, layers, {"kpcn.spp": int(spp)})
-    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "denoiser.py")
-    start = time.perf_counter()
-    subprocess.run([sys.executable, script, f"--input={noisy}", f"--output={output}", f"--weights={weights}",
-                    "--overwrite"], check=True, capture_output=True)   # the same output for every spp
-    seconds = time.perf_counter() - start
-    return exr.read_buffers(output, required=("default",)).layers["default"], seconds
+    with tempfile.TemporaryDirectory(prefix="kpcn-command-line-") as folder:
+        noisy, output = os.path.join(folder, "noisy.exr"), os.path.join(folder, "denoised.exr")
+        exr.write_buffers(noisy, layers, {"kpcn.spp": int(spp)})
+        script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "denoiser.py")
+        start = time.perf_counter()
+        subprocess.run([sys.executable, script, f"--input={noisy}", f"--output={output}", f"--weights={weights}"],
+                       check=True, capture_output=True)
+        seconds = time.perf_counter() - start
+        return exr.read_buffers(output, required=("default",)).layers["default"], seconds
 
 
 def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str, output_dir: str,
@@ -536,7 +537,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
         if halves:
             results.append(("NFOR", *nfor_denoise(halves)))
         if cold:
-            cold_image, cold_seconds = command_line_denoise(layers, spp, weights, output_dir)
+            cold_image, cold_seconds = command_line_denoise(layers, spp, weights)
             results.append((COLD_METHOD, cold_image, cold_seconds))
         for method, image, seconds in results:
             rows.append({"scene": label, "spp": spp, "method": method, "renderSeconds": render_seconds,

@@ -2,6 +2,7 @@
 
 import csv
 import os
+import tempfile
 import time
 
 import numpy as np
@@ -116,15 +117,18 @@ def test_error_against_time_report(tmp_path, tiny_weights):
     assert os.path.exists(tmp_path / "timing.csv") and os.path.exists(tmp_path / "timing.png")
 
 
-def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp_path, tiny_weights):
+def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp_path, tiny_weights, monkeypatch):
     layers = random_layers(20, 24, seed=9)
     model, config = denoiser.load_model(tiny_weights, "auto")
     start = time.perf_counter()
     warm = tiling.denoise_image(model, config, layers, exposure="auto")["default"]   # as the CLI does
     tiling.denoise_image(model, config, layers)
-    image, seconds = compare.command_line_denoise(layers, 16, tiny_weights, str(tmp_path))
+    (tmp_path / "temp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "temp"))   # its files, where the test sees them
+    image, seconds = compare.command_line_denoise(layers, 16, tiny_weights)
     np.testing.assert_allclose(image, warm, rtol=1e-5, atol=1e-6)
     assert seconds > (time.perf_counter() - start) / 2   # a process start costs more than a warm call
+    assert os.listdir(tmp_path / "temp") == []   # its files are not results: nothing is left behind
 
 
 def test_the_exposure_sweep_scores_each_stop_scaled_back_and_auto_as_rendered(tmp_path, tiny_weights):
