@@ -55,7 +55,7 @@ from kpcnlib.tiling import (EvaluationOptions, FileSink, denoise_image, passthro
                             resident_bytes, tile_for_memory)
 from kpcnlib.validation import validate  # noqa: E402
 
-__all__ = ["ARCHITECTURE_KEYS", "WEIGHTS_NAME", "config_path_for_weights", "Trainer", "prepare_run_folder", "train",
+__all__ = ["ARCHITECTURE_KEYS", "WEIGHTS_NAME", "CHECKPOINTS_NAME", "config_path_for_weights", "Trainer", "prepare_run_folder", "train",
            "load_model", "validate_weights", "evaluate", "evaluate_frames", "main"]
 
 # Architecture values: a run folder, a checkpoint and a weights file belong to one set of these.

@@ -1110,7 +1110,7 @@ def main(command: Command, arguments: list[str]) -> int:
                 # steps of a run that never completes are not in any record
                 print(f"{name}: not started, {left:.0f} s left and a run of this call took {longest:.0f} s; "
                       "the same command resumes", flush=True)
-                break
+                continue   # a later run with a checkpoint may still go on
             run_start = time.monotonic()
             complete = run(name, command, left)
             if complete:   # its figures scored and recorded now, not at the report: a lost machine keeps them

@@ -463,7 +463,8 @@ def test_a_run_that_could_not_complete_in_the_time_left_is_not_started(data, mon
     assert run_experiments(data, "--configs=delta-variance", "--steps=2", "--finalWeights=false",
                            "--backgroundOf=") == 0
     clock[0] = 0.0
-    assert run_experiments(data, "--configs=frame-order,delta-variance", "--maxSeconds=150", "--finalWeights=false",
-                           "--backgroundOf=") == 0   # frame-order trains from nothing in 100 s, 50 s are left
+    assert run_experiments(data, "--configs=frame-order,dpcn,delta-variance", "--maxSeconds=150",
+                           "--finalWeights=false", "--backgroundOf=") == 0   # frame-order: 100 s, 50 s are left
     assert json.load(open(data / "runs" / "frame-order" / "training.json"))["steps"] == 4
+    assert not os.path.exists(data / "runs" / "dpcn")   # from nothing: skipped, and the run after it still goes on
     assert json.load(open(data / "runs" / "delta-variance" / "training.json"))["steps"] == 4
