@@ -180,6 +180,11 @@ def run_dir(run: str, command) -> str:
     return os.path.join(command.runsDir, name if seed is None else f"{name}-seed{seed}")
 
 
+def checkpoints_dir(run: str, command) -> str:
+    """The folder of a run's training checkpoints (denoiser.Trainer's)."""
+    return os.path.join(run_dir(run, command), denoiser.CHECKPOINTS_NAME)
+
+
 def question(run: str) -> str:
     return CONFIGURATIONS[split_run(run)[0]][0]
 
@@ -777,7 +782,7 @@ def checkpoint_weights(name: str, command, folder: str, wanted=lambda step, writ
     wanted)."""
     run = run_dir(name, command)
     final = os.path.join(run, denoiser.WEIGHTS_NAME)
-    state = tf.train.get_checkpoint_state(os.path.join(run, denoiser.CHECKPOINTS_NAME))
+    state = tf.train.get_checkpoint_state(checkpoints_dir(name, command))
     if state is None or not os.path.exists(final):
         return []
     model, chosen = None, []
@@ -1103,8 +1108,7 @@ def main(command: Command, arguments: list[str]) -> int:
             if left is not None and left <= 0:
                 print("time limit reached; the same command resumes", flush=True)
                 break
-            fresh = not run_is_complete(name, command) and not tf.train.latest_checkpoint(
-                os.path.join(run_dir(name, command), denoiser.CHECKPOINTS_NAME))
+            fresh = not run_is_complete(name, command) and not tf.train.latest_checkpoint(checkpoints_dir(name, command))
             if fresh and left is not None and left < longest:
                 # it could not complete: a session's machine may not be there to resume it, and the
                 # steps of a run that never completes are not in any record
