@@ -15,7 +15,8 @@ The `random` family (renderer/random_scenes.py) draws every variant anew from (v
 --sceneSeed) and writes it as XML before its first render; its renders are made from that file,
 which `python -m renderer render --scene=<outputDir>/scenes/random_<variant>.xml` renders again
 (with a noisy file's kpcn.seed, kpcn.spp and kpcn.passes: the same image). A resumed run keeps the
-files it finds.
+files it finds; the XML files name the assets relative to their folder, and a run on a dataset folder
+moved or copied to another depth re-points that one path (random_scenes.repoint_assets).
 
 A noisy file's reference is the file of the same name in gt/, else the name without the
 `_<spp>spp` suffix (utilities.reference_for). Every file is written atomically, so an interrupted

@@ -48,6 +48,7 @@ import functools
 import json
 import math
 import os
+import re
 import tempfile
 from xml.sax.saxutils import quoteattr
 
@@ -1347,21 +1348,43 @@ def _relative(path: str, start: str) -> str:
     return os.path.relpath(path, start).replace(os.sep, "/")
 
 
+def _assets_default(path: str, assets_dir: str | None) -> str:
+    """The value of $assets for an XML file at `path`: the assets folder relative to the file's folder
+    (absolute when they share only the root; the file's own folder when there are no assets)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    return _relative(assets_dir or folder, folder)
+
+
 def write(scene: RandomScene, path: str, assets_dir: str | None) -> str:
     """Write the scene as the XML file `path`, its bitmaps into `textures/` beside it; asset paths
-    are relative to the file's folder (absolute when they share only the root). Returns path."""
-    folder = os.path.dirname(os.path.abspath(path))
-    texture_dir = os.path.join(folder, "textures")
-    _write_textures(scene, texture_dir)
-    text = scene.xml(assets=_relative(assets_dir or folder, folder), textures="textures")
-    write_text_atomic(path, text)
+    are relative to the file's folder (_assets_default). Returns path."""
+    _write_textures(scene, os.path.join(os.path.dirname(os.path.abspath(path)), "textures"))
+    write_text_atomic(path, scene.xml(assets=_assets_default(path, assets_dir), textures="textures"))
     return path
+
+
+_ASSETS_DEFAULT = re.compile(r'<default name="assets" value=("[^"]*"|\'[^\']*\')/>')
+
+
+def repoint_assets(path: str, assets_dir: str | None) -> None:
+    """Rewrite the $assets default of a written XML file (write) when it no longer reaches `assets_dir`:
+    a dataset folder moved or copied to another depth keeps its files, whose relative asset paths
+    then miss (Mitsuba: "I/O error while attempting to open file"). Nothing else in the file changes."""
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    wanted = f'<default name="assets" value={quoteattr(_assets_default(path, assets_dir))}/>'
+    found = _ASSETS_DEFAULT.search(text)
+    if found is None:
+        raise RenderError(f"{path}: no $assets default (not a file renderer/random_scenes.py wrote)")
+    if found.group(0) != wanted:
+        write_text_atomic(path, text[:found.start()] + wanted + text[found.end():])
 
 
 def scene_file(variant: int, seed: int, assets, path: str, reuse: bool = True, gap_rooms: float = 0.0) -> str:
     """The XML file of a variant at `path`: kept when it exists and `reuse` (a dataset renders
     what it wrote), else generated (checked by preview) and written. Returns path."""
     if reuse and os.path.isfile(path):
+        repoint_assets(path, getattr(assets, "directory", None))
         return path
     scene = generate(variant, seed, assets, gap_rooms=gap_rooms)       # previews in a temporary folder: no bitmaps of rejected draws
     return write(scene, path, getattr(assets, "directory", None))

@@ -183,6 +183,30 @@ def test_dataset_writes_the_xml_beside_the_buffers_and_it_renders_the_same_image
     assert os.path.getmtime(xml) == mtime
 
 
+def test_a_dataset_folder_moved_to_another_depth_still_loads_its_kept_xml(mi, small_variant, tmp_path):
+    # the XML names the assets relative to its folder; a dataset moved deeper (or copied) keeps its
+    # files, and scene_file re-points their $assets default instead of leaving Mitsuba an I/O error
+    # the assets beside the data (a link to the repository's), as assets/ and data/ in a checkout:
+    # paths that share only the root are written absolute
+    assets_dir = str(tmp_path / "assets")
+    os.symlink(scenes.Assets(None).directory, assets_dir)
+    written = random_scenes.scene_file(small_variant, 0, scenes.Assets(assets_dir),
+                                       str(tmp_path / "data" / "scenes" / "random.xml"))
+    text = open(written).read()
+    assert "$assets/" in text
+    os.makedirs(tmp_path / "deeper" / "still")
+    os.rename(tmp_path / "data", tmp_path / "deeper" / "still" / "data")
+    moved = str(tmp_path / "deeper" / "still" / "data" / "scenes" / "random.xml")
+    scene, _, label = scenes.load("random", small_variant, assets_dir=assets_dir, scene_path=moved)
+    assert label == f"random/{small_variant}" and scene.shapes()
+    repointed = open(moved).read()
+    assert repointed != text
+    assert ElementTree.fromstring(repointed.split("?>", 1)[1]).find("default[@name='assets']").get("value") == \
+        os.path.relpath(assets_dir, os.path.dirname(moved))
+    # nothing but that default changed: the same scene as written in place
+    assert repointed.replace("../../../", "../", 1) == text
+
+
 def test_another_scene_seed_is_another_dataset(mi, tmp_path):
     out = str(tmp_path / "data")
     os.makedirs(out)
