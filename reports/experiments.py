@@ -57,7 +57,7 @@ import tensorflow as tf  # noqa: E402
 import denoiser  # noqa: E402
 import metrics  # noqa: E402
 import utilities  # noqa: E402
-from initialize import Command, Config, cpu_description  # noqa: E402
+from initialize import Command, Config, cpu_description, resolve_precision  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
@@ -446,8 +446,9 @@ def run(name: str, command, seconds_left: float | None) -> bool:
         print(f"{name}: diverged at step {e.step}; recorded in {DIVERGED}, the other runs go on", flush=True)
         return True
     hardware = os.path.join(config.checkpointDir, "hardware.jsonl")
-    with open(hardware, "a") as f:   # one line per call: which CPU trained which steps
-        f.write(json.dumps({"cpu": cpu_description(), "steps": summary["steps"], "seconds": summary["seconds"]}) + "\n")
+    with open(hardware, "a") as f:   # one line per call: which CPU trained which steps, in which dtype policy
+        f.write(json.dumps({"cpu": cpu_description(), "precision": resolve_precision(config.precision),
+                            "steps": summary["steps"], "seconds": summary["seconds"]}) + "\n")
     return bool(summary["complete"])
 
 
@@ -698,11 +699,13 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
         lines += [f"- {name}: at step {record['step']}" for name, record in diverged.items()] + [""]
     lines += seed_lines(runs, last_steps)
     lines += replicate_lines(runs)
-    lines += ["Hardware (per training call):", ""]
+    # precision: with --precision=auto a run trains in mixed bfloat16 on an AMX Xeon and in float32 on
+    # an AVX2-only CPU (where bfloat16's gradients are ~20x slower); a comparison across them says so here
+    lines += ["Hardware (per training call) and the dtype policy it trained in:", ""]
     for name in names:
         calls = run_hardware(name, command)
         if calls:
-            cpus = sorted({c["cpu"] for c in calls})
+            cpus = sorted({c["cpu"] + (f" ({c['precision']})" if "precision" in c else "") for c in calls})
             lines.append(f"- {name}: {'; '.join(cpus)} ({len(calls)} call(s))")
     return "\n".join(lines) + "\n"
 

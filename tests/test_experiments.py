@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import denoiser
+import initialize
 import utilities as U
 from reports import experiments
 from test_denoiser import TINY, tiny_config, write_frames
@@ -61,6 +62,11 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     assert noisy["base"] == noisy["delta-variance"]
     table = open(data / "report" / "results.md").read()
     assert "| base | the defaults | 4 |" in table and "delta-variance" in table and "cores" in table
+    # each training call's CPU with the dtype policy --precision resolved to there
+    hardware = [line for line in table.splitlines() if line.startswith("- base: ")]
+    precision = json.load(open(data / "runs" / "base" / "config.json"))["flags"]["precision"]
+    assert hardware == [f"- base: {initialize.cpu_description()} ({initialize.resolve_precision(precision)}) "
+                        "(1 call(s))"]
     base_line = next(line for line in table.splitlines() if line.endswith("(`--base`), then its own overrides."))
     assert "`numKernels=8`" in base_line   # the --base every configuration shares
     assert os.path.getsize(data / "report" / "curves.png") > 10_000
