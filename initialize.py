@@ -207,7 +207,8 @@ def cpu_description() -> str:
 def resolve_precision(precision: str, flags_of_cpu: set[str] | None = None, gpu: bool | None = None) -> str:
     """The dtype policy `precision` stands for: 'auto' is mixed_bfloat16 where bfloat16 is fast (a GPU,
     or a CPU with AMX-BF16 or AVX512-BF16) and float32 elsewhere: on an AVX2-only CPU bfloat16 was
-    measured no faster than float32 and moves output pixels by up to 0.15."""
+    measured no faster than float32 and moves output pixels by up to 0.15, and the gradient of a 5x5
+    100->100 convolution took 17-22x float32's (AMD EPYC, TensorFlow 2.21)."""
     if precision != "auto":
         return precision
     if gpu is None:
