@@ -29,7 +29,9 @@ run; a complete one is not redone. Writes into --output:
   results.md   the final figures of each configuration and the CPUs they ran on
   runs/        <run>.json for each complete run: what the report reads of its folder (figures, logs'
                rows, final and whole-frame errors), so that a report, and the decision not to train it
-               again, survive the folder (a new machine); a record of other settings is not used
+               again, survive the folder (a new machine); a record of other settings is not used;
+               budgets.json, with --secondsPerConfig, each configuration's measured step time and CPU,
+               so a new machine trains the runs not yet complete to the steps the others got
 """
 
 from __future__ import annotations
@@ -346,6 +348,7 @@ def budget_steps(run: str, config: Config, command) -> int:
         measured = {"secondsPerStep": measure_step_seconds(run, config, command), "cpu": cpu_description()}
         measured |= {"secondsPerConfig": command.secondsPerConfig,
                      "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
+    keep_budget(split_run(run)[0], measured, command)
     text = json.dumps(measured, indent=2) + "\n"
     for folder in dict.fromkeys((run_dir(split_run(run)[0], command), config.checkpointDir)):
         budget = os.path.join(folder, "budget.json")
@@ -355,12 +358,37 @@ def budget_steps(run: str, config: Config, command) -> int:
     return measured["steps"]
 
 
+BUDGETS = "budgets.json"   # in --output's RECORDS: each configuration's measured step time, kept
+
+
+def kept_budgets(command) -> dict[str, dict]:
+    """BUDGETS in --output's RECORDS: {configuration: {"secondsPerStep", "cpu"}}, or {}."""
+    path = os.path.join(command.output, RECORDS, BUDGETS)
+    return json.load(open(path)) if os.path.exists(path) else {}
+
+
+def keep_budget(configuration_name: str, measured: dict, command) -> None:
+    """Add a configuration's step time to BUDGETS (beside the run records, committed with them), so
+    that a configuration whose runs had not completed when the machine went is given the same steps
+    on the next one, measured where the others were, instead of the new machine's seconds' worth."""
+    budgets = kept_budgets(command)
+    entry = {key: measured[key] for key in ("secondsPerStep", "cpu")}
+    if budgets.get(configuration_name) != entry:
+        budgets[configuration_name] = entry
+        make_folder(os.path.join(command.output, RECORDS))
+        write_text_atomic(os.path.join(command.output, RECORDS, BUDGETS),
+                          json.dumps(dict(sorted(budgets.items())), indent=2) + "\n")
+
+
 def measured_budget(run: str, command) -> dict | None:
     """The budget.json of a run's configuration at --secondsPerConfig, without measuring: its first
-    seed's folder's, or where that folder is gone, its record's; None where neither has one."""
+    seed's folder's, or where that folder is gone, its record's, or else the configuration's entry in
+    BUDGETS; None where none has one."""
     first_seed = split_run(run)[0]
     path = os.path.join(run_dir(first_seed, command), "budget.json")
     measured = json.load(open(path)) if os.path.exists(path) else recorded_file(first_seed, command, "budget.json")
+    if measured is None:
+        measured = kept_budgets(command).get(first_seed)
     if measured is None:
         return None
     return measured | {"secondsPerConfig": command.secondsPerConfig,

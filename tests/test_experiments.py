@@ -235,6 +235,22 @@ def test_a_seconds_budget_fixes_each_runs_steps_from_its_measured_step_time(data
     assert json.load(open(data / "runs" / "base" / "training.json"))["steps"] == 8
 
 
+def test_a_seconds_budget_outlives_the_runs_folder_in_the_records(data, monkeypatch):
+    """The step times measured at the first call are kept beside the run records (budgets.json in
+    --output's runs/): on a new machine (runs/ gone, none of the runs complete) a configuration
+    trains to the steps measured on the first one, not to the new machine's seconds' worth."""
+    monkeypatch.setattr(experiments, "seconds_per_step", lambda config: 0.25 if config.trainBatchSize == 2 else 0.5)
+    assert run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1", "--maxSeconds=1") == 0
+    kept = json.load(open(data / "report" / "runs" / experiments.BUDGETS))
+    assert {name: entry["secondsPerStep"] for name, entry in kept.items()} == {"base": 0.25, "batch-16": 0.5}
+    assert all("cores" in entry["cpu"] for entry in kept.values())
+    os.rename(data / "runs", data / "runs-of-the-first-machine")
+    monkeypatch.setattr(experiments, "seconds_per_step", lambda config: pytest.fail("measured again"))
+    assert run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1") == 0
+    assert {name: json.load(open(data / "runs" / name / "training.json"))["steps"]
+            for name in ("base", "batch-16")} == {"base": 4, "batch-16": 2}
+
+
 def parsed_with_test(data):
     command = parsed(data)
     command.testDir = f"{data}/test"
