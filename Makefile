@@ -277,42 +277,31 @@ experiments: $(STAMP) native records
 	$(PY) -m reports.experiments $(EXPERIMENT_FLAGS)
 
 
-# The same runner on the random scenes' records (make records-3):
-# issue 28's recipe, its levers at equal wall-clock time (RECIPE_SECONDS of training a run; the steps
-# follow from each configuration's step time, measured once), and issue 30's claims at the paper's
-# batch of 5 and 3,000 steps. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
+# The same runner on the random scenes: issue 30's claims at the paper's batch of 5 and 3,000 steps,
+# and issue 28's recipe, its levers at equal wall-clock time (RECIPE_SECONDS of training a run; the steps
+# follow from each configuration's step time, measured once and kept in docs/experiments/recipe/runs/
+# budgets.json). Both run on one set that a session renders itself (EXPERIMENT_SET, data/claims/): a
+# session may start on a new machine without data/ or runs/ (three times so far), and only what is
+# committed survives, i.e. the complete runs' records in docs/experiments/<claims|recipe>/runs/ (the
+# report reads them and does not train those runs again). The first CLAIMS_TRAIN_VARIANTS random
+# variants give 64 x 7 x 15 = 6,720 patches and render in ~40 min on the AMX Xeon (~70 on the AVX2
+# EPYC); 3,000 steps of 5 see each ~2.2 times, an hour of the recipe on the AMX Xeon ~4 times (at
+# exposures drawn anew each time, --exposureAugmentation). Validation: the 672 patches of
+# CLAIMS_VAL_VARIANTS variants of the validation range. The scenes are those of train-data-3 and
+# val-data-3 (the same variants, rendered alike), in folders of their own so the set does not grow
+# with what else a session renders. Resumable (EXPERIMENT_FLAGS=--maxSeconds=N; the same command goes on).
 # A configuration that changes the records (kernel size, decomposition, patch size) makes its own
-# set from data/train3 when it trains, ~12 GB (27 GB at 97x97), deleted once its seeds are done.
+# set from data/claims/train when it trains, deleted once its seeds are done (--dropRecords).
 # Every configuration of both trains from scratch at 1e-4 with gradients clipped at norm 1 (RANDOM_BASE):
 # at the paper's 1e-5 the base, from scratch on these records, still validated worse than the noisy
 # input after 1,500 steps (ratio to noisy 2.2, the same without augmentation after 600: 1.5), while
 # at 1e-4 with clipping it was at 0.25 after 600 (docs/experiments/findings.md). The shipped weights are
 # scored on the same validation patches in each results.md (--referenceWeights): what a run must beat.
 RANDOM_BASE := --base=learningRate=1e-4,clipGradientNorm=1
-RANDOM_EXPERIMENTS := --trainDir=data/train3 --testDir=data/val3 --recordsDir=data/records3 \
-	--validationDir=data/val_records3 --dropRecords $(RANDOM_BASE) --referenceWeights=weights/kpcn.weights.h5
-# In the order they run: the levers most likely to matter first. The base twice (seeds 0 and 1: the
-# spread every verdict is read against), each lever once: two seeds of every lever would take 19 h of
-# this CPU instead of 11 (an hour of training a run, plus 5 validations of ~95 s each).
-RECIPE_CONFIGS := base,base@1,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
-RECIPE_SECONDS ?= 3600
-recipe: $(STAMP) native records-3
-	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --seeds=0 --validationsPerRun=5 \
-		--secondsPerConfig=$(RECIPE_SECONDS) $(RANDOM_EXPERIMENTS) --runsDir=runs/recipe \
-		--output=docs/experiments/recipe $(EXPERIMENT_FLAGS)
-
-# Issue 30's claims: two seeds of every claim, 3,000 steps at the paper's batch of 5, on data a session
-# renders itself: each session starts on a new machine without data/ or runs/ (twice so far), and only
-# what is committed survives, i.e. the complete runs' records in docs/experiments/claims/runs/ (the
-# report reads them and does not train those runs again). 3,000 steps of 5 see 15,000 patches; the
-# first CLAIMS_TRAIN_VARIANTS random variants give 64 x 7 x 15 = 6,720 (each seen ~2.2 times) and render
-# in ~40 min on the AMX Xeon, where a run then takes about an hour (~1 s a step, 10 validations on
-# the 672 patches of CLAIMS_VAL_VARIANTS variants of the validation range). The scenes are those of
-# train-data-3 and val-data-3 (the same variants, rendered alike), in folders of their own so the set
-# does not grow with what else a session renders.
-CLAIM_CONFIGS := base,kernel-11,kernel-5,no-decomposition,dpcn
 CLAIMS_TRAIN_VARIANTS := 64
 CLAIMS_VAL_VARIANTS := 12
+EXPERIMENT_SET := --trainDir=data/claims/train --testDir=data/claims/val --recordsDir=data/claims/records \
+	--validationDir=data/claims/val_records --dropRecords $(RANDOM_BASE) --referenceWeights=weights/kpcn.weights.h5
 claims-data: $(STAMP) llvm
 	$(PY) -m renderer dataset --outputDir=data/claims/val $(RANDOM_FLAGS) --variants=$(CLAIMS_VAL_VARIANTS) \
 		--firstVariant=900
@@ -325,12 +314,22 @@ claims-records: $(STAMP) claims-data
 	$(PY) denoiser.py --mode=data --inputDir=data/claims/val/input --gtDir=data/claims/val/gt \
 		--outputDir=data/claims/val_records --numPatchSamples=8
 
+# Issue 30's claims: two seeds of every claim, ten validations a run.
+CLAIM_CONFIGS := base,kernel-11,kernel-5,no-decomposition,dpcn
 claims: $(STAMP) native claims-records
 	$(PY) -m reports.experiments --configs=$(CLAIM_CONFIGS) --seeds=0,1 --validationsPerRun=10 --steps=3000 \
-		--trainDir=data/claims/train --testDir=data/claims/val --recordsDir=data/claims/records \
-		--validationDir=data/claims/val_records --dropRecords $(RANDOM_BASE) \
-		--referenceWeights=weights/kpcn.weights.h5 --runsDir=runs/claims --output=docs/experiments/claims \
-		$(EXPERIMENT_FLAGS)
+		$(EXPERIMENT_SET) --runsDir=runs/claims --output=docs/experiments/claims $(EXPERIMENT_FLAGS)
+
+# Issue 28's recipe, in the order the runs go: the levers most likely to matter first. The base twice
+# (seeds 0 and 1: the spread every verdict is read against), each lever once: two seeds of every lever
+# would take 19 h of the AMX Xeon instead of 11 (an hour of training a run, plus 5 validations). The
+# budgets are measured on the machine of the first call; a later machine trains the same steps.
+RECIPE_CONFIGS := base,base@1,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
+RECIPE_SECONDS ?= 3600
+recipe: $(STAMP) native claims-records
+	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --seeds=0 --validationsPerRun=5 \
+		--secondsPerConfig=$(RECIPE_SECONDS) $(EXPERIMENT_SET) --runsDir=runs/recipe \
+		--output=docs/experiments/recipe $(EXPERIMENT_FLAGS)
 
 # 32 variants of the random scene family (renderer/random_scenes.py, issue 27) at 16 spp, their
 # colour, split, albedo, normal and depth layers as one PNG in docs/ (the scenes' XML files are in
