@@ -240,7 +240,11 @@ def test_a_seconds_budget_outlives_the_runs_folder_in_the_records(data, monkeypa
     --output's runs/): on a new machine (runs/ gone, none of the runs complete) a configuration
     trains to the steps measured on the first one, not to the new machine's seconds' worth."""
     monkeypatch.setattr(experiments, "seconds_per_step", lambda config: 0.25 if config.trainBatchSize == 2 else 0.5)
-    assert run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1", "--maxSeconds=1") == 0
+    real_run = experiments.run
+    monkeypatch.setattr(experiments, "run", lambda *a: pytest.fail("the session ended"))   # before any run trains
+    with pytest.raises(pytest.fail.Exception):
+        run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1")
+    monkeypatch.setattr(experiments, "run", real_run)
     kept = json.load(open(data / "report" / "runs" / experiments.BUDGETS))
     assert {name: entry["secondsPerStep"] for name, entry in kept.items()} == {"base": 0.25, "batch-16": 0.5}
     assert all("cores" in entry["cpu"] for entry in kept.values())
