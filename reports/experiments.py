@@ -345,9 +345,8 @@ def budget_steps(run: str, config: Config, command) -> int:
         return command.steps
     measured = measured_budget(run, command)
     if measured is None:
-        measured = {"secondsPerStep": measure_step_seconds(run, config, command), "cpu": cpu_description()}
-        measured |= {"secondsPerConfig": command.secondsPerConfig,
-                     "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
+        measured = with_steps({"secondsPerStep": measure_step_seconds(run, config, command), "cpu": cpu_description()},
+                              command)
     keep_budget(split_run(run)[0], measured, command)
     text = json.dumps(measured, indent=2) + "\n"
     for folder in dict.fromkeys((run_dir(split_run(run)[0], command), config.checkpointDir)):
@@ -389,8 +388,11 @@ def measured_budget(run: str, command) -> dict | None:
     measured = json.load(open(path)) if os.path.exists(path) else recorded_file(first_seed, command, "budget.json")
     if measured is None:
         measured = kept_budgets(command).get(first_seed)
-    if measured is None:
-        return None
+    return None if measured is None else with_steps(measured, command)
+
+
+def with_steps(measured: dict, command) -> dict:
+    """A measured step time with the budget it gives: --secondsPerConfig over the seconds per step."""
     return measured | {"secondsPerConfig": command.secondsPerConfig,
                        "steps": max(1, round(command.secondsPerConfig / measured["secondsPerStep"]))}
 
