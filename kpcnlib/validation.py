@@ -88,13 +88,18 @@ def _geometric_mean(ratio: np.ndarray) -> float:
 def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     """Means over the patches (equal sizes, so the mean over every pixel) of `patch_errors`' values,
     and "relMSERatio": the geometric mean over the patches of relMSE / relMSENoisy (each floored at
-    RATIO_FLOOR), which no few bright or dark patches decide: the figure new weights must lower.
+    RATIO_FLOOR), which no few bright or dark patches decide: the figure new weights must lower;
+    "relMSERatioMedian": the median of that ratio, which a few patches off by orders of magnitude
+    cannot move either (they can move the geometric mean).
     Patches seen at several exposures count once per exposure in it; "relMSERatioByStop" then gives
     the ratio at each stop ({"-4": ..., "+0": ..., "+4": ...}) and "patches" the patches per stop."""
     values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()
               if name != "exposure"}
     ratio = patch_ratios(per_patch["relMSE"], per_patch["relMSENoisy"])
     values["relMSERatio"] = _geometric_mean(ratio)
+    # the typical patch: a few patches whose firefly a one-hot kernel copies onto a neighbour reach
+    # ratios of 1e7 and moved the geometric mean 2.5x between checkpoints 300 steps apart, the median 8%
+    values["relMSERatioMedian"] = float(np.median(ratio)) if len(ratio) else float("nan")
     values["patches"] = int(len(ratio))
     exposure = per_patch.get("exposure")
     stop_of = np.log2(exposure).round().astype(int) if exposure is not None else np.zeros(0, int)
@@ -133,6 +138,7 @@ def validate(model, config: Config, validation: tf.data.Dataset, writer=None, st
         with writer.as_default(step=step):
             tf.summary.scalar("validation/relMSE", values["relMSE"])
             tf.summary.scalar("validation/relMSE_ratio_to_noisy", values["relMSERatio"])
+            tf.summary.scalar("validation/relMSE_ratio_to_noisy_median", values["relMSERatioMedian"])
             for stop, ratio in values.get("relMSERatioByStop", {}).items():
                 tf.summary.scalar(f"validation/relMSE_ratio_to_noisy_at_{stop}_stops", ratio)
             for name in ("diffuse", "specular"):
