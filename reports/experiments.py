@@ -63,7 +63,7 @@ from initialize import Command, Config, cpu_description, resolve_precision  # no
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
-from kpcnlib.validation import geometric_mean_ratio, patch_errors  # noqa: E402
+from kpcnlib.validation import geometric_mean_ratio, patch_errors, patch_ratios  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
 
 # name -> (question it answers, flag overrides). Suspects (a)-(f) and the paper's claims (issue 15).
@@ -847,16 +847,22 @@ def final_weights_lines(names: list[str], command) -> list[str]:
              "same of the final image's relMSE (eq. 4's output against the reference, over the noisy image's: "
              "the one figure comparable across KPCN, DPCN, kernel sizes and no decomposition, whose networks "
              "work in other spaces). Unlike the validation L1 above, which the brightest frames decide, this "
-             "weighs every patch alike.", "",
-             "| config | steps | diffuse ratio | specular ratio | final relMSE ratio |", "|---|---|---|---|---|"]
+             "weighs every patch alike. Beside it the median over patches of the final image's ratio: the "
+             "typical patch, which the few patches whose firefly a one-hot kernel copies onto a neighbour "
+             "(ratios of 1e7 and more) cannot move, while they can move the geometric mean 2.5x "
+             "(docs/experiments/findings.md, eleventh session).", "",
+             "| config | steps | diffuse ratio | specular ratio | final relMSE ratio | final relMSE median ratio |",
+             "|---|---|---|---|---|---|"]
     columns = NETWORKS + ("final",)
 
     def row(label: str, steps, result: dict) -> dict:
         """The table's row of one set of weights; returns its geometric-mean ratios (the ratio
-        validation and shipping use: a component absent from a patch counts 1)."""
+        validation and shipping use: a component absent from a patch counts 1) and, as "finalMedian",
+        the median over patches of the final image's ratio."""
         geometric = {n: geometric_mean_ratio(result[n], result[n + "Noisy"]) for n in columns}
+        geometric["finalMedian"] = float(np.median(patch_ratios(result["final"], result["finalNoisy"])))
         lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
-                     f"{geometric['final']:.3f} |")
+                     f"{geometric['final']:.3f} | {geometric['finalMedian']:.3f} |")
         return geometric
 
     if command.referenceWeights:   # its row first, outside the seeds' table, at the base's stops as the runs
@@ -878,10 +884,12 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         # a network the configuration does not have (no-decomposition's diffuse one) has ratio 1 on every
         # patch: 0 in the seeds' table, which shows it as "—"
         ratios[name] = {n: geometric[n] if any(np.array(result[n + "Noisy"]) > 0) else 0.0 for n in columns}
+        ratios[name]["finalMedian"] = geometric["finalMedian"]
     lines += [""] + seed_table(
         "The final weights by seed: each configuration's mean and the spread of its seeds",
-        "The geometric-mean ratios of the table above", ratios,
-        (("diffuse", "diffuse ratio"), ("specular", "specular ratio"), ("final", "final relMSE ratio")))[:-1]
+        "The ratios of the table above", ratios,
+        (("diffuse", "diffuse ratio"), ("specular", "specular ratio"), ("final", "final relMSE ratio"),
+         ("finalMedian", "final relMSE median ratio")))[:-1]
     chosen = command.backgroundOf
     if chosen in errors and len(set(errors[chosen]["family"])) > 1:   # one family (the random scenes): nothing to split
         lines += ["", f"Where the validation L1 of `{chosen}` comes from: its mean absolute error per family "

@@ -392,10 +392,16 @@ def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, m
     other = next(line for line in lines[at:] if line.startswith("| no-decomposition |"))
     base_final = (0.4 + 0.5) / 2   # geometric means sqrt(0.2 * 0.8) and sqrt(0.25 * 1.0)
     cells = [c.strip() for c in other.strip("|").split("|")]
-    assert cells[1] == "2" and cells[2] == "—" and cells[5] == "—", cells
+    assert cells[1] == "2" and cells[2] == "—" and cells[6] == "—", cells
     assert cells[4] == f"{math.sqrt(0.36):.4f} (0%)", cells
-    assert cells[7] == f"{math.sqrt(0.36) / base_final - 1:+.0%} (25%): separates", cells
-    assert [c.strip() for c in base.strip("|").split("|")][4] == f"{base_final:.4f} (25%)"
+    assert cells[8] == f"{math.sqrt(0.36) / base_final - 1:+.0%} (25%): separates", cells
+    base_cells = [c.strip() for c in base.strip("|").split("|")]
+    assert base_cells[4] == f"{base_final:.4f} (25%)"
+    # the median over patches of the final ratio: (0.2 + 0.8) / 2 and (0.25 + 1.0) / 2 for the base
+    base_median = (0.5 + 0.625) / 2
+    assert base_cells[5] == f"{base_median:.4f} (25%)", base_cells
+    assert cells[5] == "0.7500 (0%)" and cells[9] == f"{0.75 / base_median - 1:+.0%} (25%): separates", cells
+    assert any(line.startswith("| base | 10 | ") and line.endswith(" | 0.500 |") for line in lines), lines
     # the split of the base's L1 by family: only where the patches come from more than one
     command.parse(["experiments", f"--runsDir={tmp_path}/runs", "--backgroundOf=base", "--steps=10"])
     assert not any("per family" in line for line in experiments.final_weights_lines(list(final), command))
