@@ -14,7 +14,7 @@ from initialize import Config
 from kpcnlib.errors import TrainingError
 from kpcnlib.streaming import TracedFromTheSecondCall
 
-__all__ = ["RATIO_FLOOR", "patch_errors", "patch_ratios", "geometric_mean_ratio", "reduce_patch_errors", "validate"]
+__all__ = ["RATIO_FLOOR", "patch_errors", "patch_ratios", "geometric_mean_ratio", "median_ratio", "reduce_patch_errors", "validate"]
 
 # A patch's relMSE below this counts as this (a noise-free patch would make its ratio 0/0).
 RATIO_FLOOR = 1e-6
@@ -81,6 +81,13 @@ def geometric_mean_ratio(errors, noisy) -> float:
     return _geometric_mean(patch_ratios(errors, noisy))
 
 
+def median_ratio(errors, noisy) -> float:
+    """The median over patches of patch_ratios: the typical patch, which a few patches off by orders
+    of magnitude cannot move (they can move the geometric mean; NaN for no patches)."""
+    ratio = patch_ratios(errors, noisy)
+    return float(np.median(ratio)) if len(ratio) else float("nan")
+
+
 def _geometric_mean(ratio: np.ndarray) -> float:
     return float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
 
@@ -99,7 +106,7 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     values["relMSERatio"] = _geometric_mean(ratio)
     # the typical patch: a few patches whose firefly a one-hot kernel copies onto a neighbour reach
     # ratios of 1e7 and moved the geometric mean 2.5x between checkpoints 300 steps apart, the median 8%
-    values["relMSERatioMedian"] = float(np.median(ratio)) if len(ratio) else float("nan")
+    values["relMSERatioMedian"] = median_ratio(per_patch["relMSE"], per_patch["relMSENoisy"])
     values["patches"] = int(len(ratio))
     exposure = per_patch.get("exposure")
     stop_of = np.log2(exposure).round().astype(int) if exposure is not None else np.zeros(0, int)

@@ -63,7 +63,7 @@ from initialize import Command, Config, cpu_description, resolve_precision  # no
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
-from kpcnlib.validation import geometric_mean_ratio, patch_errors, patch_ratios  # noqa: E402
+from kpcnlib.validation import geometric_mean_ratio, median_ratio, patch_errors  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
 
 # name -> (question it answers, flag overrides). Suspects (a)-(f) and the paper's claims (issue 15).
@@ -860,7 +860,7 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         validation and shipping use: a component absent from a patch counts 1) and, as "finalMedian",
         the median over patches of the final image's ratio."""
         geometric = {n: geometric_mean_ratio(result[n], result[n + "Noisy"]) for n in columns}
-        geometric["finalMedian"] = float(np.median(patch_ratios(result["final"], result["finalNoisy"])))
+        geometric["finalMedian"] = median_ratio(result["final"], result["finalNoisy"])
         lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
                      f"{geometric['final']:.3f} | {geometric['finalMedian']:.3f} |")
         return geometric
