@@ -996,7 +996,7 @@ def whole_frame_errors(name: str, command) -> dict | None:
 def whole_frame_lines(names: list[str], command) -> list[str]:
     """The table of whole_frame_errors: per run and spp the geometric mean over frames of the final
     image's relMSE over the noisy input's, the median over its last checkpoints; then all frames
-    together, and its seeds' table."""
+    together; the same figures at each checkpoint; and its seeds' table."""
     results = {name: result for name in names
                if finished(name, command) and (result := whole_frame_errors(name, command)) is not None}
     if not results:
@@ -1017,6 +1017,13 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
         chosen = [i for i, s in enumerate(entry["spp"]) if spp is None or s == spp]
         return geometric_mean_ratio([entry["relMSE"][i] for i in chosen], [entry["relMSENoisy"][i] for i in chosen])
 
+    by_checkpoint = ["### Each checkpoint", "",
+                     "The same ratios before the median, one row a checkpoint. Where a run's rows differ by more "
+                     "than the configurations do, the median alone decides nothing at these frames (in the claims: "
+                     "specular fireflies that a one-hot kernel keeps in place at one checkpoint and copies onto a "
+                     "neighbour at the next, docs/experiments/findings.md, eleventh session).", "",
+                     "| config | checkpoint | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
+                     "|---|---|---|" + "---|" * (len(spps) + 1)]
     for name, result in results.items():
         cells = [f"{median([ratio(e, spp) for e in result.values()]):.3f}"
                  if any(spp in e["spp"] for e in result.values()) else "—" for spp in spps]
@@ -1024,7 +1031,11 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
         frames = len(next(iter(result.values()))["spp"])
         lines.append(f"| {name} | {', '.join(str(step) for step in result)} | {frames} | " + " | ".join(cells)
                      + f" | {overall[name]['frames']:.3f} |")
-    return lines + [""] + seed_table(
+        for step, entry in result.items():
+            cells = [f"{ratio(entry, spp):.3f}" if spp in entry["spp"] else "—" for spp in spps]
+            by_checkpoint.append(f"| {name} | ckpt-{step} | {len(entry['spp'])} | " + " | ".join(cells)
+                                 + f" | {ratio(entry, None):.3f} |")
+    return lines + [""] + by_checkpoint + [""] + seed_table(
         "The whole frames by seed: each configuration's mean and the spread of its seeds",
         "The all-frames ratio of the table above", overall, (("frames", "whole-frame ratio"),))
 

@@ -101,6 +101,10 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     assert means[0] != pytest.approx(means[1], rel=1e-2)   # two checkpoints, two figures: their median is the mean
     # (within float32 rounding: eager on a model's first call and traced after fuse differently)
     assert cells[3] == cells[4] and float(cells[4]) == pytest.approx(np.mean(means), rel=1e-3), (cells, means)
+    for step, mean in zip((2, 4), means):   # and each checkpoint's own figures, before the median
+        row = next(line for line in table.splitlines() if line.startswith(f"| base | ckpt-{step} | 2 |"))
+        cells = [c.strip() for c in row.strip("|").split("|")]   # config, checkpoint, frames, 4 spp, all frames
+        assert cells[3] == cells[4] and float(cells[4]) == pytest.approx(mean, rel=1e-3), (row, means)
     assert "## The weights on whole validation frames" in table
     # kept in the run's folder: a second report scores nothing again
     from reports import compare
