@@ -322,9 +322,9 @@ claims: $(STAMP) native claims-records
 
 # Issue 28's recipe, in the order the runs go: the levers most likely to matter first. The base twice
 # (seeds 0 and 1: the spread every verdict is read against), each lever once: two seeds of every lever
-# would take 19 h of the AMX Xeon instead of 11 (an hour of training a run, plus 5 validations). The
+# would take 23 h of the AMX Xeon instead of 13 (an hour of training a run, plus 5 validations). The
 # budgets are measured on the machine of the first call; a later machine trains the same steps.
-RECIPE_CONFIGS := base,base@1,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
+RECIPE_CONFIGS := base,base@1,log-variance,log-radiance,batch-16,cosine,no-clip,patch-97,no-augmentation,batch-32
 RECIPE_SECONDS ?= 3600
 recipe: $(STAMP) native claims-records
 	$(PY) -m reports.experiments --configs=$(RECIPE_CONFIGS) --seeds=0 --validationsPerRun=5 \

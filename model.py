@@ -30,6 +30,29 @@ MAX_LOG_SPECULAR = 88.0
 MAX_NETWORK_INPUT = 1e10
 
 
+# The channels each --networkInputs compresses (format §2): those that carry the radiance's range.
+COMPRESSED_CHANNELS = {"paper": (), "log-variance": ("colourVariance",),
+                       "log-radiance": ("colour", "gradColour", "colourVariance")}
+
+
+def compress_network_input(network_input, mode: str):
+    """The network input [B, H, W, 27] as the networks see it with --networkInputs=mode (not in the
+    paper but 'paper', which returns it unchanged): each channel of COMPRESSED_CHANNELS[mode] in
+    signed log, sign(x) log(1 + |x|) (log(1 + v~) for a variance, which is >= 0), the others as
+    they are. A variance spans ten decades where the features span one or two: a firefly's v~ of
+    1e8 scales a ReLU network's kernel logits to +-1e5, whose softmax is one-hot and has no
+    gradient; a diffuse firefly's c~ of 1e5 does the same, less."""
+    compressed = [utilities.INPUT_CHANNEL_LAYOUT[name] for name in COMPRESSED_CHANNELS[mode]]
+    if not compressed:
+        return network_input
+    parts, at = [], 0
+    for first, last in sorted(compressed):
+        value = network_input[..., first:last]
+        parts += [network_input[..., at:first], keras.ops.sign(value) * keras.ops.log1p(keras.ops.abs(value))]
+        at = last
+    return keras.ops.concatenate(parts + [network_input[..., at:]], axis=-1)
+
+
 def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Model:
     """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding but for the last
     config.validLayers, which are VALID (format §4): [B, H, W, 27] -> [B, H - 2 t, W - 2 t, C] with
@@ -37,6 +60,7 @@ def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Mod
     trimmed border holds only outputs that the crop to the kernel's region (reconstruct_component)
     would drop: the outputs kept are those of the all-SAME network, for ~30% fewer operations.
 
+    With config.networkInputs other than 'paper' the input is first compress_network_input's.
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
     reproducible) and zero biases; with initialise=False every weight is zero, for a model whose
@@ -47,6 +71,7 @@ def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Mod
     policy = keras.mixed_precision.dtype_policy()
     inputs = keras.Input(shape=(None, None, config.inputChannels), name=f"{name}_input")
     x = keras.ops.clip(inputs, -MAX_NETWORK_INPUT, MAX_NETWORK_INPUT)
+    x = compress_network_input(x, config.networkInputs)   # the paper's input unless --networkInputs
     widths = config.layers[1:]
     network_seed = zlib.crc32(f"{config.seed}/{name}".encode()) & 0x7FFFFFF
     first_valid = len(widths) - config.validLayers

@@ -101,6 +101,12 @@ CONFIGURATIONS: dict[str, tuple[str, dict]] = {
     # the loss sees the patch less the kernel's margin: 45^2 of 65^2 (48% of the convolutions' pixels)
     # at the paper's size, 77^2 of 97^2 (63%) here (records of its own; 32 positions a side in a 128^2 frame)
     "patch-97": ("recipe: patches of 97x97 (the paper's 65x65 in the base)", {"patchSize": 97}),
+    # the claims' base at 2400 steps: colour variances of up to 1e8 at specular fireflies drive its
+    # kernel logits to +-1e5, one-hot kernels that copy the firefly onto a neighbour (findings, twelfth session)
+    "log-variance": ("recipe: the networks see the colour variance as log(1 + v~) (the paper's v~ in the base)",
+                     {"networkInputs": "log-variance"}),
+    "log-radiance": ("recipe: the networks see the colour, its gradients and its variance in signed log",
+                     {"networkInputs": "log-radiance"}),
 }
 # Configurations trained on a share of the training scenes (the first of each family, by name).
 SCENE_SHARES = {"half-data": 0.5}

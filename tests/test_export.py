@@ -11,7 +11,7 @@ import tensorflow as tf
 
 import model as kpcn
 from conftest import ROOT
-from denoiser import config_path_for_weights
+from denoiser import config_path_for_weights, load_model
 from helpers import random_layers
 from initialize import Config
 from kpcnlib.export import BUFFER_INPUTS, ExportedDenoiser, denoise_buffers, export_saved_model
@@ -156,6 +156,32 @@ def test_the_graph_follows_the_features_settings_of_the_config(tiny, settings):
     baseline = denoise_image(model, config.replace(specularVarianceMode="paper", decomposition="diffuse-specular"),
                              layers, exposure="auto", converged_passthrough=True)
     assert np.abs(baseline["default"] - expected["default"]).max() > 1e-4   # the setting matters
+
+
+def test_a_compressed_input_model_exports_and_reloads_its_input_transform(tmp_path):
+    """--networkInputs lives in the networks (model.compress_network_input): the SavedModel's endpoint
+    and a model rebuilt from the weights' config both compute it, and it changes the frame."""
+    config = Config.defaults(**NETWORK, networkInputs="log-radiance")
+    model = kpcn.Denoiser(config)
+    rng = np.random.default_rng(1)
+    for v in model.weights:
+        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+    weights = str(tmp_path / "log.weights.h5")
+    model.save_weights(weights)
+    config.save(config_path_for_weights(weights))
+    layers = frame()
+    expected = denoise_image(model, config, layers, exposure="auto", converged_passthrough=True)
+    module = tf.saved_model.load(export_saved_model(model, config, str(tmp_path / "log.savedmodel")))
+    assert_matches(endpoint(module, layers), expected)
+    reloaded, reloaded_config = load_model(weights)
+    assert reloaded_config.networkInputs == "log-radiance"
+    assert_matches(endpoint(module, layers), denoise_image(reloaded, reloaded_config, layers, exposure="auto",
+                                                           converged_passthrough=True))
+    linear = kpcn.Denoiser(config.replace(networkInputs="paper"))
+    linear.set_weights(model.get_weights())
+    paper = denoise_image(linear, config.replace(networkInputs="paper"), layers, exposure="auto",
+                          converged_passthrough=True)
+    assert np.abs(paper["default"] - expected["default"]).max() > 1e-4   # the setting matters
 
 
 def test_the_exported_folder_still_evaluates_as_weights(tiny):

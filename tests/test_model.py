@@ -194,6 +194,42 @@ def test_extreme_logits_and_colours_give_finite_output():
     assert np.isfinite(final.numpy()).all()
 
 
+@pytest.mark.parametrize("mode, channels", [("log-variance", [26]),
+                                           ("log-radiance", [0, 1, 2, 20, 21, 22, 23, 24, 25, 26])])
+def test_compressed_inputs_are_the_paper_network_on_the_signed_log_of_those_channels(mode, channels):
+    """--networkInputs: the same weights (the same seed) as the paper's network, which sees the
+    named channels of format §2 (colour 0-2, its gradients 20-25, its variance 26) as
+    sign(x) log(1 + |x|) and every other channel as it is."""
+    paper = M.FeedForward(Config.defaults(**TINY), "specular")
+    compressed = M.FeedForward(Config.defaults(**TINY, networkInputs=mode), "specular")
+    for a, b in zip(paper.weights, compressed.weights):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    rng = np.random.default_rng(3)
+    x = (rng.choice([-1, 1], (2, 13, 13, 27)) * 10.0 ** rng.uniform(-3, 9, (2, 13, 13, 27))).astype(np.float32)
+    expected = x.copy()   # every channel over twelve decades, of either sign
+    expected[..., channels] = np.sign(x[..., channels]) * np.log1p(np.abs(x[..., channels]))
+    np.testing.assert_allclose(compressed(x).numpy(), paper(expected).numpy(), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(compressed(x).numpy(), paper(x).numpy(), rtol=1e-2)
+
+
+@pytest.mark.parametrize("mode", ["log-variance", "log-radiance"])
+def test_a_firefly_variance_makes_the_paper_networks_kernels_one_hot_but_not_the_compressed_ones(mode):
+    """The claims' validation patches hold colour variances of up to 1e8 at fireflies (findings,
+    twelfth session): with the paper's input they scale a ReLU network's logits with them, and
+    every kernel that sees one is one-hot (a softmax with no gradient); in log they stay soft.
+    Random weights of the tiny networks, one firefly variance in a patch of the others' range."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0, 1, (1, 13, 13, 27)).astype(np.float32)
+    x[0, 6, 6, 26] = 1e8
+    for inputs, one_hot in (("paper", True), (mode, False)):
+        config = Config.defaults(**TINY, networkInputs=inputs)
+        logits = M.FeedForward(config, "specular")(x).numpy()   # [1, 9, 9, 25]
+        weights = tf.nn.softmax(logits).numpy().max(axis=-1)
+        seen = weights[0, 2:7, 2:7]   # output pixels within the network's reach of the firefly
+        assert (seen.min() > 1 - 1e-6) == one_hot, (inputs, seen.min())
+        assert (weights.max() < 1 - 1e-3) != one_hot, (inputs, weights.max())
+
+
 def test_gradients_reach_every_weight():
     config = Config.defaults(**TINY)
     denoiser = M.Denoiser(config)
