@@ -1014,9 +1014,12 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
              "exposure, converged passthrough): the geometric mean over frames of the final image's relMSE over "
              "the noisy input's, per spp and over all frames, each the median over those checkpoints (a run at a "
              "constant rate moves between them). Every configuration is scored on the same pixels here (a "
-             "kernel size crops its validation patches to a region of its own).", "",
-             "| config | checkpoints | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
-             "|---|---|---|" + "---|" * (len(spps) + 1)]
+             "kernel size crops its validation patches to a region of its own).", ""]
+
+    def header(second: str) -> list[str]:   # both tables' columns: config, `second`, frames, each spp, all
+        return ["| config | " + second + " | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
+                "|---|---|---|" + "---|" * (len(spps) + 1)]
+    lines += header("checkpoints")
     overall = {}
 
     def ratio(entry: dict, spp: int | None) -> float:
@@ -1027,9 +1030,7 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
                      "The same ratios before the median, one row a checkpoint. Where a run's rows differ by more "
                      "than the configurations do, the median alone decides nothing at these frames (in the claims: "
                      "specular fireflies that a one-hot kernel keeps in place at one checkpoint and copies onto a "
-                     "neighbour at the next, docs/experiments/findings.md, eleventh session).", "",
-                     "| config | checkpoint | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
-                     "|---|---|---|" + "---|" * (len(spps) + 1)]
+                     "neighbour at the next, docs/experiments/findings.md, eleventh session).", ""] + header("checkpoint")
     for name, result in results.items():
         cells = [f"{median([ratio(e, spp) for e in result.values()]):.3f}"
                  if any(spp in e["spp"] for e in result.values()) else "—" for spp in spps]

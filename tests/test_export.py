@@ -32,15 +32,20 @@ def tiny(tmp_path_factory):
     and config, and its SavedModel, loaded."""
     folder = tmp_path_factory.mktemp("export")
     config = Config.defaults(**NETWORK)
-    model = kpcn.Denoiser(config)
-    rng = np.random.default_rng(0)
-    for v in model.weights:
-        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
-    weights = str(folder / "tiny.weights.h5")
-    model.save_weights(weights)
-    config.save(config_path_for_weights(weights))
+    model, weights = random_model(config, str(folder / "tiny.weights.h5"), seed=0)
     path = export_saved_model(model, config, str(folder / "tiny.savedmodel"))
     return model, config, weights, path, tf.saved_model.load(path)
+
+
+def random_model(config, weights: str, seed: int):
+    """A model of `config` with random weights and biases, saved to `weights` with its config beside."""
+    model = kpcn.Denoiser(config)
+    rng = np.random.default_rng(seed)
+    for v in model.weights:
+        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+    model.save_weights(weights)
+    config.save(config_path_for_weights(weights))
+    return model, weights
 
 
 def frame(height=20, width=30, seed=3):
@@ -162,13 +167,7 @@ def test_a_compressed_input_model_exports_and_reloads_its_input_transform(tmp_pa
     """--networkInputs lives in the networks (model.compress_network_input): the SavedModel's endpoint
     and a model rebuilt from the weights' config both compute it, and it changes the frame."""
     config = Config.defaults(**NETWORK, networkInputs="log-radiance")
-    model = kpcn.Denoiser(config)
-    rng = np.random.default_rng(1)
-    for v in model.weights:
-        v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
-    weights = str(tmp_path / "log.weights.h5")
-    model.save_weights(weights)
-    config.save(config_path_for_weights(weights))
+    model, weights = random_model(config, str(tmp_path / "log.weights.h5"), seed=1)
     layers = frame()
     expected = denoise_image(model, config, layers, exposure="auto", converged_passthrough=True)
     module = tf.saved_model.load(export_saved_model(model, config, str(tmp_path / "log.savedmodel")))
