@@ -5,7 +5,8 @@
 Every case builds the layers of a noisy buffer file that real renders produce now and then
 (fireflies, black or constant images, NaN/Inf from broken shaders, degenerate sizes, the release's
 file layouts, half floats) and runs it through the features (make_network_inputs), KPCN and DPCN
-(whole-image evaluation, tiny random networks unless --weights is given), in float32 and bfloat16.
+(whole-image evaluation, tiny random networks unless --weights is given), in float32 and bfloat16,
+and a float32 KPCN that sees its input in signed log (--networkInputs=log-radiance).
 The report prints, per case: input range, output range, NaN/Inf count of the output, warnings and
 seconds. What each case must give is in EXPECTED: finite output, or the named error.
 
@@ -240,17 +241,20 @@ def run_case(name: str, models: dict, folder: str | None = None) -> dict:
 
 
 def tiny_models(precisions=("float32", "mixed_bfloat16"), seed: int = 0) -> dict:
-    """Random tiny KPCN and DPCN networks, weights spread so that outputs vary (not trained)."""
+    """Random tiny KPCN and DPCN networks, weights spread so that outputs vary (not trained); and a
+    float32 KPCN that sees its input in signed log (--networkInputs=log-radiance, the recipe's)."""
     models = {}
     rng = np.random.default_rng(seed)
-    for precision in precisions:
-        for architecture in ("KPCN", "DPCN"):
-            config = Config.defaults(model=architecture, reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3,
-                                     patchSize=13, precision=precision)
-            net = kpcn.Denoiser(config)
-            for v in net.weights:
-                v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
-            models[f"{architecture} {'bf16' if precision != 'float32' else 'f32'}"] = (net, config)
+    variants = [(precision, architecture, "paper") for precision in precisions for architecture in ("KPCN", "DPCN")]
+    for precision, architecture, inputs in variants + ([("float32", "KPCN", "log-radiance")]
+                                                       if "float32" in precisions else []):
+        config = Config.defaults(model=architecture, reconPatchSize=5, numLayers=3, numKernels=8, kernelSize=3,
+                                 patchSize=13, precision=precision, networkInputs=inputs)
+        net = kpcn.Denoiser(config)
+        for v in net.weights:
+            v.assign(rng.normal(0, 0.3, v.shape).astype(np.float32))
+        label = f"{architecture} {'bf16' if precision != 'float32' else 'f32'}" + ("" if inputs == "paper" else " log")
+        models[label] = (net, config)
     return models
 
 

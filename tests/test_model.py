@@ -230,8 +230,9 @@ def test_a_firefly_variance_makes_the_paper_networks_kernels_one_hot_but_not_the
         assert (weights.max() < 1 - 1e-3) != one_hot, (inputs, weights.max())
 
 
-def test_gradients_reach_every_weight():
-    config = Config.defaults(**TINY)
+@pytest.mark.parametrize("inputs", ["paper", "log-radiance"])
+def test_gradients_reach_every_weight(inputs):
+    config = Config.defaults(**TINY, networkInputs=inputs)
     denoiser = M.Denoiser(config)
     layers = [random_layers(13, 13, seed=s) for s in (6, 7)]
     data = batch_from_layers(layers)
