@@ -285,8 +285,8 @@ _define("enum", "logitsPrecision", "compute", ["compute", "float32"],
         "dtype of the last layer (the kernel logits or DPCN colour): the compute dtype of --precision, "
         "or float32 also under mixed_bfloat16.")
 _define("enum", "networkInputs", "paper", ["paper", "log-variance", "log-radiance"],
-        "How the networks see their input (model.compress_network_input; not in the paper but 'paper'): "
-        "'paper', eq. 6 as it is; 'log-variance', the colour variance v~ as log(1 + v~): a firefly's v~, "
+        "How the networks see their input (model.compress_network_input): 'paper', eq. 6 as it is; not in "
+        "the paper: 'log-variance', the colour variance v~ as log(1 + v~): a firefly's v~, "
         "up to 1e8-1e10, otherwise drives the kernel logits to +-1e5, a one-hot kernel (docs/experiments/"
         "findings.md, twelfth session); 'log-radiance', also the colour c~ and its gradients in signed "
         "log, sign(x) log(1 + |x|) (a diffuse firefly's c~ reaches 1e5). The kernels still apply to c~ as it is.")

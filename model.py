@@ -36,8 +36,8 @@ COMPRESSED_CHANNELS = {"paper": (), "log-variance": ("colourVariance",),
 
 
 def compress_network_input(network_input, mode: str):
-    """The network input [B, H, W, 27] as the networks see it with --networkInputs=mode (not in the
-    paper but 'paper', which returns it unchanged): each channel of COMPRESSED_CHANNELS[mode] in
+    """The network input [B, H, W, 27] as the networks see it with --networkInputs=mode ('paper'
+    returns it unchanged; the others are not in the paper): each channel of COMPRESSED_CHANNELS[mode] in
     signed log, sign(x) log(1 + |x|) (log(1 + v~) for a variance, which is >= 0), the others as
     they are. A variance spans ten decades where the features span one or two: a firefly's v~ of
     1e8 scales a ReLU network's kernel logits to +-1e5, whose softmax is one-hot and has no
