@@ -58,9 +58,10 @@ from kpcnlib.validation import validate  # noqa: E402
 __all__ = ["ARCHITECTURE_KEYS", "WEIGHTS_NAME", "CHECKPOINTS_NAME", "config_path_for_weights", "Trainer", "prepare_run_folder", "train",
            "load_model", "validate_weights", "evaluate", "evaluate_frames", "main"]
 
-# Architecture values: a run folder, a checkpoint and a weights file belong to one set of these.
+# Architecture values: a run folder, a checkpoint and a weights file belong to one set of these
+# (networkInputs changes no shape, but what the first layer's weights are weights of).
 ARCHITECTURE_KEYS = ("model", "numLayers", "numKernels", "kernelSize", "reconPatchSize", "inputChannels",
-                     "outputChannels")
+                     "outputChannels", "networkInputs")
 WEIGHTS_NAME = "model.weights.h5"
 CHECKPOINTS_NAME = "checkpoints"   # the folder of a run's training checkpoints
 

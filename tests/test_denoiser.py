@@ -771,6 +771,16 @@ def test_run_folder_of_another_architecture_is_refused(records):
     denoiser.prepare_run_folder(records)
     with pytest.raises(errors.TrainingError, match="--numKernels=8 vs 16"):
         denoiser.prepare_run_folder(records.replace(numKernels=16))
+    with pytest.raises(errors.TrainingError, match="--networkInputs=paper vs log-variance"):
+        denoiser.prepare_run_folder(records.replace(networkInputs="log-variance"))
+    # a folder saved before --networkInputs existed (no such key) resumes as the paper's input
+    path = os.path.join(records.checkpointDir, "config.json")
+    saved = json.load(open(path))
+    del saved["flags"]["networkInputs"]
+    json.dump(saved, open(path, "w"))
+    denoiser.prepare_run_folder(records)
+    with pytest.raises(errors.TrainingError, match="--networkInputs=paper vs log-radiance"):
+        denoiser.prepare_run_folder(records.replace(networkInputs="log-radiance"))
 
 
 DISTRIBUTED_SCRIPT = r"""
