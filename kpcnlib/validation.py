@@ -88,6 +88,13 @@ def median_ratio(errors, noisy) -> float:
     return float(np.median(ratio)) if len(ratio) else float("nan")
 
 
+def worse_share(errors, noisy) -> float:
+    """The share of patches whose patch_ratios is above 1, worse than their noisy input (NaN for no
+    patches): the tail the geometric mean and the median weigh differently, counted."""
+    ratio = patch_ratios(errors, noisy)
+    return float(np.mean(ratio > 1)) if len(ratio) else float("nan")
+
+
 def _geometric_mean(ratio: np.ndarray) -> float:
     return float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else float("nan")
 
@@ -97,7 +104,8 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     and "relMSERatio": the geometric mean over the patches of relMSE / relMSENoisy (each floored at
     RATIO_FLOOR), which no few bright or dark patches decide: the figure new weights must lower;
     "relMSERatioMedian": the median of that ratio, which a few patches off by orders of magnitude
-    cannot move either (they can move the geometric mean).
+    cannot move either (they can move the geometric mean); "relMSEWorseShare": the share of patches
+    whose ratio is above 1 (worse_share).
     Patches seen at several exposures count once per exposure in it; "relMSERatioByStop" then gives
     the ratio at each stop ({"-4": ..., "+0": ..., "+4": ...}) and "patches" the patches per stop."""
     values = {name: float(np.mean(v)) if len(v) else float("nan") for name, v in per_patch.items()
@@ -107,6 +115,7 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     # the typical patch: a few patches whose firefly a one-hot kernel copies onto a neighbour reach
     # ratios of 1e7 and moved the geometric mean 2.5x between checkpoints 300 steps apart, the median 8%
     values["relMSERatioMedian"] = median_ratio(per_patch["relMSE"], per_patch["relMSENoisy"])
+    values["relMSEWorseShare"] = worse_share(per_patch["relMSE"], per_patch["relMSENoisy"])
     values["patches"] = int(len(ratio))
     exposure = per_patch.get("exposure")
     stop_of = np.log2(exposure).round().astype(int) if exposure is not None else np.zeros(0, int)
@@ -146,6 +155,7 @@ def validate(model, config: Config, validation: tf.data.Dataset, writer=None, st
             tf.summary.scalar("validation/relMSE", values["relMSE"])
             tf.summary.scalar("validation/relMSE_ratio_to_noisy", values["relMSERatio"])
             tf.summary.scalar("validation/relMSE_ratio_to_noisy_median", values["relMSERatioMedian"])
+            tf.summary.scalar("validation/share_worse_than_noisy", values["relMSEWorseShare"])
             for stop, ratio in values.get("relMSERatioByStop", {}).items():
                 tf.summary.scalar(f"validation/relMSE_ratio_to_noisy_at_{stop}_stops", ratio)
             for name in ("diffuse", "specular"):

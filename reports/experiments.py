@@ -63,7 +63,7 @@ from initialize import Command, Config, cpu_description, resolve_precision  # no
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
-from kpcnlib.validation import geometric_mean_ratio, median_ratio, patch_errors  # noqa: E402
+from kpcnlib.validation import geometric_mean_ratio, median_ratio, patch_errors, worse_share  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
 
 # name -> (question it answers, flag overrides). Suspects (a)-(f) and the paper's claims (issue 15).
@@ -856,9 +856,11 @@ def final_weights_lines(names: list[str], command) -> list[str]:
              "weighs every patch alike. Beside it the median over patches of the final image's ratio: the "
              "typical patch, which the few patches whose firefly a one-hot kernel copies onto a neighbour "
              "(ratios of 1e7 and more) cannot move, while they can move the geometric mean 2.5x "
-             "(docs/experiments/findings.md, eleventh session).", "",
-             "| config | steps | diffuse ratio | specular ratio | final relMSE ratio | final relMSE median ratio |",
-             "|---|---|---|---|---|---|"]
+             "(docs/experiments/findings.md, eleventh session). Last, the share of patches whose final "
+             "image is worse than their noisy input (ratio above 1): that tail, counted.", "",
+             "| config | steps | diffuse ratio | specular ratio | final relMSE ratio | final relMSE median ratio "
+             "| patches worse than noisy |",
+             "|---|---|---|---|---|---|---|"]
     columns = NETWORKS + ("final",)
 
     def row(label: str, steps, result: dict) -> dict:
@@ -868,7 +870,8 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         geometric = {n: geometric_mean_ratio(result[n], result[n + "Noisy"]) for n in columns}
         geometric["finalMedian"] = median_ratio(result["final"], result["finalNoisy"])
         lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
-                     f"{geometric['final']:.3f} | {geometric['finalMedian']:.3f} |")
+                     f"{geometric['final']:.3f} | {geometric['finalMedian']:.3f} | "
+                     f"{worse_share(result['final'], result['finalNoisy']):.1%} |")
         return geometric
 
     if command.referenceWeights:   # its row first, outside the seeds' table, at the base's stops as the runs

@@ -653,11 +653,13 @@ def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_nump
 
 def test_the_median_ratio_is_the_typical_patch_and_the_geometric_mean_feels_the_tail():
     """Patch ratios 0.5, 1 and 1e9 (a firefly copied onto its neighbour): the median is 1, the
-    geometric mean (0.5e9)^(1/4) with a noise-free patch (0/0), which counts as a ratio of 1."""
+    geometric mean (0.5e9)^(1/4) with a noise-free patch (0/0), which counts as a ratio of 1; one
+    patch of four is worse than its noisy input."""
     per_patch = {"relMSE": np.array([1.0, 2.0, 1e9, 0.0]), "relMSENoisy": np.array([2.0, 2.0, 1.0, 0.0])}
     values = reduce_patch_errors(per_patch)
     assert values["relMSERatioMedian"] == pytest.approx(1.0)
     assert values["relMSERatio"] == pytest.approx((0.5 * 1.0 * 1e9 * 1.0) ** 0.25, rel=1e-9)
+    assert values["relMSEWorseShare"] == 0.25   # the firefly patch alone: a ratio of exactly 1 is not worse
     per_patch["relMSE"][0] = 0.1   # ratio 0.05: the median of 0.05, 1, 1, 1e9 stays 1
     assert reduce_patch_errors(per_patch)["relMSERatioMedian"] == pytest.approx(1.0)
     per_patch["relMSE"][1] = 0.2   # ratios 0.05, 0.1, 1, 1e9: the median is 0.55

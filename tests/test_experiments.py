@@ -405,7 +405,10 @@ def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, m
     base_median = (0.5 + 0.625) / 2
     assert base_cells[5] == f"{base_median:.4f} (25%)", base_cells
     assert cells[5] == "0.7500 (0%)" and cells[9] == f"{0.75 / base_median - 1:+.0%} (25%): separates", cells
-    assert any(line.startswith("| base | 10 | ") and line.endswith(" | 0.500 |") for line in lines), lines
+    assert any(line.startswith("| base | 10 | ") and line.endswith(" | 0.500 | 0.0% |") for line in lines), lines
+    # patches worse than noisy (ratio above 1): base@1's 1.0 is not, no-decomposition's 1.2 is
+    assert any(line.startswith("| base@1 | 10 | ") and line.endswith(" | 0.0% |") for line in lines), lines
+    assert any(line.startswith("| no-decomposition | 10 | ") and line.endswith(" | 50.0% |") for line in lines), lines
     # the split of the base's L1 by family: only where the patches come from more than one
     command.parse(["experiments", f"--runsDir={tmp_path}/runs", "--backgroundOf=base", "--steps=10"])
     assert not any("per family" in line for line in experiments.final_weights_lines(list(final), command))
