@@ -72,7 +72,9 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     assert os.path.getsize(data / "report" / "curves.png") > 10_000
     # the final weights on every validation patch alike: three positive ratios per configuration
     final = [line for line in table.splitlines() if line.startswith("| base | 4 |")]
-    assert len(final) == 1 and all(float(v) > 0 for v in final[0].strip("|").split("|")[2:])
+    cells = final[0].strip("|").split("|")
+    assert len(final) == 1 and all(float(v) > 0 for v in cells[2:6])   # ratios, then the share worse than noisy
+    assert cells[6].strip().endswith("%") and 0 <= float(cells[6].strip().rstrip("%")) <= 100
     # the curves' relMSE ratio at the last step is the final weights' (the same patches and figure)
     last = next(r for r in rows if r["config"] == "base" and r["step"] == "4" and r["network"] == "diffuse")
     assert float(last["validation_relMSE_ratio"]) == pytest.approx(float(final[0].strip("|").split("|")[4]), abs=1e-3)
