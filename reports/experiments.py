@@ -1005,7 +1005,8 @@ def whole_frame_errors(name: str, command) -> dict | None:
 def whole_frame_lines(names: list[str], command) -> list[str]:
     """The table of whole_frame_errors: per run and spp the geometric mean over frames of the final
     image's relMSE over the noisy input's, the median over its last checkpoints; then all frames
-    together; the same figures at each checkpoint; and its seeds' table."""
+    together, their median frame and the share of frames worse than noisy (issue 28's "no frame
+    worse than the noisy input"); the same figures at each checkpoint; and its seeds' table."""
     results = {name: result for name in names
                if finished(name, command) and (result := whole_frame_errors(name, command)) is not None}
     if not results:
@@ -1017,17 +1018,24 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
              "exposure, converged passthrough): the geometric mean over frames of the final image's relMSE over "
              "the noisy input's, per spp and over all frames, each the median over those checkpoints (a run at a "
              "constant rate moves between them). Every configuration is scored on the same pixels here (a "
-             "kernel size crops its validation patches to a region of its own).", ""]
+             "kernel size crops its validation patches to a region of its own). Beside all frames' geometric "
+             "mean, their median frame (which the few frames a firefly tail makes 1e5 times worse cannot move; "
+             "it moves the geometric mean) and the share of frames worse than their noisy input, each also the "
+             "median over the checkpoints.", ""]
 
-    def header(second: str) -> list[str]:   # both tables' columns: config, `second`, frames, each spp, all
-        return ["| config | " + second + " | frames | " + " | ".join(f"{spp} spp" for spp in spps) + " | all frames |",
-                "|---|---|---|" + "---|" * (len(spps) + 1)]
+    def header(second: str) -> list[str]:   # both tables' columns: config, `second`, frames, each spp, all frames
+        return ["| config | " + second + " | frames | " + " | ".join(f"{spp} spp" for spp in spps)
+                + " | all frames | median frame | frames worse than noisy |",
+                "|---|---|---|" + "---|" * (len(spps) + 3)]
     lines += header("checkpoints")
     overall = {}
 
     def ratio(entry: dict, spp: int | None) -> float:
         chosen = [i for i, s in enumerate(entry["spp"]) if spp is None or s == spp]
         return geometric_mean_ratio([entry["relMSE"][i] for i in chosen], [entry["relMSENoisy"][i] for i in chosen])
+
+    def tail(entry: dict) -> tuple[float, float]:   # all frames' median ratio and share worse than noisy
+        return median_ratio(entry["relMSE"], entry["relMSENoisy"]), worse_share(entry["relMSE"], entry["relMSENoisy"])
 
     by_checkpoint = ["### Each checkpoint", "",
                      "The same ratios before the median, one row a checkpoint. Where a run's rows differ by more "
@@ -1037,17 +1045,21 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
     for name, result in results.items():
         cells = [f"{median([ratio(e, spp) for e in result.values()]):.3f}"
                  if any(spp in e["spp"] for e in result.values()) else "—" for spp in spps]
-        overall[name] = {"frames": median([ratio(e, None) for e in result.values()])}
+        overall[name] = {"frames": median([ratio(e, None) for e in result.values()]),
+                         "framesMedian": median([tail(e)[0] for e in result.values()])}
+        worse = median([tail(e)[1] for e in result.values()])
         frames = len(next(iter(result.values()))["spp"])
         lines.append(f"| {name} | {', '.join(str(step) for step in result)} | {frames} | " + " | ".join(cells)
-                     + f" | {overall[name]['frames']:.3f} |")
+                     + f" | {overall[name]['frames']:.3f} | {overall[name]['framesMedian']:.3f} | {worse:.1%} |")
         for step, entry in result.items():
             cells = [f"{ratio(entry, spp):.3f}" if spp in entry["spp"] else "—" for spp in spps]
+            median_frame, worse = tail(entry)
             by_checkpoint.append(f"| {name} | ckpt-{step} | {len(entry['spp'])} | " + " | ".join(cells)
-                                 + f" | {ratio(entry, None):.3f} |")
+                                 + f" | {ratio(entry, None):.3f} | {median_frame:.3f} | {worse:.1%} |")
     return lines + [""] + by_checkpoint + [""] + seed_table(
         "The whole frames by seed: each configuration's mean and the spread of its seeds",
-        "The all-frames ratio of the table above", overall, (("frames", "whole-frame ratio"),))
+        "The all-frames ratios of the table above", overall,
+        (("frames", "whole-frame ratio"), ("framesMedian", "median frame ratio")))
 
 
 def absolute_errors(name: str, command) -> dict | None:

@@ -85,8 +85,9 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
     import metrics
     from kpcnlib import exr, tiling
     whole = next(line for line in table.splitlines() if line.startswith("| base | 2, 4 | 2 |"))
-    cells = [c.strip() for c in whole.strip("|").split("|")]   # config, checkpoints, frames, 4 spp, all frames
-    means = []
+    # config, checkpoints, frames, 4 spp, all frames, median frame, frames worse than noisy
+    cells = [c.strip() for c in whole.strip("|").split("|")]
+    means, frame_ratios = [], []
     for step in (2, 4):
         folder = data / f"ckpt{step}"
         folder.mkdir()
@@ -100,13 +101,20 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
                 True, noisy.attributes))["default"]
             ratios.append(metrics.relmse(out, reference) / metrics.relmse(layers["default"], reference))
         means.append(np.exp(np.mean(np.log(ratios))))
+        frame_ratios.append(ratios)
     assert means[0] != pytest.approx(means[1], rel=1e-2)   # two checkpoints, two figures: their median is the mean
     # (within float32 rounding: eager on a model's first call and traced after fuse differently)
     assert cells[3] == cells[4] and float(cells[4]) == pytest.approx(np.mean(means), rel=1e-3), (cells, means)
-    for step, mean in zip((2, 4), means):   # and each checkpoint's own figures, before the median
+    # the median frame (of two frames: their mean, not the geometric mean) and the share worse than
+    # noisy, each the median over the two checkpoints
+    assert float(cells[5]) == pytest.approx(np.mean([np.median(r) for r in frame_ratios]), rel=1e-3, abs=1e-3)
+    assert float(cells[6].rstrip("%")) == pytest.approx(100 * np.mean([np.mean(np.array(r) > 1) for r in frame_ratios]))
+    for step, mean, ratios in zip((2, 4), means, frame_ratios):   # and each checkpoint's own figures, before the median
         row = next(line for line in table.splitlines() if line.startswith(f"| base | ckpt-{step} | 2 |"))
-        cells = [c.strip() for c in row.strip("|").split("|")]   # config, checkpoint, frames, 4 spp, all frames
+        cells = [c.strip() for c in row.strip("|").split("|")]   # as above, one checkpoint
         assert cells[3] == cells[4] and float(cells[4]) == pytest.approx(mean, rel=1e-3), (row, means)
+        assert float(cells[5]) == pytest.approx(np.median(ratios), rel=1e-3, abs=1e-3), (row, ratios)
+        assert float(cells[6].rstrip("%")) == pytest.approx(100 * np.mean(np.array(ratios) > 1)), (row, ratios)
     assert "## The weights on whole validation frames" in table
     # kept in the run's folder: a second report scores nothing again
     from reports import compare
