@@ -818,15 +818,35 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
     # an AVX2-only CPU (where bfloat16's gradients are ~20x slower); a comparison across them says so here
     lines += ["Hardware (per training call: its steps, CPU and the dtype policy it trained in; \"?\" where the "
               "call ended with its session, after its last checkpoint):", ""]
+    policies = {}
     for name in names:
         calls = training_calls(run_hardware(name, command))
         if calls:
             described = [f"{c.get('fromStep', '?')}–{c.get('steps', '?')} {c['cpu']}"
                          + (f" ({c['precision']})" if "precision" in c else "") for c in calls]
-            mixed = len({c["precision"] for c in calls if "precision" in c}) > 1
+            policies[name] = {c["precision"] for c in calls if "precision" in c}
             lines.append(f"- {name}: {'; '.join(described)} ({len(calls)} call(s))"
-                         + (" **trained in more than one dtype policy**" if mixed else ""))
+                         + (" **trained in more than one dtype policy**" if len(policies[name]) > 1 else ""))
+    confounds = precision_confounds(policies)
+    if confounds:
+        lines += ["", "Configurations that trained in another dtype policy than the base (their difference from the "
+                  "base may be the dtype's as well as the configuration's):", ""] + confounds
     return "\n".join(lines) + "\n"
+
+
+def precision_confounds(policies: dict[str, set[str]]) -> list[str]:
+    """Run name -> the dtype policies its training calls used: a line for each configuration (its
+    seeds together) whose policies are not the base's, [] where all agree or the base is unknown.
+    A configuration trained wholly in mixed bfloat16 beside a float32 base is flagged here, which the
+    per-run "more than one dtype policy" cannot see."""
+    groups: dict[str, set[str]] = {}
+    for run, used in policies.items():
+        groups.setdefault(split_run(run)[0], set()).update(used)
+    base = groups.get("base")
+    if not base:
+        return []
+    return [f"- **{name}: {', '.join(sorted(used))}; the base: {', '.join(sorted(base))}**"
+            for name, used in groups.items() if name != "base" and used and used != base]
 
 
 def training_calls(entries: list[dict]) -> list[dict]:
@@ -1045,15 +1065,16 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
     for name, result in results.items():
         cells = [f"{median([ratio(e, spp) for e in result.values()]):.3f}"
                  if any(spp in e["spp"] for e in result.values()) else "—" for spp in spps]
+        tails = {step: tail(entry) for step, entry in result.items()}
         overall[name] = {"frames": median([ratio(e, None) for e in result.values()]),
-                         "framesMedian": median([tail(e)[0] for e in result.values()])}
-        worse = median([tail(e)[1] for e in result.values()])
+                         "framesMedian": median([median_frame for median_frame, _ in tails.values()])}
+        worse = median([share for _, share in tails.values()])
         frames = len(next(iter(result.values()))["spp"])
         lines.append(f"| {name} | {', '.join(str(step) for step in result)} | {frames} | " + " | ".join(cells)
                      + f" | {overall[name]['frames']:.3f} | {overall[name]['framesMedian']:.3f} | {worse:.1%} |")
         for step, entry in result.items():
             cells = [f"{ratio(entry, spp):.3f}" if spp in entry["spp"] else "—" for spp in spps]
-            median_frame, worse = tail(entry)
+            median_frame, worse = tails[step]
             by_checkpoint.append(f"| {name} | ckpt-{step} | {len(entry['spp'])} | " + " | ".join(cells)
                                  + f" | {ratio(entry, None):.3f} | {median_frame:.3f} | {worse:.1%} |")
     return lines + [""] + by_checkpoint + [""] + seed_table(

@@ -535,6 +535,18 @@ def test_a_training_call_that_its_session_ended_still_says_where_it_trained():
                      xeon | {"fromStep": 600, "steps": 900, "seconds": 2.0}]
 
 
+def test_a_configuration_trained_in_another_dtype_policy_than_the_base_is_flagged():
+    """On an AMX Xeon --precision=auto trains in mixed bfloat16, on an AVX2 EPYC in float32: a
+    configuration whose seeds trained wholly in the other policy is named, with both policies."""
+    policies = {"base": {"float32"}, "base@1": {"float32"}, "kernel-11": {"float32"},
+                "kernel-11@1": {"float32", "mixed_bfloat16"}, "dpcn": {"mixed_bfloat16"}, "dpcn@1": {"mixed_bfloat16"},
+                "kernel-5": set()}   # an older record: no policy written
+    assert experiments.precision_confounds(policies) == [
+        "- **kernel-11: float32, mixed_bfloat16; the base: float32**", "- **dpcn: mixed_bfloat16; the base: float32**"]
+    assert experiments.precision_confounds({name: {"float32"} for name in ("base", "dpcn", "kernel-5@1")}) == []
+    assert experiments.precision_confounds({"dpcn": {"mixed_bfloat16"}}) == []   # no base to compare with
+
+
 def test_the_seeds_are_also_compared_a_third_of_the_way():
     """How fast a configuration learns (the paper's claim for KPCN against DPCN): the tables by seed
     again at the validation step every run has nearest a third of the way."""
