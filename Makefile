@@ -297,11 +297,13 @@ experiments: $(STAMP) native records
 # input after 1,500 steps (ratio to noisy 2.2, the same without augmentation after 600: 1.5), while
 # at 1e-4 with clipping it was at 0.25 after 600 (docs/experiments/findings.md). The shipped weights are
 # scored on the same validation patches in each results.md (--referenceWeights): what a run must beat.
-RANDOM_BASE := --base=learningRate=1e-4,clipGradientNorm=1
+RANDOM_BASE_FLAGS := learningRate=1e-4,clipGradientNorm=1
+RANDOM_BASE := --base=$(RANDOM_BASE_FLAGS)
 CLAIMS_TRAIN_VARIANTS := 64
 CLAIMS_VAL_VARIANTS := 12
-EXPERIMENT_SET := --trainDir=data/claims/train --testDir=data/claims/val --recordsDir=data/claims/records \
-	--validationDir=data/claims/val_records --dropRecords $(RANDOM_BASE) --referenceWeights=weights/kpcn.weights.h5
+EXPERIMENT_DATA := --trainDir=data/claims/train --testDir=data/claims/val --recordsDir=data/claims/records \
+	--validationDir=data/claims/val_records --dropRecords --referenceWeights=weights/kpcn.weights.h5
+EXPERIMENT_SET := $(EXPERIMENT_DATA) $(RANDOM_BASE)
 claims-data: $(STAMP) llvm
 	$(PY) -m renderer dataset --outputDir=data/claims/val $(RANDOM_FLAGS) --variants=$(CLAIMS_VAL_VARIANTS) \
 		--firstVariant=900
@@ -314,11 +316,17 @@ claims-records: $(STAMP) claims-data
 	$(PY) denoiser.py --mode=data --inputDir=data/claims/val/input --gtDir=data/claims/val/gt \
 		--outputDir=data/claims/val_records --numPatchSamples=8
 
-# Issue 30's claims: two seeds of every claim, ten validations a run.
+# Issue 30's claims: two seeds of every claim, ten validations a run. In float32 on every machine: the
+# claims are about the architecture, and --precision=auto would train in mixed bfloat16 on an AMX Xeon
+# (~3x faster there) but in float32 on the AVX2 EPYC, where the base's two seeds trained; their L1s
+# differ by 1%, less than a change of dtype may move them. (The base's records, --precision=auto
+# resolved to float32 in every call, stand: reports/experiments.py same_flags.) The recipe keeps auto:
+# its levers are compared at equal wall-clock time, where the dtype is part of the budget.
 CLAIM_CONFIGS := base,kernel-11,kernel-5,no-decomposition,dpcn
+CLAIMS_BASE := --base=$(RANDOM_BASE_FLAGS),precision=float32
 claims: $(STAMP) native claims-records
 	$(PY) -m reports.experiments --configs=$(CLAIM_CONFIGS) --seeds=0,1 --validationsPerRun=10 --steps=3000 \
-		$(EXPERIMENT_SET) --runsDir=runs/claims --output=docs/experiments/claims $(EXPERIMENT_FLAGS)
+		$(EXPERIMENT_DATA) $(CLAIMS_BASE) --runsDir=runs/claims --output=docs/experiments/claims $(EXPERIMENT_FLAGS)
 
 # Issue 28's recipe, in the order the runs go: the levers most likely to matter first. The base twice
 # (seeds 0 and 1: the spread every verdict is read against), each lever once: two seeds of every lever

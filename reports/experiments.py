@@ -1224,12 +1224,18 @@ def recorded_file(name: str, command, filename: str) -> dict | None:
     return json.load(open(path))["files"].get(filename) if os.path.exists(path) else None
 
 
-def same_flags(recorded: dict, config: Config) -> bool:
+def same_flags(recorded: dict, config: Config, policies: set[str] = frozenset()) -> bool:
     """Whether a recorded run's flags are `config`'s: all of them but maxTrainSeconds (one call's
-    limit); a flag added since the record takes its default."""
+    limit); a flag added since the record takes its default. `policies`: the dtype policies the
+    record's training calls resolved --precision to; a run recorded with --precision=auto that
+    resolved to float32 in every call trained as --precision=float32 does (the claims' base did)."""
     defaults = dataclasses.asdict(Config.defaults())
     now = json.loads(json.dumps(dataclasses.asdict(config)))   # as JSON keeps them (tuples as lists)
-    return all(recorded.get(key, defaults[key]) == value for key, value in now.items() if key != "maxTrainSeconds")
+
+    def same(key: str, value) -> bool:
+        was = recorded.get(key, defaults[key])
+        return was == value or (key == "precision" and was == "auto" and value != "auto" and set(policies) == {value})
+    return all(same(key, value) for key, value in now.items() if key != "maxTrainSeconds")
 
 
 def kept_record(name: str, command) -> dict | None:
@@ -1245,7 +1251,9 @@ def kept_record(name: str, command) -> dict | None:
         if budget is None:
             return None
         steps = budget["steps"]
-    return record if same_flags(record["files"]["config.json"]["flags"], configuration(name, command, steps)) else None
+    policies = {call["precision"] for call in record.get("hardware", []) if "precision" in call}
+    return record if same_flags(record["files"]["config.json"]["flags"], configuration(name, command, steps),
+                                policies) else None
 
 
 def run_json(name: str, command, filename: str) -> dict | None:

@@ -1,6 +1,7 @@
 """The experiment runner: configurations of the real training code at an equal budget, resumable."""
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -533,6 +534,22 @@ def test_a_training_call_that_its_session_ended_still_says_where_it_trained():
     calls = experiments.training_calls(entries)
     assert calls == [cpu | {"steps": 300, "seconds": 1.0}, cpu | {"fromStep": 300},
                      xeon | {"fromStep": 600, "steps": 900, "seconds": 2.0}]
+
+
+def test_a_record_trained_with_precision_auto_is_kept_where_it_resolved_to_the_policy_now_asked():
+    """The claims ask for float32 everywhere; their base was recorded with --precision=auto on an EPYC,
+    where every call resolved to float32: the same training, so its record stands. A call that trained
+    in mixed bfloat16 makes it another run, and any other flag still does."""
+    auto = json.loads(json.dumps(dataclasses.asdict(initialize.Config.defaults())))
+    assert auto["precision"] == "auto"
+    float32 = initialize.Config.defaults().replace(precision="float32")
+    assert experiments.same_flags(auto, float32, {"float32"})
+    assert not experiments.same_flags(auto, float32, {"float32", "mixed_bfloat16"})
+    assert not experiments.same_flags(auto, float32, {"mixed_bfloat16"})
+    assert not experiments.same_flags(auto, float32)   # an old record: no policy written
+    assert experiments.same_flags(auto, initialize.Config.defaults(), {"mixed_bfloat16"})   # auto asked: as before
+    assert experiments.same_flags(auto | {"precision": "float32"}, float32)
+    assert not experiments.same_flags(auto | {"seed": 1}, float32, {"float32"})
 
 
 def test_a_configuration_trained_in_another_dtype_policy_than_the_base_is_flagged():
