@@ -137,7 +137,7 @@ train-dpcn: $(STAMP) native
 
 # --- The third dataset (issues 27 and 28): random scenes (renderer/random_scenes.py) at every sample
 # count from 1 (the families' data is the second dataset's, 4-64 spp, 256x256). 128x128 random
-# frames keep a variant at about a minute on the 2-core CPU, so the 400 variants are some 7 h
+# frames keep a variant at 50 s to a minute on the 2-core CPU, so the 400 variants are some 5.5-7 h
 # (resumable: the same command renders what is missing; run it over several sessions, or shard it
 # with --shard/--numShards). Random variants 0-399 train, 900-923 validate (the frames that decide
 # shipping), 1001-1008 are the held-out set's: none is another's. Each 128^2 frame gives
