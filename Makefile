@@ -318,7 +318,7 @@ claims-records: $(STAMP) claims-data
 
 # Issue 30's claims: two seeds of every claim, ten validations a run. In float32 on every machine: the
 # claims are about the architecture, and --precision=auto would train in mixed bfloat16 on an AMX Xeon
-# (~3x faster there) but in float32 on the AVX2 EPYC, where the base's two seeds trained; their L1s
+# (3-6x faster there) but in float32 on the AVX2 EPYC, where the base's two seeds trained; their L1s
 # differ by 1%, less than a change of dtype may move them. (The base's records, --precision=auto
 # resolved to float32 in every call, stand: reports/experiments.py same_flags.) The recipe keeps auto:
 # its levers are compared at equal wall-clock time, where the dtype is part of the budget.
