@@ -117,17 +117,17 @@ def test_error_against_time_report(tmp_path, tiny_weights):
     assert os.path.exists(tmp_path / "timing.csv") and os.path.exists(tmp_path / "timing.png")
 
 
-def test_one_image_from_the_command_line_is_the_warm_result_at_its_cold_cost(tmp_path, tiny_weights, monkeypatch):
+def test_one_image_from_the_command_line_is_the_warm_result_and_times_its_own_process(tmp_path, tiny_weights, monkeypatch):
     layers = random_layers(20, 24, seed=9)
     model, config = denoiser.load_model(tiny_weights, "auto")
-    start = time.perf_counter()
     warm = tiling.denoise_image(model, config, layers, exposure="auto")["default"]   # as the CLI does
     tiling.denoise_image(model, config, layers)
     (tmp_path / "temp").mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "temp"))   # its files, where the test sees them
+    called = time.perf_counter()
     image, seconds = compare.command_line_denoise(layers, 16, tiny_weights)
     np.testing.assert_allclose(image, warm, rtol=1e-5, atol=1e-6)
-    assert seconds > (time.perf_counter() - start) / 2   # a process start costs more than a warm call
+    assert 0 < seconds <= time.perf_counter() - called   # the process's own wall time, measured in the call
     assert os.listdir(tmp_path / "temp") == []   # its files are not results: nothing is left behind
 
 

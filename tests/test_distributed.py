@@ -106,10 +106,8 @@ def test_a_killed_worker_stops_the_other_and_both_resume(records, tmp_path):
         assert time.time() < deadline and workers[0].poll() is None, "no checkpoint was written"
         time.sleep(0.05)
     workers[1].send_signal(signal.SIGKILL)
-    start = time.time()
-    code, out, err = finish(workers[:1], timeout=180)[0]
-    workers[1].wait()
-    assert time.time() - start < 180   # no hang: the collective ops fail when their peer is gone
+    code, out, err = finish(workers[:1], timeout=180)[0]   # no hang (TimeoutExpired): the collective ops
+    workers[1].wait()                                        # fail when their peer is gone
     last = err.strip().splitlines()[-1]
     assert code == 1 and "Traceback" not in err, err[-3000:]
     assert "a worker of the cluster stopped" in last and "restart every worker" in last, last

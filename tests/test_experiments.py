@@ -231,11 +231,26 @@ def test_seeds_train_each_configuration_again_on_the_same_records(data):
     assert run_experiments(data, "--configs=base", "--seeds=0,x") == 1
 
 
+def test_the_seconds_per_step_count_the_data_wait_and_leave_out_the_shuffle_buffers_refill():
+    """Trainer.seconds_per_step: `warm` steps, then timed + 1 steps whose data wait is counted whole
+    and whose compute is counted for `timed` of them (the first, refilling the shuffle buffer, not)."""
+    calls = []
+
+    class Trainer:
+        def train(self, dataset, progress, stop_after_steps):
+            calls.append(stop_after_steps)
+            return {"dataWaitSeconds": 2.0, "computeSeconds": 12.0, "steps": stop_after_steps}
+
+    seconds, summary = denoiser.Trainer.seconds_per_step(Trainer(), "dataset", 2, 3)
+    assert calls == [2, 4] and summary["steps"] == 4
+    assert seconds == pytest.approx((2.0 + 12.0 * 3 / 4) / 3)
+
+
 def test_a_seconds_budget_fixes_each_runs_steps_from_its_measured_step_time(data, monkeypatch):
     """--secondsPerConfig: steps = seconds / the seconds per step measured at the first call, kept in
     budget.json; a larger budget rescales the same measurement and continues the run."""
     measured = experiments.seconds_per_step(experiments.configuration("base", parsed(data)))
-    assert 0 < measured < 60
+    assert measured > 0   # a real calibration runs (its formula: the test below)
     monkeypatch.setattr(experiments, "seconds_per_step", lambda config: 0.25 if config.trainBatchSize == 2 else 0.5)
     assert run_experiments(data, "--configs=base,batch-16", "--secondsPerConfig=1") == 0
     budget = json.load(open(data / "runs" / "base" / "budget.json"))

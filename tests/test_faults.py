@@ -22,16 +22,19 @@ def run(*args, timeout=300):
     return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=timeout)
 
 
-def kill_when(command, ready, delay):
-    """Start `command`, wait until ready() (or the process ends), wait `delay` s more, SIGKILL it."""
+def kill_when(command, ready, delay) -> bool:
+    """Start `command`, wait until ready() (or the process ends), wait `delay` s more, SIGKILL it;
+    whether it was still running then (else the resume that follows tests nothing)."""
     process = subprocess.Popen([sys.executable, *command], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and process.poll() is None and not ready():
         time.sleep(0.02)
     time.sleep(delay)
+    running = process.poll() is None
     process.send_signal(signal.SIGKILL)
     process.wait()
+    return running
 
 
 def final_files(folder):
@@ -46,7 +49,8 @@ DATASET = ["-m", "renderer", "dataset", "--families=cornell,studio", "--variants
 def test_killed_dataset_rendering_resumes_to_the_same_files(tmp_path, seed):
     killed, whole = str(tmp_path / "killed"), str(tmp_path / "whole")
     delay = random.Random(seed).uniform(0.0, 1.0)
-    kill_when(DATASET + [f"--outputDir={killed}"], lambda: len(final_files(killed)) >= 2, delay)
+    assert kill_when(DATASET + [f"--outputDir={killed}"], lambda: len(final_files(killed)) >= 2, delay)
+    assert len(final_files(killed)) < 13   # killed part-way
     for path in final_files(killed):             # whatever is under a final name is complete
         if path.endswith(".exr"):
             exr.read_buffers(path, required=())
@@ -71,10 +75,10 @@ def test_killed_record_writing_resumes_to_the_same_records(tmp_path):
     flags = ["denoiser.py", "--mode=data", f"--inputDir={tmp_path}/input", f"--gtDir={tmp_path}/gt",
              "--patchSize=13", "--reconPatchSize=5", "--numPatchSamples=10", "--framesPerShard=1"]
     killed, whole = str(tmp_path / "killed"), str(tmp_path / "whole")
-    kill_when(flags + [f"--outputDir={killed}"],
-              lambda: os.path.isdir(killed) and any(n.endswith(".gz") for n in os.listdir(killed)), 0.3)
+    assert kill_when(flags + [f"--outputDir={killed}"],
+                     lambda: os.path.isdir(killed) and any(n.endswith(".gz") for n in os.listdir(killed)), 0.1)
     shards_before = [n for n in os.listdir(killed) if n.endswith(".gz")]
-    assert 1 <= len(shards_before)
+    assert 1 <= len(shards_before) < 8   # killed part-way: one shard a frame
     assert run(*flags, f"--outputDir={killed}").returncode == 0
     assert run(*flags, f"--outputDir={whole}").returncode == 0
     names = sorted(n for n in os.listdir(whole) if not n.startswith("."))

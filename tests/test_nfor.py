@@ -167,6 +167,15 @@ def test_finite_on_float32_maximum_everywhere():
 
 # --- (c) the steps against slow loops over pixels ---------------------------------------------
 
+def test_window_offsets_are_row_major():
+    """The layout every weight array's last axis has (and the reference loops below index by):
+    offset index (dy + r)(2r + 1) + (dx + r)."""
+    assert window_offsets(1).tolist() == [[-1, -1], [-1, 0], [-1, 1], [0, -1], [0, 0], [0, 1],
+                                          [1, -1], [1, 0], [1, 1]]
+    offsets = window_offsets(3)
+    assert all(offsets[(dy + 3) * 7 + dx + 3].tolist() == [dy, dx] for dy in range(-3, 4) for dx in range(-3, 4))
+
+
 def reference_weights(guide, variance, radius, patch_radius, k, eps=nfor_module.DEFAULTS["eps"],
                       channel_weights="mean"):
     """w(p, q) by loops, from the formula in _Guide.distance's docstring; "min": each channel's patch
@@ -339,6 +348,25 @@ def test_mse_estimate_is_unbiased_for_a_known_error():
     assert abs(exact.mean()) < 0.002
     biased = estimate_mse(a, b, v, v, truth + 0.1, truth + 0.1)      # true MSE 0.01
     assert abs(biased.mean() - 0.01) < 0.002
+
+
+def test_mse_estimate_of_halves_that_disagree_and_carry_their_own_noise():
+    """Each filtered half keeps part of its own half's noise and is biased its own way, and the halves'
+    variances differ: the estimate's mean is the average result's true MSE, which needs every term
+    (the other half's colour and variance, and the residual (filtered_a - filtered_b)^2 / 4)."""
+    rng = np.random.default_rng(16)
+    shape = (300, 300, 3)
+    truth = rng.uniform(0, 1, size=shape)
+    variance_a, variance_b = 0.04, 0.09
+    a = truth + np.sqrt(variance_a) * rng.standard_normal(shape)
+    b = truth + np.sqrt(variance_b) * rng.standard_normal(shape)
+    filtered_a = 0.5 * a + 0.5 * truth + 0.2    # E[(filtered_a - truth)^2] = 0.25 * 0.04 + 0.04
+    filtered_b = 0.5 * b + 0.5 * truth - 0.1
+    true_mse = (0.5 * (filtered_a + filtered_b) - truth) ** 2   # mean 0.05^2 + (0.04 + 0.09) / 16
+    assert true_mse.mean() == pytest.approx(0.0025 + 0.13 / 16, rel=0.03)
+    va, vb = np.full(shape[:2] + (1,), variance_a), np.full(shape[:2] + (1,), variance_b)
+    estimate = estimate_mse(a, b, va, vb, filtered_a, filtered_b)
+    assert estimate.mean() == pytest.approx(true_mse.mean(), abs=0.001)
 
 
 def test_selection_picks_the_candidate_of_smaller_estimated_error():
