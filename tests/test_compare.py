@@ -69,7 +69,7 @@ def test_results_table_lists_every_scene_spp_and_method(tmp_path, tiny_weights):
     # without the figures (the experiments' whole frames): the same figures, no PNG
     again = compare.results_table(f"{tmp_path}/input", f"{tmp_path}/gt", [16, 4], tiny_weights, f"{tmp_path}/bare",
                                   dpcn_weights=tiny_weights, seen_families=["a"], pngs=False)
-    assert [r["relMSE"] for r in again] == pytest.approx([r["relMSE"] for r in rows], rel=1e-2)
+    assert [r["relMSE"] for r in again] == pytest.approx([r["relMSE"] for r in rows], rel=1e-4)
     assert not [name for name in os.listdir(f"{tmp_path}/bare") if name.endswith(".png")]
 
 

@@ -185,6 +185,18 @@ def test_training_patches_come_at_seeded_random_exposures(records):
     assert seen[0] == seen[1] and len(set(seen[0])) >= 3
 
 
+def test_each_patch_exposure_is_a_uniform_draw_of_whole_stops_in_the_range():
+    """patch_exposure: 2^k, k uniform over the integers -3..3 (both ends drawn), a function of
+    (seed, index) alone; another seed, another stream."""
+    config = Config.defaults().replace(exposureAugmentation=3)
+    stops = [round(np.log2(float(U.patch_exposure(config, i)))) for i in range(1400)]
+    counts = {k: stops.count(k) for k in range(-3, 4)}
+    assert set(stops) == set(range(-3, 4)) and all(140 <= n <= 260 for n in counts.values()), counts   # 200 each
+    assert [round(np.log2(float(U.patch_exposure(config, i)))) for i in range(50)] == stops[:50]
+    other = [round(np.log2(float(U.patch_exposure(config.replace(seed=1), i)))) for i in range(50)]
+    assert other != stops[:50]
+
+
 def test_the_exposure_normalised_loss_weighs_each_patch_by_its_exposure(records):
     # the L1 of linear colour scales with the exposure s: --exposureNormalizedLoss weighs each
     # patch's diffuse and final loss by 1/s, the specular loss of log colour is left as it is

@@ -128,8 +128,28 @@ def test_auto_precision_is_bfloat16_only_where_the_hardware_has_it():
     assert resolve("auto", set(), gpu=True) == "mixed_bfloat16"
     assert resolve("float32", {"amx_bf16"}, gpu=True) == "float32"                    # explicit wins
     assert resolve("mixed_bfloat16", set(), gpu=False) == "mixed_bfloat16"
-    expected = "mixed_bfloat16" if {"amx_bf16", "avx512_bf16"} & initialize.cpu_flags() else "float32"
-    assert resolve("auto", gpu=False) == expected                                     # this machine
+
+
+def test_the_cpu_flags_are_read_from_proc_cpuinfo(monkeypatch):
+    """cpu_flags: the first "flags" line of /proc/cpuinfo as a set; none where it cannot be read or
+    has no such line; and what resolve_precision reads where no flags are given."""
+    import io
+    texts = {"/proc/cpuinfo": "processor\t: 0\nmodel name\t: Xeon\nflags\t\t: fpu avx2 amx_bf16 avx2\n"
+                              "bogomips\t: 4000\n\nprocessor\t: 1\nflags\t\t: fpu\n"}
+
+    def fake_open(path, *args, **kwargs):
+        if path not in texts:
+            raise FileNotFoundError(path)
+        return io.StringIO(texts[path])
+    monkeypatch.setattr(initialize, "open", fake_open, raising=False)
+    assert initialize.cpu_flags() == {"fpu", "avx2", "amx_bf16"}
+    assert initialize.resolve_precision("auto", gpu=False) == "mixed_bfloat16"
+    texts["/proc/cpuinfo"] = "processor\t: 0\nflags\t\t: fpu avx2 fma\n"
+    assert initialize.resolve_precision("auto", gpu=False) == "float32"
+    texts["/proc/cpuinfo"] = "processor\t: 0\n"
+    assert initialize.cpu_flags() == set()
+    del texts["/proc/cpuinfo"]   # not Linux
+    assert initialize.cpu_flags() == set()
 
 
 def test_a_ctrl_c_while_the_imports_load_is_one_line_not_a_traceback():

@@ -27,7 +27,9 @@ def neighbourhood_min_max(colour, k):
 def test_full_size_network_parameters_and_shapes():
     config = Config.defaults(precision="float32")
     network = M.FeedForward(config, "diffuse")
-    assert network.count_params() == 2_921_241
+    # the paper's 9 layers of 100 5x5 filters on 27 input channels, the last 21^2 = 441 (weights + biases)
+    expected = 25 * 27 * 100 + 7 * 25 * 100 * 100 + 25 * 100 * 441 + 8 * 100 + 441
+    assert network.count_params() == expected == 2_921_241
     convs = [layer for layer in network.layers if isinstance(layer, keras.layers.Conv2D)]
     assert [c.filters for c in convs] == [100] * 8 + [441]
     assert all(c.kernel_size == (5, 5) for c in convs)
@@ -41,7 +43,7 @@ def test_full_size_network_parameters_and_shapes():
     assert np.abs(convs[3].kernel.numpy()).max() <= limit + 1e-7
 
     denoiser = M.Denoiser(config)
-    assert denoiser.count_params() == 5_842_482
+    assert denoiser.count_params() == 2 * expected   # two identical networks: diffuse and specular
     data = {"diffInput": tf.random.uniform([2, 65, 65, 27]), "specInput": tf.random.uniform([2, 65, 65, 27]),
             "albedo": tf.random.uniform([2, 65, 65, 3])}
     logits = network(data["diffInput"])
