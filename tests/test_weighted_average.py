@@ -140,8 +140,34 @@ def test_works_inside_tf_function_and_xla(jit):
         return out, tape.gradient(loss, weights)
 
     out, grad = value_and_grad(image, weights)
-    np.testing.assert_allclose(out.numpy(), naive_weighted_average(image.numpy(), weights.numpy()), rtol=1e-5)
-    assert grad.shape == weights.shape and np.isfinite(grad.numpy()).all()
+    expected = naive_weighted_average(image.numpy(), weights.numpy())
+    np.testing.assert_allclose(out.numpy(), expected, rtol=1e-5)
+    # d(sum out^2) / d weights[b, y, x, i*k + j] = 2 out[b, y, x] . image[b, y+i, x+j], as a loop
+    k, naive_grad = 3, np.zeros(weights.shape)
+    for i in range(k):
+        for j in range(k):
+            window = image.numpy()[:, i:i + expected.shape[1], j:j + expected.shape[2]]
+            naive_grad[..., i * k + j] = 2 * (expected * window).sum(axis=-1)
+    np.testing.assert_allclose(grad.numpy(), naive_grad, rtol=1e-4, atol=1e-5)
+
+
+def test_auto_implementation_nests_restores_and_refuses_other_names():
+    """What 'auto' means inside `with auto_implementation(...)` (an export traces with 'xla'): the
+    innermost block's choice, the enclosing one's again after it, the default after an exception."""
+    default = WA._resolve("auto")
+    with WA.auto_implementation("xla"):
+        assert WA._resolve("auto") == "xla" and WA._resolve("native") == "native"   # explicit names stay
+        with WA.auto_implementation("native"):
+            assert WA._resolve("auto") == "native"
+        assert WA._resolve("auto") == "xla"
+    with pytest.raises(KeyError):
+        with WA.auto_implementation("xla"):
+            raise KeyError("inside the block")
+    assert WA._resolve("auto") == default
+    with pytest.raises(ValueError, match="'native' or 'xla', got 'cuda'"):
+        with WA.auto_implementation("cuda"):
+            pass
+    assert WA._resolve("auto") == default
 
 
 def test_bad_shapes_are_refused():
