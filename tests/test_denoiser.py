@@ -105,6 +105,25 @@ def test_patches_are_distinct_slices_of_the_frame_features(tmp_path):
         np.testing.assert_array_equal(patch["specGtLinear"], data["specGtLinear"][y + m:y + p - m, x + m:x + p - m])
 
 
+def test_a_patch_is_drawn_where_the_sampling_pdf_puts_its_mass(tmp_path, monkeypatch):
+    """The draw's flat index maps to the pdf's (row, column): a one-hot pdf on a non-square frame
+    gives exactly that top-left corner (a transposed or misindexed draw would not)."""
+    write_frames(tmp_path, count=1, size=(40, 36))
+    config = tiny_config(tmp_path, numPatchSamples=1)
+    data = U.ConvertExrToTensor(f"{tmp_path}/input/frame0_4spp.exr", f"{tmp_path}/gt/frame0.exr")
+    layers = read_buffers(f"{tmp_path}/input/frame0_4spp.exr").layers
+    shape = U.patch_sampling_pdf(layers, config.patchSize, config.patchSampling).shape
+    for corner in ((3, 17), (shape[0] - 1, 0), (0, shape[1] - 1)):
+        one_hot = np.zeros(shape)
+        one_hot[corner] = 1.0
+        monkeypatch.setattr(U, "patch_sampling_pdf", lambda *a, _pdf=one_hot: _pdf)
+        patches, _ = U.sample_patches(data, layers, config, np.random.default_rng(0))
+        assert [tuple(p["position"]) for p in patches] == [corner]
+        y, x = corner
+        np.testing.assert_array_equal(patches[0]["diffInput"], data["diffInput"][y:y + config.patchSize,
+                                                                                x:x + config.patchSize])
+
+
 def test_black_patches_are_discarded(tmp_path):
     write_frames(tmp_path, count=1, size=(40, 60))
     path = f"{tmp_path}/input/frame0_4spp.exr"
