@@ -169,3 +169,22 @@ def test_a_ctrl_c_while_the_imports_load_is_one_line_not_a_traceback():
     assert interrupted.stderr.strip().splitlines() == ["python tool.py: interrupted"]
     other = run("ValueError('kept')")
     assert "Traceback" in other.stderr and "ValueError: kept" in other.stderr
+
+
+def test_quiet_start_loads_tensorflow_quietly_unless_verbose(monkeypatch, capfd):
+    """quiet_start: TensorFlow loaded with fd 2 silenced, unless --verbose asks for its start-up lines;
+    stderr works again afterwards (what the process writes later is not lost)."""
+    import sys
+    loads = []
+    monkeypatch.setattr(sys, "excepthook", sys.excepthook)   # quiet_start installs its Ctrl-C hook: undone after
+    monkeypatch.setattr(initialize, "load_tensorflow_quietly", lambda: loads.append(True))
+    initialize.quiet_start(["denoiser.py", "--verbose"])
+    initialize.quiet_start(["denoiser.py", "--verbose=true"])
+    assert loads == []
+    initialize.quiet_start(["denoiser.py", "--mode=train"])
+    assert loads == [True]
+    monkeypatch.undo()
+    initialize.load_tensorflow_quietly()
+    os.write(2, b"stderr is back\n")
+    assert "stderr is back" in capfd.readouterr().err
+
