@@ -1057,7 +1057,7 @@ def test_cli_evaluate_uses_the_shipped_model_by_default(tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.load(open(tmp_path / "out" / "den.json"))
     assert report["weights"] == os.path.join(ROOT, "weights", "kpcn.weights.h5")
-    assert report["precision"] == initialize.resolve_precision("auto", gpu=False)   # auto, said in the JSON
+    assert report["precision"] == initialize.resolve_precision("auto")   # auto as resolved here (a GPU too), said in the JSON
     assert read_buffers(str(tmp_path / "out" / "den.exr"), required=("default",)).shape == (12, 14)
 
 
