@@ -75,8 +75,9 @@ def test_killed_record_writing_resumes_to_the_same_records(tmp_path):
     flags = ["denoiser.py", "--mode=data", f"--inputDir={tmp_path}/input", f"--gtDir={tmp_path}/gt",
              "--patchSize=13", "--reconPatchSize=5", "--numPatchSamples=10", "--framesPerShard=1"]
     killed, whole = str(tmp_path / "killed"), str(tmp_path / "whole")
+    # the shards came ~40 ms apart, then ~2 s of closing (AMD EPYC, beside a training): killed at the first
     assert kill_when(flags + [f"--outputDir={killed}"],
-                     lambda: os.path.isdir(killed) and any(n.endswith(".gz") for n in os.listdir(killed)), 0.1)
+                     lambda: os.path.isdir(killed) and any(n.endswith(".gz") for n in os.listdir(killed)), 0.0)
     shards_before = [n for n in os.listdir(killed) if n.endswith(".gz")]
     assert 1 <= len(shards_before) < 8   # killed part-way: one shard a frame
     assert run(*flags, f"--outputDir={killed}").returncode == 0
