@@ -2,7 +2,6 @@
 the file, bad flags give one line."""
 
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -45,11 +44,12 @@ DATASET = ["-m", "renderer", "dataset", "--families=cornell,studio", "--variants
            "--referenceSpp=64", "--width=40", "--height=32"]
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_killed_dataset_rendering_resumes_to_the_same_files(tmp_path, seed):
+@pytest.mark.parametrize("after", [2, 5])
+def test_killed_dataset_rendering_resumes_to_the_same_files(tmp_path, after):
     killed, whole = str(tmp_path / "killed"), str(tmp_path / "whole")
-    delay = random.Random(seed).uniform(0.0, 1.0)
-    assert kill_when(DATASET + [f"--outputDir={killed}"], lambda: len(final_files(killed)) >= 2, delay)
+    # killed as soon as `after` of the 13 files are final: with a random delay of up to 1 s after the second,
+    # an idle CI machine had written all 13 before the kill, and the resume then tested nothing
+    assert kill_when(DATASET + [f"--outputDir={killed}"], lambda: len(final_files(killed)) >= after, 0.0)
     assert len(final_files(killed)) < 13   # killed part-way
     for path in final_files(killed):             # whatever is under a final name is complete
         if path.endswith(".exr"):
