@@ -5,10 +5,10 @@ r"""Render a dataset of randomized scene variants as noisy/reference buffer-file
 
 Layout (what `utilities.GenerateTrainingData` reads as inputDir / gtDir):
 
-    <outputDir>/input/<family>_<variant>_<spp>spp.exr   noisy renders, one per spp
-    <outputDir>/gt/<family>_<variant>.exr               the reference of that variant
+    <outputDir>/input/<family>_<variant:04d>_<spp>spp.exr   noisy renders, one per spp
+    <outputDir>/gt/<family>_<variant:04d>.exr               the reference of that variant
     <outputDir>/dataset.json                            the settings (a resumed run must match)
-    <outputDir>/scenes/random_<variant>.xml             the `random` family's scenes (Mitsuba XML),
+    <outputDir>/scenes/random_<variant:04d>.xml         the `random` family's scenes (Mitsuba XML),
     <outputDir>/scenes/textures/                        with the bitmaps they draw
 
 The `random` family (renderer/random_scenes.py) draws every variant anew from (variant,
@@ -124,7 +124,7 @@ def shard_jobs(all_jobs, shard: int, num_shards: int):
 
 
 def scene_path(output_dir: str, family: str, variant: int) -> str:
-    """The XML file of a `random` variant: <outputDir>/scenes/random_<variant>.xml."""
+    """The XML file of a `random` variant: <outputDir>/scenes/random_<variant:04d>.xml."""
     return os.path.join(output_dir, "scenes", f"{scene_stem(family)}_{variant:04d}.xml")
 
 
