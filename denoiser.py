@@ -604,10 +604,12 @@ def main(command, arguments) -> int:
               f"{summary['seconds'] / 3600:.2f} h" + (f"; weights {summary['weights']}" if "weights" in summary else ""))
     elif command.mode == "export":
         weights = command.weights or initialize.SHIPPED_WEIGHTS
+        output = command.output or "out/kpcn.savedmodel"
+        if os.path.exists(output) and not command.overwrite:   # before the model loads
+            raise initialize.UsageError(f"--output={output} exists; --overwrite replaces it")
         model, model_config = load_model(weights, command.precision)
         if isinstance(model, ExportedDenoiser):
             raise initialize.UsageError(f"--weights={weights} is already an exported model")
-        output = command.output or "out/kpcn.savedmodel"
         export_saved_model(model, model_config, output)
         print(f"{output}: {model_config.model} exported from {weights} ({model.precision})")
     else:

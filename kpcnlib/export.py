@@ -43,7 +43,11 @@ def export_saved_model(model: kpcn.Denoiser, config: Config, path: str) -> str:
           (the whole of denoise_image in one graph: see denoise_buffers)
 
     The folder also holds kpcn.config.json (the config, its precision resolved), which
-    `--weights=FOLDER` rebuilds the tiling from. Written to a temporary folder, then renamed."""
+    `--weights=FOLDER` rebuilds the tiling from. Written to a temporary folder, then renamed; an
+    existing `path` is replaced only if it is an exported model (it holds kpcn.config.json), so a
+    wrong --output never deletes another folder."""
+    if os.path.exists(path) and not os.path.isfile(os.path.join(path, EXPORT_CONFIG)):
+        raise OutputError(f"{path}: exists and is not an exported model (no {EXPORT_CONFIG}); it was left as it is")
     config = config.replace(precision=model.precision)
     # A fresh model with the weights, so the export does not depend on how the model was built
     # (e.g. under a training run's distribution strategy).
@@ -90,7 +94,7 @@ def export_saved_model(model: kpcn.Denoiser, config: Config, path: str) -> str:
             raise OutputError(f"{path}: cannot write the SavedModel ({e})") from e
     config.save(os.path.join(tmp, EXPORT_CONFIG))
     if os.path.exists(path):
-        shutil.rmtree(path)
+        shutil.rmtree(path)   # an exported model (checked above): replaced whole
     os.replace(tmp, path)
     return path
 

@@ -14,6 +14,7 @@ from conftest import ROOT
 from denoiser import config_path_for_weights, load_model
 from helpers import random_layers
 from initialize import Config
+from kpcnlib.errors import OutputError
 from kpcnlib.export import BUFFER_INPUTS, ExportedDenoiser, denoise_buffers, export_saved_model
 from kpcnlib.exposure import EXPOSURE_LIMIT, RADIANCE_LAYERS, expose, exposure_for
 from kpcnlib.exr import read_buffers, write_buffers
@@ -247,3 +248,27 @@ def test_a_bare_process_denoises_a_buffer_file_as_the_command_line_does(tiny, tm
     assert float(out["exposure"]) == exposure_for(layers["default"]) != 1.0
     for key in OUTPUTS:
         np.testing.assert_allclose(out[key], expected[key], rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+def test_an_export_replaces_an_exported_model_but_never_another_folder(tiny, tmp_path):
+    model, config, _, path, _ = tiny
+    again = export_saved_model(model, config, path)            # an exported model: replaced whole
+    assert again == path and os.path.isfile(os.path.join(path, "kpcn.config.json"))
+    other = tmp_path / "renders"
+    other.mkdir()
+    (other / "keep.exr").write_text("a user's file")
+    with pytest.raises(OutputError, match="renders: exists and is not an exported model"):
+        export_saved_model(model, config, str(other))
+    assert (other / "keep.exr").read_text() == "a user's file"
+    assert not os.path.exists(f"{other}.tmp-export")
+
+
+def test_the_export_command_refuses_an_existing_output_without_overwrite(tiny, tmp_path, capsys):
+    import denoiser
+
+    _, _, weights, path, _ = tiny
+    stamp = os.path.getmtime(os.path.join(path, "saved_model.pb"))
+    argv = ["denoiser.py", "--mode=export", f"--weights={weights}", f"--output={path}"]
+    assert denoiser.DENOISER.run(denoiser.main, argv) == 2
+    assert f"--output={path} exists; --overwrite replaces it" in capsys.readouterr().err
+    assert os.path.getmtime(os.path.join(path, "saved_model.pb")) == stamp
