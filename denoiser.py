@@ -586,8 +586,6 @@ def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference:
 
 def main(command, arguments) -> int:
     """The three modes of the release's denoiser.py (DENOISER's flags, initialize.py)."""
-    if arguments:
-        raise initialize.UsageError(f"unexpected arguments {arguments} (every option is a --flag)")
     config = Config.from_flags(command.flags)
     if command.threads:   # before TensorFlow's runtime starts (the first operation)
         tf.config.threading.set_intra_op_parallelism_threads(command.threads)

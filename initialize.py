@@ -49,11 +49,15 @@ class Command:
 
     A flag set of its own per command (not absl's global FLAGS) keeps the flags of one command out of
     another's --help and lets two commands use one name for different things (--outputDir).
+    Arguments that are not flags are refused (exit 2) unless `takes_arguments` (the files of
+    `converters.convert` and `renderer contact-sheet`): a word left over, as in `--halfBuffers false`
+    (a boolean is --name or --noname), would otherwise be dropped silently.
     """
 
-    def __init__(self, program: str, usage: str):
+    def __init__(self, program: str, usage: str, takes_arguments: bool = False):
         self.program = program
         self.usage = textwrap.dedent(usage).strip()
+        self.takes_arguments = takes_arguments
         self.flags = flags.FlagValues()
         self.flag("boolean", "help", False, "Show this help (usage and every flag) and exit.", short_name="?")
         self.flag("boolean", "verbose", False, "Show TensorFlow's start-up lines (hidden otherwise).")
@@ -66,7 +70,7 @@ class Command:
 
     def __getattr__(self, name: str):
         # The parsed value of a flag: COMMAND.spp (only names that are not attributes get here).
-        if name.startswith("_") or name in ("program", "usage", "flags"):
+        if name.startswith("_") or name in ("program", "usage", "flags", "takes_arguments"):
             raise AttributeError(name)
         try:
             return self.flags[name].value
@@ -119,6 +123,9 @@ class Command:
             if self.flags["help"].value:
                 print(self.help_text(), end="")
                 return 0
+            if arguments and not self.takes_arguments:
+                raise UsageError(f"unexpected arguments {arguments} (every option is a --flag; a boolean is "
+                                 "--name or --noname)")
             return main(self, arguments) or 0
         except UsageError as e:
             print(f"{self.program}: {e}", file=sys.stderr)

@@ -1302,8 +1302,6 @@ def keep_record(name: str, command, background: str | None = None) -> None:
 
 
 def main(command: Command, arguments: list[str]) -> int:
-    if arguments:
-        raise KpcnError(f"unexpected arguments {arguments}")
     names = run_names(command)
     for name in names:
         configuration(name, command)   # unknown names fail before anything runs

@@ -16,10 +16,12 @@ PACKAGES = ("kpcnlib", "renderer", "converters", "reports", "benchmarks", "basel
 # The machinery beside the release's files: every module of kpcnlib/ (its __init__.py lists them).
 MACHINERY = tuple(sorted(n[:-3] for n in os.listdir(os.path.join(ROOT, "kpcnlib"))
                          if n.endswith(".py") and n != "__init__.py"))
-COMMAND_MODULES = ["denoiser", "demo", "renderer.render", "renderer.dataset", "renderer.contact_sheet",
+COMMAND_MODULES = ["denoiser", "demo", "renderer.render", "renderer.dataset", "renderer.refine", "renderer.contact_sheet",
                    "converters.convert", "reports.compare", "reports.stability", "reports.plot_training", "reports.experiments",
-                   "reports.unsplit", "reports.kernels", "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training",
+                   "reports.unsplit", "reports.kernels", "reports.convergence", "reports.exposure_rules", "reports.ship",
+                   "benchmarks.benchmark_network", "benchmarks.benchmark_renderer", "benchmarks.benchmark_training",
                    "benchmarks.benchmark_evaluation"]
+TAKES_ARGUMENTS = {"renderer.contact_sheet", "converters.convert"}   # their files; every other command none
 
 
 def project_modules() -> dict[str, str]:
@@ -195,6 +197,26 @@ def test_every_command_answers_help_from_the_one_helper(name, capsys):
     out = capsys.readouterr().out
     assert "flags:" in out and "--[no]help" in out
     assert "(default:" in out
+
+
+def test_command_modules_lists_every_command():
+    declared = {name for name, path in project_modules().items()
+                if re.search(r"^(COMMAND|DENOISER) = Command\(", open(path).read(), re.M)}
+    assert declared == set(COMMAND_MODULES) - {"denoiser"} | {"initialize"}
+
+
+@pytest.mark.parametrize("name", COMMAND_MODULES)
+def test_a_stray_argument_is_one_line_and_status_2_unless_the_command_takes_files(name, capsys):
+    module = importlib.import_module(name)
+    command = module.DENOISER if name == "denoiser" else module.COMMAND
+    assert command.takes_arguments == (name in TAKES_ARGUMENTS)
+    if command.takes_arguments:
+        return
+    ran = []
+    assert command.run(lambda c, a: ran.append(a), [command.program, "--verbose", "false"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"{command.program}: unexpected arguments ['false'] (every option is a --flag; a boolean is --name " \
+                  "or --noname)\n" and not ran
 
 
 def make_command():
