@@ -311,7 +311,7 @@ _define("integer", "warmupSteps", 0, "Phase 1: the learning rates rise linearly 
 _define("float", "clipGradientNorm", 0.0, "Clip each optimiser's gradient to this global norm (phase 1: each "
         "network's, phase 2: both networks' together); 0: no clipping.")
 _define("integer", "trainBatchSize", 5, "Patches per training step.")
-_define("integer", "seed", 0, "Seed of patch sampling, shuffling and weight initialisation.")
+_define("integer", "seed", 0, "Seed of patch sampling, shuffling and weight initialisation.", lower_bound=0)
 
 _define("integer", "framesPerShard", 8, "Frames per TFRecord shard (a killed --mode=data run "
                      "resumes after the last complete shard).")
@@ -449,8 +449,14 @@ class Config:
                      "outputChannels", "numLayers", "numKernels", "kernelSize", "trainBatchSize",
                      "framesPerShard", "shuffleBuffer", "summaryEvery", "checkpointEvery",
                      "validationEvery", "tileSize"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) < 1 and name != "numLayers":   # numLayers: at least 2, below
                 problems.append(f"--{name} must be at least 1 (got {getattr(self, name)})")
+        for field in dataclasses.fields(self):   # a Config built in code or loaded is checked as a flag is
+            allowed = getattr(FLAGS[field.name].parser, "enum_values", None) if field.name in FLAGS else None
+            if allowed and getattr(self, field.name) not in allowed:
+                problems.append(f"--{field.name} must be one of {', '.join(allowed)} (got {getattr(self, field.name)!r})")
+        if self.seed < 0:
+            problems.append(f"--seed must not be negative (got {self.seed})")
         for name, allowed in (("inputChannels", INPUT_CHANNELS), ("outputChannels", OUTPUT_CHANNELS)):
             if getattr(self, name) != allowed:
                 problems.append(f"--{name} must be {allowed}, the channels of format §2 (got {getattr(self, name)})")
@@ -458,7 +464,7 @@ class Config:
             problems.append(f"--reconPatchSize must be odd (got {self.reconPatchSize})")
         if self.kernelSize % 2 == 0:
             problems.append(f"--kernelSize must be odd (got {self.kernelSize})")
-        if self.model == "KPCN" and self.patchSize < self.reconPatchSize:
+        if self.patchSize < self.reconPatchSize:   # the loss region, patch - k + 1, for DPCN as for KPCN
             problems.append(f"--patchSize ({self.patchSize}) must be at least "
                             f"--reconPatchSize ({self.reconPatchSize})")
         try:

@@ -59,7 +59,8 @@ import tensorflow as tf  # noqa: E402
 import denoiser  # noqa: E402
 import metrics  # noqa: E402
 import utilities  # noqa: E402
-from initialize import Command, Config, cpu_description, resolve_precision  # noqa: E402
+import initialize  # noqa: E402
+from initialize import Command, Config, UsageError, cpu_description, resolve_precision  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
 from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
@@ -221,17 +222,28 @@ def validation_every(steps: int, command) -> int:
     return max(1, -(-steps // command.validationsPerRun))
 
 
+# The denoiser flags every run's budget and folders set (configuration()), and the runner's flag for each
+RUNNER_KEYS = {"numIterations": "--steps", "fineTuneIterations": "(phase 1 only)", "validationEvery": "--validationEvery",
+               "summaryEvery": "--validationEvery", "checkpointEvery": "--validationEvery",
+               "outputDir": "--recordsDir", "validationDir": "--validationDir", "checkpointDir": "--runsDir"}
+
+
 def base_overrides(pairs: list[str]) -> dict:
-    """--base's flag=value pairs, each value parsed as the type of the flag's default."""
-    fields = {f.name: f for f in dataclasses.fields(Config)}
-    defaults = Config.defaults()
+    """--base's flag=value pairs, each value parsed by its denoiser flag's own parser (absl's: a
+    boolean is true/false/1/0, an enum one of its values); a bad pair is a UsageError naming it.
+    The values are checked together by Config."""
+    fields = {f.name for f in dataclasses.fields(Config)}
     overrides = {}
     for pair in pairs:
         key, _, value = pair.partition("=")
         if key not in fields or not value:
-            raise KpcnError(f"--base: '{pair}' is not flag=value of a denoiser flag")
-        kind = type(getattr(defaults, key))
-        overrides[key] = value.lower() in ("1", "true") if kind is bool else kind(value) if kind is not type(None) else value
+            raise UsageError(f"--base: '{pair}' is not flag=value of a denoiser flag")
+        if key in RUNNER_KEYS:
+            raise UsageError(f"--base: '{key}' is set by the runner for every run ({RUNNER_KEYS[key]})")
+        try:
+            overrides[key] = initialize.FLAGS[key].parser.parse(value)
+        except ValueError as e:   # absl's boolean parser gives (message, value)
+            raise UsageError(f"--base: '{pair}': {e.args[0] if e.args else e}") from None
     return overrides
 
 

@@ -150,9 +150,24 @@ def test_configurations_train_alike_and_are_reported(data, monkeypatch):
 def test_unknown_configuration_or_base_flag_is_one_line(data, capsys):
     assert run_experiments(data, "--configs=base,nonsense") == 1
     assert "unknown configuration 'nonsense'" in capsys.readouterr().err
-    assert run_experiments(data, "--base=numKernelz=3") == 1
-    assert "numKernelz=3" in capsys.readouterr().err
+    for base, status, message in [
+            ("numKernelz=3", 2, "'numKernelz=3' is not flag=value of a denoiser flag"),
+            ("numIterations=500", 2, "'numIterations' is set by the runner for every run (--steps)"),
+            ("numKernels=5e1", 2, "'numKernels=5e1': invalid literal for int()"),
+            ("exposureNormalizedLoss=yes", 2, "'exposureNormalizedLoss=yes': Non-boolean argument to boolean flag"),
+            ("model=dpcn", 2, "'model=dpcn': value should be one of <KPCN|DPCN>"),
+            ("numKernels=0", 1, "--numKernels must be at least 1 (got 0)")]:   # parsed, then refused by Config
+        assert run_experiments(data, f"--base={base}") == status, base
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
     assert not os.path.exists(data / "runs")
+
+
+def test_base_values_are_parsed_by_their_flags_parsers():
+    assert experiments.base_overrides(["learningRate=1e-4", "clipGradientNorm=1", "precision=float32",
+                                       "discardBlackPatches=false", "exposureNormalizedLoss=True", "numKernels=8"]) == {
+        "learningRate": 1e-4, "clipGradientNorm": 1.0, "precision": "float32", "discardBlackPatches": False,
+        "exposureNormalizedLoss": True, "numKernels": 8}
 
 
 def test_a_larger_budget_continues_a_complete_run(data, monkeypatch):

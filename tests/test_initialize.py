@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 
@@ -62,10 +63,24 @@ def test_load_names_the_file_of_a_broken_config(tmp_path):
     ({"learningRate": -1.0}, "learning rate"),
     ({"inputChannels": 30}, "inputChannels must be 27"),   # the release's flags: eq. 6 gives 27 channels
     ({"outputChannels": 4}, "outputChannels must be 3"),
+    ({"model": "dpcn"}, r"^--model must be one of KPCN, DPCN \(got 'dpcn'\)$"),   # not trained as KPCN silently
+    ({"errorFunc": "l1"}, r"^--errorFunc must be one of L1, L2, relL2 \(got 'l1'\)$"),
+    ({"precision": "bf16"}, "--precision must be one of auto, float32, mixed_bfloat16"),
+    ({"seed": -1}, r"^--seed must not be negative \(got -1\)$"),
+    ({"model": "DPCN", "patchSize": 15}, r"^--patchSize \(15\) must be at least --reconPatchSize \(21\)$"),
+    ({"numLayers": 0}, r"^--numLayers must be at least 2 \(got 0\)$"),   # once, not also "at least 1"
 ])
 def test_invalid_values_are_refused_with_the_flag_name(changes, message):
     with pytest.raises(ValueError, match=message):
         Config.defaults(**changes)
+
+
+def test_every_enum_field_is_checked_against_its_flags_values():
+    enums = [f.name for f in dataclasses.fields(Config) if hasattr(initialize.FLAGS[f.name].parser, "enum_values")]
+    assert len(enums) >= 10
+    for name in enums:
+        with pytest.raises(ValueError, match=f"^--{name} must be one of "):
+            Config.defaults(**{name: "not-a-value"})
 
 
 def test_unknown_override_is_refused():
