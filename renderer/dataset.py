@@ -66,8 +66,8 @@ COMMAND.flag("integer", "passes", 4, "Variance passes of the noisy renders (wher
 COMMAND.flag("list", "referenceSpp", ["1024"], "Samples per pixel of the references: N for every family, "
              "then family=N pairs for families that need more (e.g. 1024,caustics=8192; measure with "
              "python -m reports.convergence).")
-COMMAND.flag("integer", "width", 256, "Image width.")
-COMMAND.flag("integer", "height", 256, "Image height.")
+COMMAND.flag("integer", "width", 256, "Image width.", lower_bound=1)
+COMMAND.flag("integer", "height", 256, "Image height.", lower_bound=1)
 COMMAND.flag("integer", "shard", 0, "This process's shard, in [0, numShards).")
 COMMAND.flag("integer", "numShards", 1, "Number of processes or machines sharing the jobs.")
 COMMAND.flag("string", "assetsDir", None, "Assets folder for the families (default: the repository's "
@@ -234,6 +234,11 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
         reference_spp = {"*": reference_spp}
     if variants < 1 or any(s < 1 for s in spp_list) or min(reference_spp.values()) < 1:
         raise render.RenderError("--variants, --spp and --referenceSpp must be at least 1")
+    # before dataset.json is written: a refused value there would make every corrected rerun "other settings"
+    if passes != render.AUTO and passes < 2:
+        raise render.RenderError(f"--passes must be 0 (the renderer's rule) or at least 2 (got {passes})")
+    if width < 1 or height < 1:
+        raise render.RenderError(f"--width and --height must be at least 1 (got {width}x{height})")
     # one number when every family has it (as datasets made before per-family counts record it)
     reference_spp = reference_spp["*"] if set(reference_spp) == {"*"} else dict(sorted(reference_spp.items()))
     render.mitsuba()

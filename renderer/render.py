@@ -263,7 +263,8 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
     mitsuba()
     scene, camera, label = scenes.load(scene_name, variant=variant, assets_dir=assets_dir)
     default_width, default_height = camera.get("size", DEFAULT_SIZE)
-    width, height = width or default_width, height or default_height
+    width = default_width if width is None else width     # 0 is refused by render_layers, not replaced
+    height = default_height if height is None else height
     asked = xml_settings(scene_name) if scene_name.lower().endswith(".xml") else {}
     replaced = []
     if asked.get("filter", "box") != "box":
@@ -300,8 +301,8 @@ COMMAND.flag("enum", "varianceMethod", "passes", list(VARIANCE_METHODS),
              "Pixel variance from independent passes or from per-sample second moments (at 1 spp: from the image "
              "itself either way).")
 COMMAND.flag("integer", "seed", 0, "Seed of the render (each pass derives its own).")
-COMMAND.flag("integer", "width", None, "Image width in pixels (default: the XML film's, or 256).")
-COMMAND.flag("integer", "height", None, "Image height in pixels (default: the XML film's, or 256).")
+COMMAND.flag("integer", "width", None, "Image width in pixels (default: the XML film's, or 256).", lower_bound=1)
+COMMAND.flag("integer", "height", None, "Image height in pixels (default: the XML film's, or 256).", lower_bound=1)
 COMMAND.flag("integer", "maxDepth", None, "Longest path (-1: unlimited, Russian roulette ends paths; default: "
              "an XML scene's own max_depth, else -1).")
 COMMAND.flag("string", "assetsDir", None, "Folder of meshes/ and textures/ for the built-in families "

@@ -3,6 +3,7 @@ renderer with half buffers, as `make heldout-data` renders it (--passes=0 --half
 table mode on it with NFOR and the edge relMSE (the shipped KPCN)."""
 
 import csv
+import json
 import os
 
 import numpy as np
@@ -12,6 +13,7 @@ from baselines.nfor import halves_from_layers, nfor
 from conftest import ROOT
 from initialize import SHIPPED_WEIGHTS
 from kpcnlib import exr
+from kpcnlib.files import write_text_atomic
 from renderer import dataset
 from reports import compare
 
@@ -148,5 +150,15 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"
     with pytest.raises(refine.UsageError, match="no family 'hallway'"):
         refine.scene_of("hallway_0000", {"families": [SCENE]})
+    empty = tmp_path / "empty"   # another assets folder: its samples would be of another scene
+    empty.mkdir()
+    with pytest.raises(refine.UsageError, match=r"dataset.json: the dataset was rendered with assets assets-\w+, "
+                                                 r"this refine would use procedural \(--assetsDir\)"):
+        refine.refine(str(tmp_path), "tabletop_0000", 128, assets_dir=str(empty))
+    settings = json.load(open(f"{tmp_path}/dataset.json"))
+    write_text_atomic(f"{tmp_path}/dataset.json", json.dumps(settings | {"renderer": "mitsuba 0.0.1 scalar_rgb"}))
+    with pytest.raises(refine.UsageError, match="rendered with renderer mitsuba 0.0.1 scalar_rgb, this refine would use"):
+        refine.refine(str(tmp_path), "tabletop_0000", 128)
+    assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"   # untouched
     with pytest.raises(refine.UsageError, match="gt/random_0001.exr: no such reference"):
         refine.refine(str(tmp_path), "random_0001", 64)

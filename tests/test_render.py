@@ -541,6 +541,21 @@ def test_assets_come_from_the_repository_and_are_recorded(mi, tmp_path):
         assert exr.read_buffers(out).attributes["kpcn.assets"] == expected
 
 
+@pytest.mark.parametrize("changes, message", [({"passes": 1}, "--passes must be 0"), ({"width": 0}, "--width and --height"),
+                                              ({"height": -2}, "--width and --height")])
+def test_a_dataset_refuses_a_bad_setting_before_writing_its_settings(mi, tmp_path, changes, message):
+    with pytest.raises(render.RenderError, match=message):
+        small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2], **changes)
+    assert not os.path.exists(tmp_path / dataset.SETTINGS_FILE)   # a corrected rerun is not "other settings"
+    small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2])
+
+
+def test_render_refuses_a_zero_size_instead_of_rendering_the_default(mi, tmp_path):
+    with pytest.raises(render.RenderError, match=r"--width and --height must be at least 1 \(got 0x4\)"):
+        render.render_to_file(str(tmp_path / "a.exr"), "cornell", 2, passes=2, seed=0, width=0, height=4)
+    assert not os.path.exists(tmp_path / "a.exr")
+
+
 def test_dataset_refuses_renders_of_other_assets(mi, tmp_path):
     small_dataset(tmp_path, families=["cornell"], variants=1, spp_list=[2])
     empty = tmp_path / "empty"
