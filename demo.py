@@ -34,9 +34,9 @@ from reports import compare  # noqa: E402
 COMMAND = Command("python demo.py", __doc__)
 COMMAND.flag("string", "scene", "gallery", "Built-in scene family or Mitsuba XML file.")
 COMMAND.flag("integer", "variant", 2, "Variant of the family.")
-COMMAND.flag("integer", "spp", 16, "Samples per pixel of the noisy render.")
-COMMAND.flag("integer", "referenceSpp", 1024, "Samples per pixel of the reference.")
-COMMAND.flag("integer", "size", 256, "Image side in pixels.")
+COMMAND.flag("integer", "spp", 16, "Samples per pixel of the noisy render.", lower_bound=1)
+COMMAND.flag("integer", "referenceSpp", 1024, "Samples per pixel of the reference.", lower_bound=1)
+COMMAND.flag("integer", "size", 256, "Image side in pixels.", lower_bound=1)
 COMMAND.flag("string", "weights", SHIPPED_WEIGHTS, "Shipped weights (config beside them).")
 COMMAND.flag("string", "output", "out/demo", "Output folder.")
 
@@ -45,12 +45,12 @@ def run(scene: str, variant: int, spp: int, reference_spp: int, size: int, weigh
     files.make_folder(output)
     seconds = {}
     paths = {name: os.path.join(output, f"{name}.exr") for name in ("noisy", "reference", "kpcn", "oidn")}
-    noisy = render.render_to_file(paths["noisy"], scene, spp, passes=min(4, spp) if spp >= 2 else 2, seed=1,
-                                  width=size, height=size, variant=variant,
-                                  variance_method="passes" if spp >= 2 else "moments")
+    # the renderer's own passes (render.AUTO): up to 4 of as equal sizes as spp allows, one render at 1 spp
+    noisy = render.render_to_file(paths["noisy"], scene, spp, passes=render.AUTO, seed=1,
+                                  width=size, height=size, variant=variant)
     seconds["render noisy"] = noisy["seconds"]
     print(f"rendered {scene}/{variant} at {spp} spp in {noisy['seconds']:.1f} s", flush=True)
-    reference = render.render_to_file(paths["reference"], scene, reference_spp, passes=4, seed=2,
+    reference = render.render_to_file(paths["reference"], scene, reference_spp, passes=render.AUTO, seed=2,
                                       width=size, height=size, variant=variant)
     seconds["render reference"] = reference["seconds"]
     print(f"rendered the reference at {reference_spp} spp in {reference['seconds']:.1f} s", flush=True)

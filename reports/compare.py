@@ -501,7 +501,7 @@ def error_against_time(scene_name: str, variant: int, max_spp: int, weights: str
     datasets' exposure rule (kpcnlib.exposure.exposure_for of the reference), else exposure 1."""
     model, config = denoiser.load_model(weights, "auto")
     scene, camera, label = scenes.load(scene_name, variant=variant)
-    reference = render.render_layers(scene, camera, width, height, reference_spp, 4,
+    reference = render.render_layers(scene, camera, width, height, reference_spp, render.AUTO,
                                      render.stream_seed(label, "reference", seed))["default"]
     # the exposure rule of the datasets (renderer/dataset.py): exact scaling by a power of two
     exposure = exposure_for(reference) if auto_exposure else 1.0
@@ -580,9 +580,9 @@ def _timing_plot(path: str, rows: list[dict], label: str, cpu: str = "") -> None
 COMMAND = Command("python -m reports.compare", __doc__)
 COMMAND.flag("enum", "mode", "table", ["table", "timing", "exposure"], "table: metrics per test file; timing: "
              "error against time; exposure: the frames at other brightnesses (issue 26's sweep).")
-COMMAND.flag("string", "inputDir", "data/test/input", "table: noisy buffer files.")
-COMMAND.flag("string", "gtDir", "data/test/gt", "table: reference buffer files.")
-COMMAND.flag("list", "spp", ["16"], "table: the sample counts of the files to compare (4,16,64).")
+COMMAND.flag("string", "inputDir", "data/test/input", "table, exposure: noisy buffer files.")
+COMMAND.flag("string", "gtDir", "data/test/gt", "table, exposure: reference buffer files.")
+COMMAND.flag("list", "spp", ["16"], "table, exposure: the sample counts of the files to compare (4,16,64).")
 COMMAND.flag("integer", "imageSpp", 0, "table: the sample count of the per-scene images (0: the first of --spp).")
 COMMAND.flag("string", "dpcnWeights", "auto", "table: DPCN weights as a fourth method ('auto': "
              "weights/dpcn.weights.h5 when it exists, '' for none).")
@@ -592,9 +592,10 @@ COMMAND.flag("list", "methods", ["all"], "table: the methods, of " + ",".join(ME
 COMMAND.flag("list", "stops", [str(s) for s in EXPOSURE_STOPS], "exposure: the stops of the sweep (radiance x 2^stop).")
 COMMAND.flag("string", "scene", "gallery", "timing: scene family or XML file.")
 COMMAND.flag("integer", "variant", 0, "timing: variant of the family.")
-COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).")
-COMMAND.flag("integer", "size", 256, "timing: image side.")
-COMMAND.flag("integer", "referenceSpp", 4096, "timing: reference spp (docs/convergence.json: gallery 4096).")
+COMMAND.flag("integer", "maxSpp", 64, "timing: the largest spp (a power of two).", lower_bound=1)
+COMMAND.flag("integer", "size", 256, "timing: image side.", lower_bound=1)
+COMMAND.flag("integer", "referenceSpp", 4096, "timing: reference spp (docs/convergence.json: gallery 4096).",
+             lower_bound=1)
 COMMAND.flag("boolean", "coldCommandLine", True, "timing: also time one image from the command line (a new "
              "process: start, imports, model load, tracing).")
 COMMAND.flag("enum", "exposure", "auto", ["auto", "none"], "timing: the datasets' exposure rule, or exposure 1.")
@@ -612,6 +613,8 @@ def main(command: Command, arguments: list[str]) -> int:
             spp = [int(v) for v in f.spp]
         except ValueError:
             raise UsageError(f"--spp={','.join(f.spp)}: sample counts, e.g. 4,16,64") from None
+        if f.imageSpp and f.imageSpp not in spp:   # else no frame would match and no image be written
+            raise UsageError(f"--imageSpp={f.imageSpp} is not one of --spp={','.join(f.spp)}")
         methods = None if f.methods == ["all"] else f.methods
         if methods is not None and (set(methods) - set(METHODS) or ("DPCN" in methods and not dpcn)):
             raise UsageError(f"--methods={','.join(f.methods)}: 'all' or some of {','.join(METHODS)} "
@@ -627,6 +630,8 @@ def main(command: Command, arguments: list[str]) -> int:
         exposure_robustness(f.inputDir, f.gtDir, spp, f.weights, f.output, stops)
         print(open(os.path.join(f.output, "exposure.md")).read())
     else:
+        if f.maxSpp & (f.maxSpp - 1):   # before the model loads and the reference renders
+            raise UsageError(f"--maxSpp={f.maxSpp} must be a power of two (the sample counts are 1, 2, 4, ..., maxSpp)")
         rows = error_against_time(f.scene, f.variant, f.maxSpp, f.weights, f.output, f.size, f.size, f.referenceSpp,
                                   cold=f.coldCommandLine, auto_exposure=f.exposure == "auto")
         print(json.dumps(rows, indent=1))

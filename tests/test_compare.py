@@ -179,3 +179,16 @@ def test_the_table_summarises_the_frames_with_converged_references_apart(tmp_pat
     converged = text.split("**On the 2 frames whose references are converged**")[1]
     row = next(line for line in converged.splitlines() if line.startswith("| 4 |"))
     assert [c.strip() for c in row.strip("|").split("|")] == ["4", "1.00000", "0.04000", "0.04000", "1.00"]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--mode=timing", "--maxSpp=48"], "--maxSpp=48 must be a power of two"),
+    (["--mode=timing", "--maxSpp=0"], "--maxSpp"),    # absl's bound: one line too
+    (["--mode=table", "--spp=4,16", "--imageSpp=8"], "--imageSpp=8 is not one of --spp=4,16"),
+])
+def test_bad_compare_flags_are_one_line_before_anything_runs(tmp_path, capsys, flags, message):
+    argv = ["compare", *flags, f"--inputDir={tmp_path}/none", f"--gtDir={tmp_path}/none", f"--output={tmp_path}/out"]
+    assert compare.COMMAND.run(compare.main, argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not os.path.exists(tmp_path / "out")
