@@ -620,6 +620,9 @@ def _evaluate_command(command) -> int:
     if not command.input:
         raise initialize.UsageError("--mode=evaluate needs --input=NOISY.exr (or a folder, or a glob)")
     weights = command.weights or initialize.SHIPPED_WEIGHTS
+    if os.path.isdir(weights) and command.evaluation == "rows":   # before the model loads
+        raise initialize.UsageError(f"--evaluation=rows: --weights={weights} is an exported model, which "
+                                    "evaluates by tiles only (--evaluation=tiles or auto)")
     options = EvaluationOptions(tile_size=command.tileSize, max_memory_mb=command.maxMemoryMB or None,
                                 precision=command.precision,
                                 converged_passthrough=command.convergedPassthrough, exposure=command.exposure,

@@ -158,8 +158,26 @@ def quiet_start(argv: list[str]) -> None:
     TensorFlow loaded with its start-up lines hidden, unless --verbose is among the arguments; a
     Ctrl-C meanwhile is one line (interrupted_in_one_line)."""
     interrupted_in_one_line(f"python {os.path.basename(argv[0])}")
-    if "--verbose" not in argv and "--verbose=true" not in argv:
+    if not verbose_requested(argv):
         load_tensorflow_quietly()
+
+
+def verbose_requested(argv: list[str]) -> bool:
+    """Whether argv turns --verbose on, read before the flags are parsed as absl reads a boolean:
+    --verbose, --verbose=true/t/1 (any case), -verbose; --noverbose and --verbose=false/f/0 turn it
+    off; the last one counts."""
+    verbose = False
+    for arg in argv[1:]:
+        if arg == "--":
+            break
+        name, has_value, value = arg.lstrip("-").partition("=")
+        if not arg.startswith("-"):
+            continue
+        if name == "verbose":
+            verbose = not has_value or value.lower() in ("true", "t", "1")
+        elif name == "noverbose" and not has_value:
+            verbose = False
+    return verbose
 
 
 def load_tensorflow_quietly() -> None:
@@ -255,9 +273,11 @@ RETIRED_KEYS = {"saveImages": "never read", "debugDir": "never read"}
 # --- Data (release names) ----------------------------------------------------------------------
 _define("string", "inputDir", "data/train/input", "Folder of noisy buffer files (EXR).")
 _define("string", "gtDir", "data/train/gt", "Folder of reference buffer files, same names as inputDir.")
-_define("string", "outputDir", "data/tfrecords", "Folder the TFRecord patches are written to.")
+_define("string", "outputDir", "data/tfrecords", "Folder of the TFRecord patches: --mode=data writes them, "
+        "--mode=train reads them.")
 _define("string", "dataName", "TrainData", "Base name of the TFRecord files.")
-_define("integer", "numPatchSamples", 400, "Patches sampled per frame.")
+_define("integer", "numPatchSamples", 400, "Patches sampled per frame, at most (a frame gives no more than "
+        "4 H W / patchSize^2, about four patches per pixel: 62 for a 256x256 frame; format §6).")
 _define("boolean", "shuffleFiles", True, "Shuffle the frames before sampling patches.")
 _define("boolean", "discardBlackPatches", True, "Drop patches whose noisy colour is all zero.")
 _define("integer", "patchSize", 65, "Side of a training patch in pixels.")
@@ -359,26 +379,31 @@ _define("string", "reference", None, "Evaluate: the reference buffer file (for m
         "frames a folder, paired by name as --gtDir is.")
 _define("string", "output", None, "Evaluate: the denoised EXR (.png and .json go beside it); for several "
         "frames, or when it is a folder, the folder of <input name>.exr outputs and summary.json "
-        "(default: out/denoised.exr, or out/denoised/ for several frames).")
+        "(default: out/denoised.exr, or out/denoised/ for several frames). Export: the SavedModel folder "
+        "(default: out/kpcn.savedmodel).")
 _define("boolean", "overwrite", False, "Evaluate: replace an existing --output (one frame), or denoise frames "
-        "again even when their outputs exist (a folder); an output never replaces an input.")
+        "again even when their outputs exist (a folder); an output never replaces an input. Export: replace "
+        "an existing SavedModel folder (never a folder of anything else).")
 _define("boolean", "convergedPassthrough", True, "Evaluate: pixels whose colour, diffuse and specular "
         "variances are all zero while the colour is not (a noise-free emitter or background) keep their "
         "noisy value, and tiles of only such pixels are not run (kpcnlib.tiling.converged_pixels); off for a "
-        "file of kpcn.spp 1, whose variance is 0 everywhere. Measured: README.")
+        "file of kpcn.spp 1, whose variance is 0 everywhere, and for kpcn.variance = spatial (one render: "
+        "a variance estimated from the image itself). Measured: README.")
 _define("enum", "exposure", "auto", ["auto", "none"], "Evaluate: auto: the networks see the frame scaled "
         "by the power of two that brings its 90th-percentile luminance to about 0.8 (the rule the "
         "training data was exposed by, kpcnlib.exposure.exposure_for), and the output is scaled back "
         "exactly; none: the frame as it is.")
-_define("string", "weights", None, "Evaluate: a Keras weights file with its <name>.config.json beside it "
-        "(default: the shipped model, weights/kpcn.weights.h5 in the repository).")
+_define("string", "weights", None, "Evaluate, export: a Keras weights file with its <name>.config.json beside "
+        "it (default: the shipped model, weights/kpcn.weights.h5 in the repository); to evaluate, also an "
+        "exported SavedModel folder (--mode=export), whose precision is fixed (--precision is not used).")
 _define("integer", "tileSize", 256, "Output pixels per tile side in whole-image evaluation: with the width, "
         "what evaluation's memory depends on (the frame's height does not).")
 _define("enum", "evaluation", "auto", ["auto", "rows", "tiles"], "Evaluate: rows: each network streams down "
         "the frame a strip of rows at a time at its full width, every convolution computed once "
         "(kpcnlib.streaming); tiles: tiles of --tileSize, each computed with its margin of the receptive "
         "radius (28 px) that its neighbours compute too; auto: rows for a frame larger than one tile "
-        "(tiles for an exported model). The same output either way (tested); rows is faster (README).")
+        "(an exported model, --weights=FOLDER, evaluates by tiles only). The same output either way (tested); "
+        "rows is faster (README).")
 _define("integer", "maxMemoryMB", 0, "Evaluate: the largest tile (at most --tileSize) whose evaluation is "
         "estimated to fit in this many MB for the whole process (kpcnlib.tiling.tile_for_memory); 0: --tileSize.",
         lower_bound=0)

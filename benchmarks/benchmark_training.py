@@ -57,7 +57,8 @@ COMMAND.flag("integer", "steps", 40, "Measured steps per phase (after 5 warm-up 
 COMMAND.flag("enum", "precision", "auto", ["auto", "float32", "mixed_bfloat16"],
              "Keras dtype policy (auto: what this CPU runs fast, initialize.resolve_precision).")
 COMMAND.flag("integer", "evalSize", 1024, "Side of the evaluated image.", lower_bound=1)
-COMMAND.flag("list", "evalTiles", ["256", "512"], "Tile sizes of the evaluation figures (one process each).")
+COMMAND.flag("list", "evalTiles", ["256", "512"], "Tile sizes of the evaluation figures (one process each); "
+             "none: no evaluation figure.")
 COMMAND.flag("integer", "evalTile", 256, "Internal: the tile size of an --evalOnly run.", lower_bound=1)
 COMMAND.flag("boolean", "evalOnly", False, "Internal: only the evaluation figure, in this process.")
 

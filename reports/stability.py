@@ -5,7 +5,7 @@
 Every case builds the layers of a noisy buffer file that real renders produce now and then
 (fireflies, black or constant images, NaN/Inf from broken shaders, degenerate sizes, the release's
 file layouts, half floats) and runs it through the features (make_network_inputs), KPCN and DPCN
-(whole-image evaluation, tiny random networks unless --weights is given), in float32 and bfloat16,
+(whole-image evaluation: tiny random networks, and with --weights a trained model too), in float32 and bfloat16,
 and a float32 KPCN that sees its input in signed log (--networkInputs=log-radiance).
 The report prints, per case: input range, output range, NaN/Inf count of the output, warnings and
 seconds. What each case must give is in EXPECTED: finite output, or the named error.
@@ -33,7 +33,7 @@ import numpy as np
 import OpenEXR
 
 import denoiser
-from initialize import Command, Config
+from initialize import Command, Config, UsageError
 from kpcnlib import exr, tiling
 import model as kpcn
 import utilities
@@ -240,7 +240,10 @@ def run_case(name: str, models: dict, folder: str | None = None) -> dict:
     return row
 
 
-def tiny_models(precisions=("float32", "mixed_bfloat16"), seed: int = 0) -> dict:
+TINY_PRECISIONS = ("float32", "mixed_bfloat16")
+
+
+def tiny_models(precisions=TINY_PRECISIONS, seed: int = 0) -> dict:
     """Random tiny KPCN and DPCN networks, weights spread so that outputs vary (not trained); and a
     float32 KPCN that sees its input in signed log (--networkInputs=log-radiance, the recipe's)."""
     models = {}
@@ -281,11 +284,15 @@ def report(models: dict | None = None) -> list[dict]:
 
 
 COMMAND = Command("python -m reports.stability", __doc__)
-COMMAND.flag("list", "precisions", ["float32", "mixed_bfloat16"], "Precisions of the tiny models.")
+COMMAND.flag("list", "precisions", list(TINY_PRECISIONS), "Precisions of the tiny models, some of "
+             + ",".join(TINY_PRECISIONS) + ".")
 COMMAND.flag("string", "weights", None, "Also run a trained model (weights with its config beside).")
 
 
 def main(command: Command, arguments: list[str]) -> int:
+    unknown = [p for p in command.precisions if p not in TINY_PRECISIONS]
+    if unknown or not command.precisions:
+        raise UsageError(f"--precisions={','.join(command.precisions)}: some of {','.join(TINY_PRECISIONS)}")
     models = tiny_models(tuple(command.precisions))
     if command.weights:
         models["trained"] = denoiser.load_model(command.weights)

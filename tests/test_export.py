@@ -272,3 +272,16 @@ def test_the_export_command_refuses_an_existing_output_without_overwrite(tiny, t
     assert denoiser.DENOISER.run(denoiser.main, argv) == 2
     assert f"--output={path} exists; --overwrite replaces it" in capsys.readouterr().err
     assert os.path.getmtime(os.path.join(path, "saved_model.pb")) == stamp
+
+
+def test_rows_evaluation_of_an_exported_model_is_one_line(tiny, tmp_path, capsys):
+    import denoiser
+
+    path = tiny[3]
+    write_buffers(str(tmp_path / "noisy.exr"), frame())
+    argv = ["denoiser.py", f"--input={tmp_path}/noisy.exr", f"--output={tmp_path}/out.exr", f"--weights={path}",
+            "--evaluation=rows"]
+    assert denoiser.DENOISER.run(denoiser.main, argv) == 2
+    assert capsys.readouterr().err == (f"python denoiser.py: --evaluation=rows: --weights={path} is an exported model, "
+                                       "which evaluates by tiles only (--evaluation=tiles or auto)\n")
+    assert denoiser.DENOISER.run(denoiser.main, argv[:-1] + ["--evaluation=tiles"]) == 0

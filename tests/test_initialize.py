@@ -193,11 +193,14 @@ def test_quiet_start_loads_tensorflow_quietly_unless_verbose(monkeypatch, capfd)
     loads = []
     monkeypatch.setattr(sys, "excepthook", sys.excepthook)   # quiet_start installs its Ctrl-C hook: undone after
     monkeypatch.setattr(initialize, "load_tensorflow_quietly", lambda: loads.append(True))
-    initialize.quiet_start(["denoiser.py", "--verbose"])
-    initialize.quiet_start(["denoiser.py", "--verbose=true"])
+    for on in (["--verbose"], ["--verbose=true"], ["--verbose=True"], ["--verbose=1"], ["-verbose"],
+               ["--noverbose", "--verbose"]):
+        initialize.quiet_start(["denoiser.py", *on])
     assert loads == []
-    initialize.quiet_start(["denoiser.py", "--mode=train"])
-    assert loads == [True]
+    for off in ([], ["--mode=train"], ["--verbose=false"], ["--verbose", "--noverbose"], ["--verbose=0"],
+                ["--", "--verbose"], ["--verboseness"]):
+        initialize.quiet_start(["denoiser.py", *off])
+    assert loads == [True] * 7
     monkeypatch.undo()
     initialize.load_tensorflow_quietly()
     os.write(2, b"stderr is back\n")

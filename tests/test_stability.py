@@ -92,3 +92,10 @@ def test_report_command_prints_every_case():
     for case in ALL_CASES:
         assert case in result.stdout
     assert "every output finite" in result.stdout
+
+
+def test_an_unknown_precision_is_one_line_before_any_model_is_built(capsys):
+    argv = ["stability", "--precisions=float32,bf16"]
+    assert stability.COMMAND.run(stability.main, argv) == 2
+    assert capsys.readouterr().err == ("python -m reports.stability: --precisions=float32,bf16: some of "
+                                       "float32,mixed_bfloat16\n")
