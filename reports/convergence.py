@@ -27,7 +27,7 @@ import sys
 import numpy as np
 
 import metrics
-from initialize import Command
+from initialize import Command, UsageError
 from kpcnlib.exposure import exposure_for
 from kpcnlib.files import write_text_atomic
 from renderer import render, scenes
@@ -77,9 +77,22 @@ def measure(family: str, variant: int, size: int, spp_list: list[int]) -> dict[i
 
 
 def main(command: Command, arguments: list[str]) -> int:
+    try:   # every flag checked before the first render
+        spp_list = sorted(int(s) for s in command.spp)
+    except ValueError:
+        raise UsageError(f"--spp={','.join(command.spp)}: sample counts, e.g. 256,1024") from None
+    if not spp_list or spp_list[0] < 1:
+        raise UsageError(f"--spp={','.join(command.spp)}: sample counts of at least 1")
+    if not command.target > 0:
+        raise UsageError(f"--target={command.target}: a relMSE above 0")
+    if command.minSpp > command.maxSpp:
+        raise UsageError(f"--minSpp={command.minSpp} is above --maxSpp={command.maxSpp}")
+    unknown = [f for f in command.families if f not in scenes.FAMILIES and not os.path.isfile(f)]
+    if unknown:
+        raise UsageError(f"--families: unknown {', '.join(unknown)} (a Mitsuba XML file or one of "
+                         f"{', '.join(scenes.FAMILIES)})")
     render.mitsuba()
     families = command.families or list(scenes.FAMILIES)
-    spp_list = sorted(int(s) for s in command.spp)
     results = {"size": command.size, "spp": spp_list, "target": command.target, "families": {}}
     print(f"{'family':12} {'variant':>7} " + " ".join(f"{'err@' + str(n):>11}" for n in spp_list)
           + " " + " ".join(f"{'err*N@' + str(n):>11}" for n in spp_list))

@@ -42,7 +42,7 @@ from scipy import ndimage  # noqa: E402
 import denoiser  # noqa: E402
 import metrics  # noqa: E402
 import utilities  # noqa: E402
-from initialize import SHIPPED_WEIGHTS, Command  # noqa: E402
+from initialize import SHIPPED_WEIGHTS, Command, UsageError  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.exposure import (EXPOSURE_LIMIT, EXPOSURE_PERCENTILE, EXPOSURE_TARGET, expose,  # noqa: E402
                               exposure_for, exposure_from_luminance, luminance)
@@ -157,7 +157,11 @@ COMMAND.flag("string", "output", "docs/exposure_rules", "Folder of rules.csv and
 
 
 def main(command: Command, arguments: list[str]) -> int:
-    measure(command.inputDir, command.gtDir, [int(s) for s in command.spp], command.weights, command.output)
+    try:
+        spp = [int(s) for s in command.spp]
+    except ValueError:
+        raise UsageError(f"--spp={','.join(command.spp)}: sample counts, e.g. 1,2,4,16,64") from None
+    measure(command.inputDir, command.gtDir, spp, command.weights, command.output)
     return 0
 
 

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from reports import convergence
 
@@ -36,3 +37,15 @@ def test_the_command_measures_a_family(tmp_path):
     errors = result["families"]["cornell"]["variants"]["0"]
     assert errors["8"] > errors["32"] > 0   # more samples, less error
     assert result["families"]["cornell"]["referenceSpp"] >= 1024
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--spp=256,many"], "--spp=256,many: sample counts"), (["--spp=0,8"], "sample counts of at least 1"),
+    (["--target=0"], "--target=0.0: a relMSE above 0"), (["--minSpp=4096", "--maxSpp=2048"], "is above --maxSpp"),
+    (["--families=cornel"], "--families: unknown cornel")])
+def test_bad_flags_are_one_line_before_any_render(tmp_path, capsys, flags, message):
+    out = tmp_path / "convergence.json"
+    assert convergence.COMMAND.run(convergence.main, ["x", *flags, f"--output={out}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()

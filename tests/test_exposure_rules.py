@@ -45,3 +45,9 @@ def test_the_training_key_is_the_average_level_of_exposed_references():
     levels = [R.geometric_mean_level(expose({"default": r}, exposure_for(r))["default"] @ np.array(
         (0.2126, 0.7152, 0.0722))) for r in references]
     assert np.isclose(R.training_key(references), np.exp(np.mean(np.log(levels))))
+
+
+def test_a_bad_spp_list_is_one_line(tmp_path, capsys):
+    argv = ["x", "--spp=1,two", f"--inputDir={tmp_path}", f"--gtDir={tmp_path}", f"--output={tmp_path}/out"]
+    assert R.COMMAND.run(R.main, argv) == 2
+    assert capsys.readouterr().err == "python -m reports.exposure_rules: --spp=1,two: sample counts, e.g. 1,2,4,16,64\n"
