@@ -69,7 +69,7 @@ records: $(STAMP) train-data test-data
 		--numPatchSamples=4
 
 # --- The second dataset (issue 16): more families, references converged per family, exposure by
-# the rule of renderer/dataset.py. REFERENCE_SPP comes from docs/convergence.json
+# the rule of renderer/dataset.py. REFERENCE_SPP_2 comes from docs/convergence.json
 # (python -m reports.convergence: a reference's own relMSE <= 5e-4). gallery stays out of training
 # (the held-out family), and the hand-written scenes of renderer/xml_scenes come from no family.
 TRAIN_FAMILIES_2 := cornell,studio,caustics,textured,clutter,finedetail,skyview,glossy,glassware
@@ -94,7 +94,7 @@ val-data-2: $(STAMP) llvm
 	$(PY) -m renderer dataset --outputDir=data/val2 --families=$(TRAIN_FAMILIES_2) --variants=1 --firstVariant=200 \
 		--spp=4,16,64 --referenceSpp=$(REFERENCE_SPP_2) --width=256 --height=256
 
-records-2: $(STAMP) train-data-2 val-data-2 test-data-2
+records-2: $(STAMP) train-data-2 val-data-2
 	$(PY) denoiser.py --mode=data --inputDir=data/train2/input --gtDir=data/train2/gt --outputDir=data/records2
 	$(PY) denoiser.py --mode=data --inputDir=data/val2/input --gtDir=data/val2/gt --outputDir=data/val_records2 \
 		--numPatchSamples=8
@@ -258,7 +258,7 @@ heldout-table: $(STAMP) llvm native heldout-refine
 
 # Issue 26's exposure sweep on the held-out set: each frame at 1, 4, 16 and 64 spp made 2^-4 ... 2^4
 # times brighter, --exposure=none, scored after scaling back; auto as rendered (docs/heldout_exposure/).
-heldout-exposure: $(STAMP) llvm native heldout-data
+heldout-exposure: $(STAMP) llvm native heldout-refine
 	$(PY) -m reports.compare --mode=exposure --inputDir=data/heldout/input --gtDir=data/heldout/gt \
 		--spp=1,4,16,64 --output=docs/heldout_exposure
 
@@ -280,7 +280,8 @@ experiments: $(STAMP) native records
 # The same runner on the random scenes: issue 30's claims at the paper's batch of 5 and 3,000 steps,
 # and issue 28's recipe, its levers at equal wall-clock time (RECIPE_SECONDS of training a run; the steps
 # follow from each configuration's step time, measured once and kept in docs/experiments/recipe/runs/
-# budgets.json). Both run on one set that a session renders itself (EXPERIMENT_SET, data/claims/): a
+# budgets.json). Both run on one set that a session renders itself (data/claims/, EXPERIMENT_DATA; the
+# recipe adds RANDOM_BASE, the claims CLAIMS_BASE, in float32 on every machine): a
 # session may start on a new machine without data/ or runs/ (three times so far), and only what is
 # committed survives, i.e. the complete runs' records in docs/experiments/<claims|recipe>/runs/ (the
 # report reads them and does not train those runs again). The first CLAIMS_TRAIN_VARIANTS random
