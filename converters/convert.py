@@ -137,6 +137,10 @@ def main(command: Command, arguments: list[str]) -> int:
     if not command.output:
         raise UsageError("--output=OUT.exr is required")
     plain = {name: getattr(command, name) for name in ("beauty", "albedo", "normal", "depth")}
+    # the output is written atomically, but over an input it would still replace the user's render
+    inputs = list(arguments) + [sources.parse_image(spec)[0] for spec in plain.values() if spec and spec[0] != ":"]
+    if os.path.exists(command.output) and any(os.path.exists(p) and os.path.samefile(p, command.output) for p in inputs):
+        raise UsageError(f"--output={command.output} is one of the renders it is made from; write it elsewhere")
     if any(plain.values()):
         if arguments or command.flags["from"].present:
             raise UsageError("--beauty (with --albedo and --normal) is one render by itself: give no --from and "

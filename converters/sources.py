@@ -50,6 +50,7 @@ import warnings
 
 import numpy as np
 
+from initialize import UsageError
 from kpcnlib.errors import BufferFileError, NonFiniteInputWarning
 from kpcnlib.exr import read_exr_channels
 
@@ -180,7 +181,7 @@ def parse_aovs(spec: str) -> dict[str, str]:
         name, _, kind = item.partition(":")
         layer = {"albedo": "albedo", "sh_normal": "normal", "geo_normal": "normal", "depth": "depth"}.get(kind)
         if not name or not kind:
-            raise ValueError(f"--aovs: '{item}' is not <name>:<type>")
+            raise UsageError(f"--aovs: '{item}' is not <name>:<type> (e.g. albedo:albedo,nn:sh_normal,dd.y:depth)")
         if layer and layer not in layers:
             layers[layer] = name
     return layers
@@ -233,8 +234,11 @@ def load_channel_map(path: str) -> dict:
     if unknown:
         raise BufferFileError(f"{path}: unknown layers {sorted(unknown)} (a channel map names {', '.join(LAYERS)})")
     for layer, value in mapping.items():
-        groups = value if value and isinstance(value[0], list) else [value]
         size = 1 if layer == "depth" else 3
+        if not isinstance(value, list) or not value:   # an object, a string, a number: before indexing it
+            raise BufferFileError(f"{path}: '{layer}' must be {size} channel name(s) or a list of such lists "
+                                  f"(got {json.dumps(value)[:60]})")
+        groups = value if isinstance(value[0], list) else [value]
         if not all(isinstance(g, list) and len(g) == size and all(isinstance(c, str) for c in g) for g in groups):
             raise BufferFileError(f"{path}: '{layer}' must be {size} channel name(s) or a list of such lists")
     return mapping

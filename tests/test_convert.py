@@ -246,3 +246,24 @@ def test_a_channel_map_reads_any_layout_and_adds_passes(tmp_path):
     (tmp_path / "typo.json").write_text(json.dumps({"diffuze": ["R", "G", "B"]}))
     with pytest.raises(errors.BufferFileError, match=r"typo.json: unknown layers \['diffuze'\]"):
         sources.load_channel_map(str(tmp_path / "typo.json"))
+
+
+@pytest.mark.parametrize("value", [{"R": "alb.R", "G": "alb.G", "B": "alb.B"}, 1, True, "alb.R", []])
+def test_a_channel_map_value_of_another_type_is_one_error_naming_the_file(tmp_path, value):
+    (tmp_path / "map.json").write_text(json.dumps({"albedo": value}))
+    with pytest.raises(errors.BufferFileError, match=r"map.json: 'albedo' must be 3 channel name\(s\) or a list of such"):
+        sources.load_channel_map(str(tmp_path / "map.json"))
+
+
+def test_malformed_aovs_and_an_output_over_an_input_are_usage_errors(tmp_path, capsys):
+    write_exr(tmp_path / "a.exr", {c: np.ones((H, W), np.float32) for c in ("R", "G", "B")})
+    before = (tmp_path / "a.exr").read_bytes()
+    run = lambda *flags: convert.COMMAND.run(convert.main, ["convert", *flags])  # noqa: E731
+    assert run("--from=mitsuba-aov", "--aovs=albedo,nn:sh_normal", f"--output={tmp_path}/o.exr", str(tmp_path / "a.exr")) == 2
+    assert "--aovs: 'albedo' is not <name>:<type>" in capsys.readouterr().err
+    assert run("--from=cycles", f"--output={tmp_path}/a.exr", str(tmp_path / "a.exr")) == 2
+    assert f"--output={tmp_path}/a.exr is one of the renders it is made from" in capsys.readouterr().err
+    assert run(f"--beauty={tmp_path}/a.exr", f"--albedo={tmp_path}/a.exr", f"--normal={tmp_path}/a.exr",
+               f"--output={tmp_path}/./a.exr") == 2
+    assert "is one of the renders it is made from" in capsys.readouterr().err
+    assert (tmp_path / "a.exr").read_bytes() == before
