@@ -650,7 +650,9 @@ def _evaluate_command(command) -> int:
     if command.reference and not os.path.isdir(command.reference):
         raise initialize.UsageError(f"--reference={command.reference}: for several frames, a folder of references")
     inputs = frames.resolve_inputs(command.input)
-    frames.refuse_replacing_inputs([(path, frames.output_for(path, output_dir)) for path in inputs], command.reference)
+    pairs = [(path, frames.output_for(path, output_dir)) for path in inputs]
+    frames.refuse_shared_outputs(pairs)
+    frames.refuse_replacing_inputs(pairs, command.reference)
     summary = evaluate_frames(inputs, output_dir, weights, command.reference,
                               dataclasses.replace(options, progress=True), command.overwrite)
     counts = summary["counts"]

@@ -38,7 +38,7 @@ def made_from(input_path: str, weights_digest: str | None, precision: str, conve
 def resolve_inputs(pattern: str) -> list[str]:
     """The noisy buffer files --input names: one file, every *.exr of a folder, or a glob; sorted."""
     if os.path.isdir(pattern):
-        files = glob.glob(os.path.join(glob.escape(pattern), "*.exr"))
+        files = [f for f in glob.glob(os.path.join(glob.escape(pattern), "*.exr")) if os.path.isfile(f)]
     elif glob.has_magic(pattern):
         files = [f for f in glob.glob(pattern) if os.path.isfile(f)]
     else:
@@ -85,6 +85,19 @@ def refuse_replacing_inputs(pairs: list[tuple[str, str]], reference: str | None 
             clash = next((p for p in protected if _same_file(written, p)), None)
             if clash is not None:
                 raise UsageError(f"--output: {written} would replace the input {clash}; choose another output")
+
+
+def refuse_shared_outputs(pairs: list[tuple[str, str]]) -> None:
+    """UsageError (exit 2, nothing written) when two inputs of the (input, output) pairs would write
+    one output (frames of one name in different folders, a glob like shots/*/beauty.exr): each would
+    replace the one before, and none would count as done on a resume."""
+    seen = {}
+    for path, output in pairs:
+        key = os.path.abspath(output)
+        if key in seen:
+            raise UsageError(f"--input: {seen[key]} and {path} would both be written to {output}; denoise them "
+                             "into different --output folders")
+        seen[key] = path
 
 
 def frame_is_done(output_path: str, made_from: dict) -> bool:

@@ -1172,6 +1172,19 @@ def test_inputs_are_a_file_a_folder_or_a_glob(tmp_path):
         resolve_inputs(f"{tmp_path}/empty")
     assert is_batch(f"{tmp_path}/input", None) and is_batch("a/*.exr", "o.exr")
     assert is_batch(names[0], f"{tmp_path}/out/") and not is_batch(names[0], "o.exr")
+    (tmp_path / "input" / "folder.exr").mkdir()   # a folder named like a frame is not a frame
+    assert resolve_inputs(f"{tmp_path}/input") == names
+
+
+def test_two_frames_of_one_name_in_different_folders_are_refused_before_anything_is_written(tmp_path, capsys):
+    for shot in ("a", "b"):
+        write_frames(tmp_path / shot, count=1)
+    argv = ["denoiser.py", f"--input={tmp_path}/*/input/frame0_4spp.exr", f"--output={tmp_path}/out/"]
+    assert denoiser.DENOISER.run(denoiser.main, argv) == 2
+    assert capsys.readouterr().err == (f"python denoiser.py: --input: {tmp_path}/a/input/frame0_4spp.exr and "
+                                       f"{tmp_path}/b/input/frame0_4spp.exr would both be written to "
+                                       f"{tmp_path}/out/frame0_4spp.exr; denoise them into different --output folders\n")
+    assert not os.path.exists(tmp_path / "out")
 
 
 def test_a_batch_loads_the_model_once_and_resumes(tiny_model, tmp_path, monkeypatch):
