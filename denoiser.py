@@ -208,7 +208,13 @@ class Trainer:
         """Restore the latest checkpoint (None when there is none)."""
         latest = tf.train.latest_checkpoint(self.checkpoint_dir)   # the chief's, for every worker
         if latest:
-            self.checkpoint.restore(latest).assert_existing_objects_matched()
+            try:
+                self.checkpoint.restore(latest).assert_existing_objects_matched()
+            except (tf.errors.OpError, ValueError, AssertionError, IndexError, OSError) as e:   # truncated, missing
+                reason = (getattr(e, "message", None) or str(e)).strip().splitlines()[0]
+                raise TrainingError(f"{latest}: cannot be restored ({reason}); remove its files and its line in "
+                                    f"{os.path.join(self.checkpoint_dir, 'checkpoint')} to resume from the one "
+                                    "before") from e
         return latest
 
     def total_steps(self) -> int:
@@ -389,6 +395,9 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     trainer = Trainer(config, strategy)
     resumed = trainer.restore()
     if not resumed and config.initWeights:
+        if os.path.isdir(config.initWeights):
+            raise TrainingError(f"--initWeights={config.initWeights} is an exported SavedModel, which holds no "
+                                "trainable networks; give the .weights.h5 it was exported from")
         source, weights_config = load_model(config.initWeights)   # checks file, config and architecture
         different = [k for k in ARCHITECTURE_KEYS if getattr(weights_config, k) != getattr(config, k)]
         if different:
@@ -406,9 +415,15 @@ def train(config: Config, progress: bool = True, strategy=None, stop_after_steps
     try:
         summary = trainer.train(dataset, validation, progress=progress, stop_after_steps=stop_after_steps)
     except tf.errors.DataLossError as e:
-        files, _ = utilities.record_files(config.outputDir, config.dataName, config)
-        utilities.check_record_files(files)   # raises RecordsError naming the corrupted file
-        raise RecordsError(f"{config.outputDir}: corrupted TFRecords ({e.message.splitlines()[0]})") from e
+        # raises RecordsError naming the corrupted file, of the training or the validation records
+        utilities.check_record_files(utilities.record_files(config.outputDir, config.dataName, config)[0])
+        folders = config.outputDir
+        if config.validationDir:
+            validation_config = utilities.config_for_records(config.validationDir, config)
+            utilities.check_record_files(utilities.record_files(config.validationDir, validation_config.dataName,
+                                                                validation_config)[0])
+            folders += f" or {config.validationDir}"
+        raise RecordsError(f"{folders}: corrupted TFRecords ({e.message.splitlines()[0]})") from e
     # Export whenever training made progress, so a time-limited run also leaves usable weights;
     # training.json says whether the schedule is complete.
     summary["complete"] = summary["steps"] >= trainer.total_steps()
@@ -460,9 +475,13 @@ def validate_weights(weights: str, validation_dir: str, per_patch: bool = False,
     model, config = load_model(weights)
     if exposures is not None:
         config = config.replace(validationExposures=exposures)
-    dataset, _ = utilities.InputExr(validation_dir, utilities.config_for_records(validation_dir, config),
-                                    training=False)
-    return validate(model, config, dataset, per_patch=per_patch)
+    records_config = utilities.config_for_records(validation_dir, config)
+    dataset, _ = utilities.InputExr(validation_dir, records_config, training=False)
+    try:
+        return validate(model, config, dataset, per_patch=per_patch)
+    except tf.errors.DataLossError as e:   # name the file (tf.data does not)
+        utilities.check_record_files(utilities.record_files(validation_dir, records_config.dataName, records_config)[0])
+        raise RecordsError(f"{validation_dir}: corrupted TFRecords ({e.message.splitlines()[0]})") from e
 
 
 # ================================================================================================

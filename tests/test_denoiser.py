@@ -1,9 +1,11 @@
 """Patches and TFRecords, training (schedule, resume, distribution), whole-image evaluation."""
 
+import glob
 import json
 import os
 import random
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -385,6 +387,45 @@ def test_truncated_and_corrupted_records_name_the_file(records):
         f.truncate(100)
     with pytest.raises(errors.RecordsError, match=os.path.basename(files[1]) + r": 100 bytes, the sidecar says"):
         U.record_files(records.outputDir, records.dataName, records)
+
+
+def corrupt_middle(path):
+    with open(path, "r+b") as f:
+        data = f.read()
+        f.seek(len(data) // 2)
+        f.write(bytes(b ^ 0xFF for b in data[len(data) // 2:len(data) // 2 + 64]))   # same size, bad bytes
+
+
+def test_corrupted_validation_records_are_named_not_the_training_ones(records, tmp_path):
+    shutil.copytree(records.outputDir, tmp_path / "val")
+    files, _ = U.record_files(str(tmp_path / "val"), records.dataName, records)
+    corrupt_middle(files[0])
+    config = records.replace(validationDir=str(tmp_path / "val"), validationEvery=2)
+    with pytest.raises(errors.RecordsError, match=f"^{re.escape(files[0])}: corrupted TFRecord file"):
+        denoiser.train(config, progress=False)
+    weights = denoiser.train(records.replace(numIterations=1, fineTuneIterations=0, checkpointDir=str(tmp_path / "w")),
+                             progress=False)["weights"]
+    with pytest.raises(errors.RecordsError, match=f"^{re.escape(files[0])}: corrupted TFRecord file"):
+        denoiser.validate_weights(weights, str(tmp_path / "val"))
+
+
+def test_a_damaged_checkpoint_is_one_error_naming_it(records):
+    denoiser.train(records.replace(numIterations=2, fineTuneIterations=0, checkpointEvery=2), progress=False)
+    folder = os.path.join(records.checkpointDir, denoiser.CHECKPOINTS_NAME)
+    latest = tf.train.latest_checkpoint(folder)
+    data = next(p for p in glob.glob(latest + ".data-*"))
+    with open(data, "r+b") as f:
+        f.truncate(os.path.getsize(data) // 2)
+    with pytest.raises(errors.TrainingError, match=f"^{re.escape(latest)}: cannot be restored .*; remove its files and "
+                                                   f"its line in {re.escape(folder)}/checkpoint"):
+        denoiser.train(records.replace(numIterations=4, fineTuneIterations=0, checkpointEvery=2), progress=False)
+
+
+def test_init_weights_of_an_exported_model_are_refused_in_one_line(records, tmp_path):
+    (tmp_path / "exported.savedmodel").mkdir()
+    with pytest.raises(errors.TrainingError, match="exported.savedmodel is an exported SavedModel, which holds no "
+                                                   "trainable networks; give the .weights.h5"):
+        denoiser.train(records.replace(initWeights=str(tmp_path / "exported.savedmodel")), progress=False)
 
 
 def test_reference_pairing(tmp_path):
