@@ -141,15 +141,30 @@ def job_path(output_dir: str, family: str, variant: int, spp: int | None) -> str
     return os.path.join(output_dir, "input", f"{stem}_{spp}spp.exr")
 
 
+def read_settings(output_dir: str, required: tuple[str, ...] = ()) -> dict:
+    """The settings a dataset folder was rendered with (its dataset.json); RenderError naming the
+    file when it is missing, unreadable, not an object or lacks one of `required`."""
+    path = os.path.join(output_dir, SETTINGS_FILE)
+    try:
+        with open(path) as f:
+            settings = json.load(f)
+    except FileNotFoundError:
+        raise render.RenderError(f"{path}: no such file (not a dataset folder of `python -m renderer dataset`)") from None
+    except (OSError, ValueError) as e:
+        raise render.RenderError(f"{path}: unreadable dataset settings ({e})") from e
+    if not isinstance(settings, dict):
+        raise render.RenderError(f"{path}: unreadable dataset settings (not a JSON object)")
+    missing = [key for key in required if key not in settings]
+    if missing:
+        raise render.RenderError(f"{path}: dataset settings without {', '.join(missing)}")
+    return settings
+
+
 def check_settings(output_dir: str, settings: dict) -> None:
     """Write the dataset's settings, or refuse to add to a dataset made with other settings."""
     path = os.path.join(output_dir, SETTINGS_FILE)
     if os.path.exists(path):
-        try:
-            with open(path) as f:
-                existing = json.load(f)
-        except (OSError, ValueError) as e:
-            raise render.RenderError(f"{path}: unreadable dataset settings ({e})") from e
+        existing = read_settings(output_dir)
         keys = ("width", "height", "referenceSpp", "passes", "renderer", "assets", "exposure", "sceneSeed",
                 "gapRooms")
         # what a dataset made before a key existed was made with: left as rendered (before the exposure

@@ -19,7 +19,6 @@ already has the target's samples is skipped, so the command resumes.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -81,8 +80,7 @@ def refine(output_dir: str, name: str, target: int, assets_dir: str | None = Non
     path = os.path.join(output_dir, "gt", f"{name}.exr")
     if not os.path.isfile(path):
         raise UsageError(f"{path}: no such reference")
-    with open(os.path.join(output_dir, dataset.SETTINGS_FILE)) as f:
-        settings = json.load(f)
+    settings = dataset.read_settings(output_dir, ("width", "height", "passes", "families"))
     old = exr.read_buffers(path)
     n = int(old.attributes.get("kpcn.spp", 0))
     if n < 1:

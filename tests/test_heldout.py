@@ -160,5 +160,13 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     with pytest.raises(refine.UsageError, match="rendered with renderer mitsuba 0.0.1 scalar_rgb, this refine would use"):
         refine.refine(str(tmp_path), "tabletop_0000", 128)
     assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"   # untouched
+    for text, message in (("[1, 2]", "not a JSON object"), ("{", "unreadable dataset settings"),
+                          (json.dumps({"width": 16}), "dataset settings without height, passes, families")):
+        write_text_atomic(f"{tmp_path}/dataset.json", text)
+        with pytest.raises(render.RenderError, match=f"dataset.json: .*{message}"):
+            refine.refine(str(tmp_path), "tabletop_0000", 128)
+    os.remove(f"{tmp_path}/dataset.json")
+    with pytest.raises(render.RenderError, match="dataset.json: no such file"):
+        refine.refine(str(tmp_path), "tabletop_0000", 128)
     with pytest.raises(refine.UsageError, match="gt/random_0001.exr: no such reference"):
         refine.refine(str(tmp_path), "random_0001", 64)
