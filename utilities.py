@@ -21,7 +21,7 @@ import tensorflow as tf
 from tqdm import tqdm
 
 import metrics
-from kpcnlib.errors import BufferFileError, RecordsError
+from kpcnlib.errors import BufferFileError, OutputError, RecordsError
 from kpcnlib.exr import REQUIRED_NOISY_LAYERS, REQUIRED_REFERENCE_LAYERS, check_same_size, read_buffers
 from kpcnlib.files import atomic_output, make_folder, write_text_atomic
 from kpcnlib.numeric import FLOAT32_MAX, concatenate_float32, finite, to_float32
@@ -589,7 +589,11 @@ def _sole_writer(records_dir: str, data_name: str, wait: bool):
     """Hold an exclusive lock on a record folder while writing it: two writers would each resume
     from the same sidecar and write the same shard names. wait=False refuses at once."""
     path = os.path.join(records_dir, f".{data_name}.lock")
-    with open(path, "a") as lock:
+    try:
+        lock = open(path, "a")
+    except OSError as e:   # a folder the user cannot write: before anything is read or written
+        raise OutputError(f"{path}: cannot write here ({e.strerror or e})") from e
+    with lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError as e:

@@ -19,8 +19,8 @@ import numpy as np
 import OpenEXR
 
 from kpcnlib.errors import BufferFileError, OutputError
-from kpcnlib.exr import (ALL_LAYERS, REQUIRED_NOISY_LAYERS, assemble_layer, check_scanline_chunks, layer_channels,
-                         warn_nonfinite)
+from kpcnlib.exr import (ALL_LAYERS, REQUIRED_NOISY_LAYERS, assemble_layer, check_scanline_chunks, kpcn_attributes,
+                         layer_channels, warn_nonfinite)
 from kpcnlib.files import atomic_output
 
 __all__ = ["BandSource", "interrupts_deferred", "layer_bands", "BufferBands", "ArraySource", "band_writer"]
@@ -96,8 +96,7 @@ class BufferBands:
         sampling = {(c.xSampling, c.ySampling) for c in header["channels"].values()}
         if sampling - {(1, 1)}:
             raise BufferFileError(f"{path}: subsampled channels are not supported")
-        self.attributes = {k: v.decode() if isinstance(v, bytes) else v for k, v in header.items()
-                           if k.startswith("kpcn.")}
+        self.attributes = kpcn_attributes(path, header)
         self.layers = tuple(self._layers)
         self.nonfinite: dict[str, int] = {}
 

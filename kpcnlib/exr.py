@@ -21,7 +21,7 @@ from kpcnlib.files import atomic_output
 
 __all__ = ["COLOUR_LAYERS", "FEATURE_LAYERS", "ALL_LAYERS", "REQUIRED_NOISY_LAYERS", "REQUIRED_REFERENCE_LAYERS",
            "HALF_BUFFER_BASES", "HALF_BUFFER_LAYERS",
-           "BufferFile", "check_is_openexr", "read_exr_channels", "layer_channels", "assemble_layer", "warn_nonfinite", "read_buffers",
+           "BufferFile", "check_is_openexr", "read_exr_channels", "layer_channels", "assemble_layer", "warn_nonfinite", "read_buffers", "kpcn_attributes",
            "check_same_size", "check_scanline_chunks", "write_buffers"]
 
 COLOUR_LAYERS = ("default", "diffuse", "specular", "albedo", "normal")
@@ -94,8 +94,11 @@ OTHER_FORMATS = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"),
 def check_is_openexr(path: str) -> None:
     """BufferFileError naming the file when it does not start as an OpenEXR file does, saying what
     it is when it starts as another image format does (a PNG renamed .exr is not a damaged EXR)."""
-    with open(path, "rb") as f:
-        head = f.read(16)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError as e:   # no permission, a folder, a device error
+        raise BufferFileError(f"{path}: cannot be read ({e.strerror or e})") from e
     if head[:4] == OPENEXR_MAGIC:
         return
     kind = next((name for magic, name in OTHER_FORMATS if head.startswith(magic)), None)
@@ -181,8 +184,22 @@ def read_buffers(path: str, required: tuple[str, ...] = REQUIRED_NOISY_LAYERS,
         if bad.any():
             warn_nonfinite(path, layer, bad)
             nonfinite[layer] = int(bad.sum())
-    attributes = {k: v for k, v in header.items() if k.startswith("kpcn.")}
-    return BufferFile(path=path, layers=layers, attributes=attributes, nonfinite=nonfinite)
+    return BufferFile(path=path, layers=layers, attributes=kpcn_attributes(path, header), nonfinite=nonfinite)
+
+
+def kpcn_attributes(path: str, header: dict) -> dict[str, object]:
+    """The header's kpcn.* attributes (format §1), strings decoded; BufferFileError naming the file
+    when one that is read has another type: kpcn.spp a whole number from 1, kpcn.exposure a
+    positive number (a "16" written as a string would otherwise fail deep in evaluation)."""
+    attributes = {k: v.decode() if isinstance(v, bytes) else v for k, v in header.items() if k.startswith("kpcn.")}
+    spp = attributes.get("kpcn.spp")
+    if spp is not None and (isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1):
+        raise BufferFileError(f"{path}: header attribute kpcn.spp must be a whole number from 1 (got {spp!r})")
+    exposure = attributes.get("kpcn.exposure")
+    if exposure is not None and (isinstance(exposure, bool) or not isinstance(exposure, (int, float, np.number))
+                                 or not np.isfinite(exposure) or exposure <= 0):
+        raise BufferFileError(f"{path}: header attribute kpcn.exposure must be a positive number (got {exposure!r})")
+    return attributes
 
 
 # Lines per chunk of a scanline file, by OpenEXR compression id (NO, RLE, ZIPS, ZIP, PIZ, PXR24,

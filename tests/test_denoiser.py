@@ -373,6 +373,22 @@ def test_a_second_writer_of_a_record_folder_is_refused(records):
     U.GenerateTrainingData(records, progress=False)   # free again: resumes (nothing left to do)
 
 
+def test_an_unwritable_record_folder_is_one_error_naming_the_lock(records):
+    lock = os.path.join(records.outputDir, f".{records.dataName}.lock")
+    os.remove(lock)
+    os.mkdir(lock)   # what cannot be opened for writing, even by root (tests run as root in CI)
+    with pytest.raises(errors.OutputError, match=f"^{re.escape(lock)}: cannot write here \\(Is a directory\\)$"):
+        U.GenerateTrainingData(records, progress=False)
+
+
+def test_an_unreadable_buffer_file_is_one_error_naming_it(tmp_path):
+    from kpcnlib.exr import check_is_openexr
+
+    (tmp_path / "frame.exr").mkdir()
+    with pytest.raises(errors.BufferFileError, match=r"frame.exr: cannot be read \(Is a directory\)$"):
+        check_is_openexr(str(tmp_path / "frame.exr"))
+
+
 def test_truncated_and_corrupted_records_name_the_file(records):
     files, _ = U.record_files(records.outputDir, records.dataName, records)
     with open(files[0], "r+b") as f:

@@ -218,3 +218,21 @@ def test_one_frame_into_an_existing_folder_named_like_a_file(tiny_model, tmp_pat
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert os.path.exists(tmp_path / "results.exr" / "noisy.exr") and "--input" not in result.stderr
+
+
+@pytest.mark.parametrize("attributes, message", [
+    ({"kpcn.spp": "16"}, r"kpcn.spp must be a whole number from 1 \(got '16'\)"),
+    ({"kpcn.spp": 0}, r"kpcn.spp must be a whole number from 1 \(got 0\)"),
+    ({"kpcn.spp": 2.5}, r"kpcn.spp must be a whole number from 1 \(got 2.5\)"),
+    ({"kpcn.exposure": -1.0}, r"kpcn.exposure must be a positive number \(got -1.0\)"),
+    ({"kpcn.exposure": "2"}, r"kpcn.exposure must be a positive number \(got '2'\)")])
+def test_a_header_attribute_of_another_type_is_one_error_naming_the_file(tmp_path, attributes, message):
+    path = str(tmp_path / "frame.exr")
+    exr.write_buffers(path, random_layers(6, 5), attributes)
+    with pytest.raises(BufferFileError, match=f"frame.exr: header attribute {message}$"):
+        exr.read_buffers(path)
+    with pytest.raises(BufferFileError, match=f"frame.exr: header attribute {message}$"):
+        bands.BufferBands(path)
+    exr.write_buffers(path, random_layers(6, 5), {"kpcn.spp": 16, "kpcn.exposure": 0.5, "kpcn.scene": "cornell"})
+    assert exr.read_buffers(path).attributes == bands.BufferBands(path).attributes == {
+        "kpcn.spp": 16, "kpcn.exposure": 0.5, "kpcn.scene": "cornell"}
