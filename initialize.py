@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import os
 import platform
 import sys
@@ -415,6 +416,11 @@ FINAL_LAYER_SIZE_DPCN = 3  # DPCN predicts RGB directly.
 SHIPPED_WEIGHTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights", "kpcn.weights.h5")
 
 
+# What Config.__post_init__ says a field of each annotated type must be
+FIELD_KINDS = {"int": "a whole number", "float": "a number", "bool": "true or false", "str": "a string",
+               "str | None": "a string"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """The resolved values of one run. Field names are the flag names; defaults are the flags'."""
@@ -470,6 +476,14 @@ class Config:
 
     def __post_init__(self):
         problems = []
+        for field in dataclasses.fields(self):   # a loaded config's "numLayers": 9.0 fails here, not deep inside
+            value, kind = getattr(self, field.name), str(field.type)
+            boolean = type(value).__name__ in ("bool", "bool_")   # Python's and NumPy's
+            allowed = {"int": numbers.Integral, "float": numbers.Real, "str": str, "str | None": (str, type(None))}.get(kind)
+            if (not boolean if kind == "bool" else allowed and (boolean or not isinstance(value, allowed))):
+                problems.append(f"--{field.name} must be {FIELD_KINDS[kind]} (got {value!r})")
+        if problems:
+            raise ConfigError("; ".join(problems))
         for name in ("numPatchSamples", "patchSize", "reconPatchSize", "inputChannels",
                      "outputChannels", "numLayers", "numKernels", "kernelSize", "trainBatchSize",
                      "framesPerShard", "shuffleBuffer", "summaryEvery", "checkpointEvery",

@@ -69,6 +69,11 @@ def test_load_names_the_file_of_a_broken_config(tmp_path):
     ({"seed": -1}, r"^--seed must not be negative \(got -1\)$"),
     ({"model": "DPCN", "patchSize": 15}, r"^--patchSize \(15\) must be at least --reconPatchSize \(21\)$"),
     ({"numLayers": 0}, r"^--numLayers must be at least 2 \(got 0\)$"),   # once, not also "at least 1"
+    ({"numLayers": 9.0}, r"^--numLayers must be a whole number \(got 9.0\)$"),   # as a hand-edited config has it
+    ({"seed": True}, r"^--seed must be a whole number \(got True\)$"),
+    ({"discardBlackPatches": 1}, r"^--discardBlackPatches must be true or false \(got 1\)$"),
+    ({"learningRate": "1e-4"}, r"^--learningRate must be a number \(got '1e-4'\)$"),
+    ({"initWeights": 3}, r"^--initWeights must be a string \(got 3\)$"),
 ])
 def test_invalid_values_are_refused_with_the_flag_name(changes, message):
     with pytest.raises(ValueError, match=message):
