@@ -16,6 +16,7 @@ import numpy as np
 
 from initialize import Command, UsageError
 from kpcnlib import exr
+from kpcnlib.errors import BufferFileError
 from kpcnlib.files import atomic_output
 from kpcnlib.numeric import ldr
 
@@ -41,6 +42,10 @@ def layer_image(name: str, array: np.ndarray) -> np.ndarray:
 def contact_sheet(paths: list[str], output: str, layers: list[str] | None = None) -> None:
     """One row per file, one column per layer (SHOWN_LAYERS, or `layers` in their order)."""
     buffers = [exr.read_buffers(p, required=()) for p in paths]
+    for path, buffer in zip(paths, buffers):
+        if not buffer.layers:   # e.g. a Cycles render: its passes are converters.convert's to read
+            raise BufferFileError(f"{path}: none of the buffer file's layers (format §1; for another "
+                                  "renderer's file, python -m converters.convert first)")
     columns = [name for name in (layers or SHOWN_LAYERS) if any(name in b.layers for b in buffers)]
     height, width = buffers[0].shape
     scale = 1.6 / max(height, width) * max(width, height)

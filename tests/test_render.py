@@ -736,3 +736,21 @@ def test_unequal_passes_give_the_variance_of_the_mean(mi):
     # unweighted spread / P is not (it gives 9/8 of it for 2, 2, 1, 1)
     spread = sum(n * (image - mean) ** 2 for n, image in zip([2, 2, 1, 1], images)) / (3 * 6)
     np.testing.assert_allclose(renders[0]["defaultVariance"][..., 0], spread.mean(axis=-1), rtol=1e-4, atol=1e-9)
+
+
+def test_a_contact_sheet_shows_each_file_and_refuses_one_without_buffer_layers(tmp_path, capsys):
+    from PIL import Image
+
+    from helpers import random_layers
+    from renderer import contact_sheet
+
+    for name in ("a", "b"):
+        exr.write_buffers(str(tmp_path / f"{name}.exr"), random_layers(12, 16, seed=len(name)))
+    out = tmp_path / "sheet.png"
+    argv = ["contact-sheet", f"--output={out}", str(tmp_path / "a.exr"), str(tmp_path / "b.exr")]
+    assert contact_sheet.COMMAND.run(contact_sheet.main, argv) == 0
+    assert Image.open(out).size[0] > Image.open(out).size[1] > 0   # two rows, a column per layer
+    from test_convert import write_exr
+    write_exr(tmp_path / "cycles.exr", {f"ViewLayer.Combined.{c}": np.ones((12, 16), np.float32) for c in "RGB"})
+    assert contact_sheet.COMMAND.run(contact_sheet.main, argv[:2] + [str(tmp_path / "cycles.exr")]) == 1
+    assert "cycles.exr: none of the buffer file's layers" in capsys.readouterr().err
