@@ -610,6 +610,8 @@ def main(command, arguments) -> int:
         tf.config.threading.set_intra_op_parallelism_threads(command.threads)
         tf.config.threading.set_inter_op_parallelism_threads(command.threads)
     if command.mode == "data":
+        if not config.inputDir or not config.gtDir:   # training patches need their references
+            raise initialize.UsageError("--mode=data needs --inputDir (noisy buffer files) and --gtDir (their references)")
         sidecar = utilities.GenerateTrainingData(config, framesPerShard=config.framesPerShard)
         counts = sidecar["counts"]
         print(f"{config.outputDir}: {counts['patches']} patches from {counts['frames']} frames in "

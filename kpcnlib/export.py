@@ -90,12 +90,19 @@ def export_saved_model(model: kpcn.Denoiser, config: Config, path: str) -> str:
             # forward only: the hand-written gradients of weighted_average are not saved
             archive.write_out(tmp, options=tf.saved_model.SaveOptions(experimental_custom_gradients=False),
                               verbose=False)
-        except OSError as e:
-            raise OutputError(f"{path}: cannot write the SavedModel ({e})") from e
+        except (OSError, tf.errors.OpError) as e:   # TensorFlow's file errors are OpErrors
+            shutil.rmtree(tmp, ignore_errors=True)
+            reason = (getattr(e, "message", None) or str(e)).strip().splitlines()[0]
+            raise OutputError(f"{path}: cannot write the SavedModel ({reason})") from e
     config.save(os.path.join(tmp, EXPORT_CONFIG))
+    # An exported model (checked above) is replaced by two renames, never deleted first: a kill
+    # leaves the old model or the new one under `path` (the old one at most aside, under .old-export).
+    old = f"{path.rstrip(os.sep)}.old-export"
+    shutil.rmtree(old, ignore_errors=True)
     if os.path.exists(path):
-        shutil.rmtree(path)   # an exported model (checked above): replaced whole
+        os.replace(path, old)
     os.replace(tmp, path)
+    shutil.rmtree(old, ignore_errors=True)
     return path
 
 

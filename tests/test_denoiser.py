@@ -373,6 +373,15 @@ def test_a_second_writer_of_a_record_folder_is_refused(records):
     U.GenerateTrainingData(records, progress=False)   # free again: resumes (nothing left to do)
 
 
+def test_record_writing_without_references_is_one_line(tmp_path, capsys):
+    write_frames(tmp_path, count=1)
+    argv = ["denoiser.py", "--mode=data", f"--inputDir={tmp_path}/input", "--gtDir=", f"--outputDir={tmp_path}/r"]
+    assert denoiser.DENOISER.run(denoiser.main, argv) == 2
+    assert capsys.readouterr().err == ("python denoiser.py: --mode=data needs --inputDir (noisy buffer files) and "
+                                       "--gtDir (their references)\n")
+    assert not os.path.exists(tmp_path / "r")
+
+
 def test_an_unwritable_record_folder_is_one_error_naming_the_lock(records):
     lock = os.path.join(records.outputDir, f".{records.dataName}.lock")
     os.remove(lock)

@@ -261,6 +261,11 @@ def test_an_export_replaces_an_exported_model_but_never_another_folder(tiny, tmp
         export_saved_model(model, config, str(other))
     assert (other / "keep.exr").read_text() == "a user's file"
     assert not os.path.exists(f"{other}.tmp-export")
+    assert not os.path.exists(f"{path}.old-export") and not os.path.exists(f"{path}.tmp-export")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(OutputError, match="a_file/x.savedmodel: cannot write the SavedModel"):
+        export_saved_model(model, config, str(blocker / "x.savedmodel"))   # TensorFlow's error, in one line
 
 
 def test_the_export_command_refuses_an_existing_output_without_overwrite(tiny, tmp_path, capsys):
