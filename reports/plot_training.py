@@ -23,16 +23,21 @@ from kpcnlib.files import atomic_output  # noqa: E402
 
 
 def read_scalars(log_dir: str) -> dict[str, list[tuple[int, float]]]:
-    """tag -> [(step, value)] of every scalar in the event files of log_dir (sorted by step)."""
+    """tag -> [(step, value)] of every scalar in the event files of log_dir (sorted by step). An
+    events file whose last record is cut short (a run still writing it, or killed mid-write) gives
+    the records before it."""
     scalars: dict[str, dict[int, float]] = {}
     files = sorted(os.path.join(log_dir, n) for n in os.listdir(log_dir) if "tfevents" in n)
     for path in files:
-        for event in tf.compat.v1.train.summary_iterator(path):
-            for value in event.summary.value:
-                if value.HasField("tensor") and not value.tensor.string_val:
-                    scalars.setdefault(value.tag, {})[event.step] = float(tf.make_ndarray(value.tensor))
-                elif value.HasField("simple_value"):
-                    scalars.setdefault(value.tag, {})[event.step] = value.simple_value
+        try:
+            for event in tf.compat.v1.train.summary_iterator(path):
+                for value in event.summary.value:
+                    if value.HasField("tensor") and not value.tensor.string_val:
+                        scalars.setdefault(value.tag, {})[event.step] = float(tf.make_ndarray(value.tensor))
+                    elif value.HasField("simple_value"):
+                        scalars.setdefault(value.tag, {})[event.step] = value.simple_value
+        except tf.errors.DataLossError:
+            pass   # the partial record and anything after it: nothing whole is lost
     return {tag: sorted(points.items()) for tag, points in scalars.items()}
 
 

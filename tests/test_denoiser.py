@@ -509,6 +509,21 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     assert config == records
 
 
+def test_an_events_file_cut_short_gives_its_whole_records(tmp_path):
+    from reports import plot_training
+
+    writer = tf.summary.create_file_writer(str(tmp_path))
+    with writer.as_default():
+        for step in range(1, 6):
+            tf.summary.scalar("loss/final", float(step), step=step)
+    writer.close()
+    path = next(str(p) for p in tmp_path.iterdir() if "tfevents" in p.name)
+    assert plot_training.read_scalars(str(tmp_path))["loss/final"] == [(s, float(s)) for s in range(1, 6)]
+    with open(path, "r+b") as f:   # the last record cut in half, as by a kill mid-write
+        f.truncate(os.path.getsize(path) - 20)
+    assert plot_training.read_scalars(str(tmp_path))["loss/final"] == [(s, float(s)) for s in range(1, 5)]
+
+
 @pytest.mark.slow
 def test_killed_training_process_resumes_to_the_same_weights(records):
     """A real SIGKILL in the middle of a run (no chance to save), then the same command again."""
