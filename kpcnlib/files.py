@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 import secrets
 
-from kpcnlib.errors import OutputError
+from kpcnlib.errors import KpcnError, OutputError
 
-__all__ = ["atomic_output", "make_folder", "write_text_atomic", "file_digest"]
+__all__ = ["atomic_output", "make_folder", "write_text_atomic", "read_json", "file_digest"]
 
 
 def _create_temporary(directory: str, prefix: str, suffix: str) -> str:
@@ -70,6 +71,22 @@ def write_text_atomic(path: str, text: str) -> None:
     with atomic_output(path) as tmp:
         with open(tmp, "w") as f:
             f.write(text)
+
+
+def read_json(path: str) -> dict:
+    """The JSON object in `path` (what write_text_atomic wrote); KpcnError naming the file when it
+    cannot be read, is not JSON (a file cut short, a merge conflict in a committed record) or is
+    not an object."""
+    try:
+        with open(path) as f:
+            value = json.load(f)
+    except OSError as e:
+        raise KpcnError(f"{path}: cannot be read ({e.strerror or e})") from e
+    except ValueError as e:   # JSONDecodeError, and UnicodeDecodeError for bytes that are not text
+        raise KpcnError(f"{path}: not JSON ({e})") from e
+    if not isinstance(value, dict):
+        raise KpcnError(f"{path}: not a JSON object")
+    return value
 
 
 def file_digest(path: str) -> str:

@@ -63,7 +63,7 @@ import initialize  # noqa: E402
 from initialize import Command, Config, UsageError, cpu_description, resolve_precision  # noqa: E402
 from kpcnlib import exr, tiling  # noqa: E402
 from kpcnlib.errors import DivergedError, KpcnError  # noqa: E402
-from kpcnlib.files import atomic_output, file_digest, make_folder, write_text_atomic  # noqa: E402
+from kpcnlib.files import atomic_output, file_digest, make_folder, read_json, write_text_atomic  # noqa: E402
 from kpcnlib.validation import geometric_mean_ratio, median_ratio, patch_errors, worse_share  # noqa: E402
 from reports.plot_training import read_scalars  # noqa: E402
 
@@ -381,7 +381,7 @@ BUDGETS = "budgets.json"   # in --output's RECORDS: each configuration's measure
 def kept_budgets(command) -> dict[str, dict]:
     """BUDGETS in --output's RECORDS: {configuration: {"secondsPerStep", "cpu"}}, or {}."""
     path = os.path.join(command.output, RECORDS, BUDGETS)
-    return json.load(open(path)) if os.path.exists(path) else {}
+    return read_json(path) if os.path.exists(path) else {}
 
 
 def keep_budget(configuration_name: str, measured: dict, command) -> None:
@@ -403,7 +403,7 @@ def measured_budget(run: str, command) -> dict | None:
     BUDGETS; None where none has one."""
     first_seed = split_run(run)[0]
     path = os.path.join(run_dir(first_seed, command), "budget.json")
-    measured = json.load(open(path)) if os.path.exists(path) else recorded_file(first_seed, command, "budget.json")
+    measured = read_json(path) if os.path.exists(path) else recorded_file(first_seed, command, "budget.json")
     if measured is None:
         measured = kept_budgets(command).get(first_seed)
     return None if measured is None else with_steps(measured, command)
@@ -969,7 +969,7 @@ def checkpoint_weights(name: str, command, folder: str, wanted=lambda step, writ
     state = tf.train.get_checkpoint_state(checkpoints_dir(name, command))
     if state is None or not os.path.exists(final):
         return []
-    every = json.load(open(os.path.join(run, "config.json")))["flags"]["checkpointEvery"]
+    every = read_json(os.path.join(run, "config.json"))["flags"]["checkpointEvery"]
     regular = [path for path in state.all_model_checkpoint_paths if checkpoint_step(path) % every == 0]
     model, chosen = None, []
     for path in regular[-SMOOTHING:]:
@@ -1007,7 +1007,7 @@ def whole_frame_errors(name: str, command) -> dict | None:
     spps = sorted({int(found.group(1)) for noisy, _ in utilities.list_frames(input_dir, gt_dir)
                    if (found := re.search(r"_(\d+)spp\.exr$", noisy))})
     cache_path = os.path.join(run_dir(name, command), WHOLE_FRAMES)
-    cache = json.load(open(cache_path)) if os.path.exists(cache_path) else {}
+    cache = read_json(cache_path) if os.path.exists(cache_path) else {}
     if cache.get("testDir") != command.testDir:
         cache = {"testDir": command.testDir, "checkpoints": {}}
     def known(step: int, written: float) -> dict | None:   # scored before, and not written again since by a resumed run
@@ -1129,7 +1129,7 @@ def reference_errors(command) -> dict:
     key = {"weights": command.referenceWeights, "sha256": file_digest(command.referenceWeights),
            "validationDir": command.validationDir, "exposures": exposures}
     path = os.path.join(command.output, RECORDS, REFERENCE)
-    kept = json.load(open(path)) if os.path.exists(path) else {}
+    kept = read_json(path) if os.path.exists(path) else {}
     if kept.get("key") == key:
         return kept["errors"]
     errors = as_kept(weights_errors(command.referenceWeights, command.validationDir, exposures))
@@ -1233,7 +1233,7 @@ def is_local(name: str, command) -> bool:
 def recorded_file(name: str, command, filename: str) -> dict | None:
     """One file (RECORD_FILES) of a run's record as it is, of whatever configuration, or None."""
     path = record_path(name, command)
-    return json.load(open(path))["files"].get(filename) if os.path.exists(path) else None
+    return read_json(path)["files"].get(filename) if os.path.exists(path) else None
 
 
 def same_flags(recorded: dict, config: Config, policies: set[str] = frozenset()) -> bool:
@@ -1256,7 +1256,7 @@ def kept_record(name: str, command) -> dict | None:
     path = record_path(name, command)
     if not os.path.exists(path):
         return None
-    record = json.load(open(path))
+    record = read_json(path)
     steps = command.steps
     if command.secondsPerConfig:
         budget = measured_budget(name, command)
@@ -1273,7 +1273,7 @@ def run_json(name: str, command, filename: str) -> dict | None:
     the run's record; None where neither has it."""
     if is_local(name, command):
         path = os.path.join(run_dir(name, command), filename)
-        return json.load(open(path)) if os.path.exists(path) else None
+        return read_json(path) if os.path.exists(path) else None
     record = kept_record(name, command)
     return None if record is None else record["files"].get(filename)
 
@@ -1289,7 +1289,15 @@ def run_hardware(name: str, command) -> list[dict]:
     """The run's hardware.jsonl, one entry per training call (its folder's, or its record's)."""
     if is_local(name, command):
         path = os.path.join(run_dir(name, command), "hardware.jsonl")
-        return [json.loads(line) for line in open(path) if line.strip()] if os.path.exists(path) else []
+        if not os.path.exists(path):
+            return []
+        calls = []
+        for line in open(path):   # appended a call at a time: a kill mid-append leaves a partial last line
+            try:
+                calls.append(json.loads(line))
+            except ValueError:
+                continue
+        return calls
     return (kept_record(name, command) or {}).get("hardware", [])
 
 
@@ -1299,13 +1307,13 @@ def keep_record(name: str, command, background: str | None = None) -> None:
     if not is_local(name, command) or not run_is_complete(name, command):
         return
     folder = run_dir(name, command)
-    record = {"files": {f: json.load(open(os.path.join(folder, f))) for f in RECORD_FILES
+    record = {"files": {f: read_json(os.path.join(folder, f)) for f in RECORD_FILES
                         if os.path.exists(os.path.join(folder, f))},
               "rows": rows_of_run(name, folder), "hardware": run_hardware(name, command)}
     path = record_path(name, command)
     if background is not None:
         record["background"] = {"testDir": command.testDir, "spp": command.backgroundSpp, "text": background}
-    elif os.path.exists(path) and "background" in (earlier := json.load(open(path))):
+    elif os.path.exists(path) and "background" in (earlier := read_json(path)):
         record["background"] = earlier["background"]   # recorded after its training: the report's check kept
     text = json.dumps(record, sort_keys=True) + "\n"
     if not os.path.exists(path) or open(path).read() != text:

@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import json
 import math
+import re
 import os
 
 import numpy as np
@@ -628,3 +629,37 @@ def test_whole_frames_score_the_regular_checkpoints_not_a_time_limited_calls(tmp
     chosen = experiments.checkpoint_weights("base", command, str(tmp_path), wanted=lambda step, written: False)
     assert [step for step, weights, _ in chosen] == [300, 600, 900]
     assert all(weights is None for _, weights, _ in chosen)
+
+
+def test_a_damaged_record_is_one_line_naming_it_and_a_partial_hardware_line_is_skipped(data, capsys):
+    assert run_experiments(data, "--configs=base") == 0
+    hardware = data / "runs" / "base" / "hardware.jsonl"
+    calls = experiments.run_hardware("base", experiments.COMMAND)
+    assert len(calls) >= 1
+    with open(hardware, "a") as f:
+        f.write('{"cpu": "AMD EP')   # a kill mid-append
+    assert experiments.run_hardware("base", experiments.COMMAND) == calls
+    record = data / "report" / experiments.RECORDS / "base.json"
+    record.write_text("<<<<<<< HEAD\n" + record.read_text())   # a merge conflict in the committed record
+    os.rename(data / "runs", data / "lost")   # a new machine: the report reads the records
+    capsys.readouterr()
+    assert run_experiments(data, "--configs=base", "--reportOnly") == 1
+    err = capsys.readouterr().err
+    assert f"{record}: not JSON (" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_read_json_names_the_file_of_what_is_not_a_json_object(tmp_path):
+    from kpcnlib.errors import KpcnError
+    from kpcnlib.files import read_json
+
+    for text, message in (('{"a": 1}', None), ("[1]", "not a JSON object"), ('{"a":', "not JSON"),
+                          (b"\xff\xfe", "not JSON")):
+        path = tmp_path / "x.json"
+        path.write_bytes(text if isinstance(text, bytes) else text.encode())
+        if message is None:
+            assert read_json(str(path)) == {"a": 1}
+        else:
+            with pytest.raises(KpcnError, match=f"^{re.escape(str(path))}: {message}"):
+                read_json(str(path))
+    with pytest.raises(KpcnError, match="missing.json: cannot be read"):
+        read_json(str(tmp_path / "missing.json"))
