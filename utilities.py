@@ -544,14 +544,22 @@ def load_sidecar(records_dir: str, data_name: str, config, keys=RECORD_CONFIG_KE
             sidecar = json.load(f)
     except FileNotFoundError as e:
         raise RecordsError(f"{path}: no TFRecord sidecar (make the records with --mode=data first)") from e
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError) as e:   # JSONDecodeError, and UnicodeDecodeError for bytes that are not text
         raise RecordsError(f"{path}: unreadable TFRecord sidecar ({e})") from e
+    if not isinstance(sidecar, dict):
+        raise RecordsError(f"{path}: unreadable TFRecord sidecar (not a JSON object)")
     if sidecar.get("format") in RETIRED_RECORDS_FORMATS:
         raise RecordsError(f"{path}: records of format {sidecar['format']}: "
                            f"{RETIRED_RECORDS_FORMATS[sidecar['format']]}; make them again with --mode=data "
                            f"(format {RECORDS_FORMAT}, docs/format.md §7)")
     if sidecar.get("format") != RECORDS_FORMAT:
         raise RecordsError(f"{path}: format {sidecar.get('format')!r}, expected {RECORDS_FORMAT!r}")
+    broken = [key for key, kind in (("config", dict), ("shards", list))
+              if not isinstance(sidecar.get(key), kind)]
+    if broken or not all(isinstance(s, dict) and isinstance(s.get("file"), str) and isinstance(s.get("bytes"), int)
+                         for s in sidecar["shards"]):
+        raise RecordsError(f"{path}: a damaged TFRecord sidecar ({', '.join(broken) or 'shards'} not as written); "
+                           "make the records again with --mode=data")
     made_with = LEGACY_RECORD_CONFIG | sidecar["config"]
     different = {k: (made_with.get(k), getattr(config, k)) for k in keys if made_with.get(k) != getattr(config, k)}
     layout = {k: list(v) for k, v in INPUT_CHANNEL_LAYOUT.items()}

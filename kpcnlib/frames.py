@@ -107,9 +107,10 @@ def frame_is_done(output_path: str, made_from: dict) -> bool:
         return False
     try:
         with open(base + ".json") as f:
-            return json.load(f).get("madeFrom") == made_from
+            written = json.load(f)
     except (OSError, ValueError):
         return False   # unreadable: denoise again (the new JSON replaces it atomically)
+    return isinstance(written, dict) and written.get("madeFrom") == made_from
 
 
 def summarise(frames: list[dict], weights: str, precision: str) -> dict:

@@ -51,14 +51,23 @@ class ShipError(KpcnError, ValueError):
     """A run that cannot be shipped (no weights yet, no training record)."""
 
 
-def _load_json(path: str) -> dict:
+def _load_json(path: str, required: tuple[str, ...] = ()) -> dict:
+    """A JSON object with the `required` keys; ShipError naming the file otherwise."""
     try:
         with open(path) as f:
-            return json.load(f)
+            value = json.load(f)
     except FileNotFoundError:
         raise ShipError(f"{path}: missing (has the run stopped once?)") from None
     except json.JSONDecodeError as e:
         raise ShipError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+    except (OSError, ValueError) as e:   # unreadable, or bytes that are not text
+        raise ShipError(f"{path}: cannot be read ({e})") from None
+    if not isinstance(value, dict):
+        raise ShipError(f"{path}: not a JSON object")
+    missing = [key for key in required if key not in value]
+    if missing:
+        raise ShipError(f"{path}: not as written (no {', '.join(missing)})")
+    return value
 
 
 def family_of(scene: str) -> str:
@@ -80,7 +89,7 @@ def record_families(config: Config) -> list[str] | None:
     try:
         with open(path) as f:
             families = json.load(f)["families"]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):   # a missing, damaged or other-shaped file
         return None
     return sorted(os.path.splitext(os.path.basename(f))[0] for f in families)
 
@@ -92,7 +101,7 @@ def training_families(config: Config, weights: str | None = None) -> list[str] |
         try:
             with open(denoiser.weights_stem(weights) + ".training.json") as f:
                 return sorted(json.load(f)["trainingFamilies"])
-        except (OSError, ValueError, KeyError):
+        except (OSError, ValueError, KeyError, TypeError):   # a missing, damaged or other-shaped file
             pass
     return record_families(config)
 
@@ -110,11 +119,11 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
     candidate = os.path.join(run, denoiser.WEIGHTS_NAME)
     if not os.path.exists(candidate):
         raise ShipError(f"{candidate}: no weights yet (a training call writes them when it stops)")
-    summary = _load_json(os.path.join(run, "training.json"))
+    summary = _load_json(os.path.join(run, "training.json"), ("steps", "patches", "seconds"))
     run_config = Config.load(os.path.join(run, "config.json"))
     shipped = os.path.join(weights_dir, f"{name}.weights.h5")
     record_path = os.path.join(weights_dir, f"{name}.training.json")
-    record = _load_json(record_path) if os.path.exists(record_path) else {"runs": []}
+    record = _load_json(record_path, ("runs",)) if os.path.exists(record_path) else {"runs": []}
 
     digest = files.file_digest(candidate)
     for earlier_entry in record["runs"]:

@@ -133,6 +133,16 @@ def test_damaged_records_and_sidecars_name_the_file(records, tmp_path):  # noqa:
     open(sidecar_file, "w").write(text.replace('"patchSize": 13', '"patchSize": 15'))   # other settings
     with pytest.raises(RecordsError, match="other settings"):
         U.InputExr(config.outputDir, config)
+    sidecar = json.loads(text)
+    for damaged, what in (([sidecar], "not a JSON object"), (sidecar | {"config": None}, r"config not as written"),
+                          (sidecar | {"shards": [{"file": 3}]}, r"shards not as written"),
+                          (sidecar | {"shards": "x"}, r"shards not as written")):
+        open(sidecar_file, "w").write(json.dumps(damaged))
+        with pytest.raises(RecordsError, match=f"TrainData.json: .*{what}"):
+            U.InputExr(config.outputDir, config)
+    open(sidecar_file, "wb").write(b"\xff\xfe{")   # bytes that are not text
+    with pytest.raises(RecordsError, match="TrainData.json: unreadable TFRecord sidecar"):
+        U.InputExr(config.outputDir, config)
 
 
 FUZZ_SCRIPT = r"""

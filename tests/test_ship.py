@@ -142,3 +142,19 @@ def test_power_law_trend_recovers_a_power_law_from_the_later_points():
     b, a = plot_training.power_law_trend(points)
     assert b == pytest.approx(-0.4) and a == pytest.approx(3.0)
     assert plot_training.power_law_trend(points[:2]) is None
+
+
+def test_a_damaged_training_record_is_one_error_naming_it(tmp_path):
+    path = tmp_path / "training.json"
+    for text, message in (("[]", "not a JSON object"), ('{"steps": 3}', r"not as written \(no patches, seconds\)"),
+                          ('{"steps":', "not JSON"), ("", "not JSON")):
+        path.write_text(text)
+        with pytest.raises(ship.ShipError, match=f"training.json: {message}"):
+            ship._load_json(str(path), ("steps", "patches", "seconds"))
+    path.write_bytes(b"\xff\xfe")
+    with pytest.raises(ship.ShipError, match="training.json: cannot be read"):
+        ship._load_json(str(path))
+    (tmp_path / "training.training.json").write_text("[1]")   # records of another shape: no families known,
+    (tmp_path / "dataset.json").write_text("[1]")             # not a traceback
+    config = ship.Config.defaults(inputDir=str(tmp_path / "input"))
+    assert ship.training_families(config, str(tmp_path / "training.weights.h5")) is None
