@@ -260,31 +260,38 @@ def check_scanline_chunks(path: str) -> None:
             fail("an attribute whose name or text is not UTF-8")
         except (ValueError, struct.error):
             fail("the header does not end")
-        for required in ("channels", "compression", "dataWindow"):
-            if required not in attributes:
-                fail(f"no '{required}' in the header")
-        compression = attributes["compression"][1][0] if attributes["compression"][1] else -1
-        if compression not in _LINES_PER_CHUNK:
-            fail(f"unknown compression {compression}")
-        x0, y0, x1, y1 = struct.unpack("<iiii", attributes["dataWindow"][1][:16])
-        width, height = x1 - x0 + 1, y1 - y0 + 1
-        if width < 1 or height < 1:
-            fail(f"data window of {width}x{height}")
-        channel_list, bytes_per_pixel, at, names = attributes["channels"][1], 0, 0, []
-        while at < len(channel_list) and channel_list[at:at + 1] != b"\0":
-            end = channel_list.index(b"\0", at)
-            try:
-                names.append(channel_list[at:end].decode("utf-8"))
-            except UnicodeDecodeError:
-                fail("a channel name that is not text")
-            pixel_type = struct.unpack("<i", channel_list[end + 1:end + 5])[0]
-            sampling = struct.unpack("<ii", channel_list[end + 9:end + 17])
-            if pixel_type not in (0, 1, 2):
-                fail("a channel of unknown pixel type")
-            if sampling != (1, 1):
-                fail(f"a channel sampled {sampling} (subsampled channels are not supported)")
-            bytes_per_pixel += 2 if pixel_type == 1 else 4
-            at = end + 17
+        try:   # a damaged attribute value (its bytes are read as the format says they are)
+            for required in ("channels", "compression", "dataWindow"):
+                if required not in attributes:
+                    fail(f"no '{required}' in the header")
+            compression = attributes["compression"][1][0] if attributes["compression"][1] else -1
+            if compression not in _LINES_PER_CHUNK:
+                fail(f"unknown compression {compression}")
+            if len(attributes["dataWindow"][1]) != 16:
+                fail("a data window that is not 4 integers")
+            x0, y0, x1, y1 = struct.unpack("<iiii", attributes["dataWindow"][1])
+            width, height = x1 - x0 + 1, y1 - y0 + 1
+            if width < 1 or height < 1:
+                fail(f"data window of {width}x{height}")
+            channel_list, bytes_per_pixel, at, names = attributes["channels"][1], 0, 0, []
+            while at < len(channel_list) and channel_list[at:at + 1] != b"\0":
+                end = channel_list.index(b"\0", at)
+                try:
+                    names.append(channel_list[at:end].decode("utf-8"))
+                except UnicodeDecodeError:
+                    fail("a channel name that is not text")
+                pixel_type = struct.unpack("<i", channel_list[end + 1:end + 5])[0]
+                sampling = struct.unpack("<ii", channel_list[end + 9:end + 17])
+                if pixel_type not in (0, 1, 2):
+                    fail("a channel of unknown pixel type")
+                if sampling != (1, 1):
+                    fail(f"a channel sampled {sampling} (subsampled channels are not supported)")
+                bytes_per_pixel += 2 if pixel_type == 1 else 4
+                at = end + 17
+        except BufferFileError:
+            raise
+        except (ValueError, struct.error, IndexError):
+            fail("damaged header attributes")
         if names != sorted(set(names), key=lambda n: n.encode()):   # the format keeps them sorted and unique
             fail("the channel list is not sorted or has a name twice")
         lines = _LINES_PER_CHUNK[compression]

@@ -246,3 +246,16 @@ def test_a_header_attribute_of_another_type_is_one_error_naming_the_file(tmp_pat
     exr.write_buffers(path, random_layers(6, 5), {"kpcn.spp": 16, "kpcn.exposure": 0.5, "kpcn.scene": "cornell"})
     assert exr.read_buffers(path).attributes == bands.BufferBands(path).attributes == {
         "kpcn.spp": 16, "kpcn.exposure": 0.5, "kpcn.scene": "cornell"}
+
+
+def test_a_damaged_header_value_is_one_error_naming_the_file(tmp_path):
+    path = str(tmp_path / "frame.exr")
+    exr.write_buffers(path, random_layers(6, 5))
+    data = bytearray(open(path, "rb").read())
+    at = data.index(b"dataWindow\0box2i\0") + len(b"dataWindow\0box2i\0")
+    data[at:at + 4] = (0).to_bytes(4, "little")   # its size 0: the header then ends at its value's zero bytes
+    open(path, "wb").write(bytes(data))
+    with pytest.raises(BufferFileError, match=r"frame.exr: damaged OpenEXR file \(a data window that is not 4 integers\)$"):
+        exr.check_scanline_chunks(path)
+    with pytest.raises(BufferFileError, match="frame.exr: "):
+        bands.BufferBands(path)
