@@ -169,9 +169,12 @@ def ship(run: str, validation_dir: str, name: str = "kpcn", note: str = "", dry_
     record["runs"] = [r for r in record["runs"] if not (r.get("folder") == run and r.get("steps") == entry["steps"])]
     record["runs"].append(entry)
     if better:
-        with atomic_output(shipped, ".tmp.weights.h5") as tmp:
+        # both written complete first, then renamed one after the other: a kill while the weights copy
+        # leaves the old pair, never new weights beside the old config (of another architecture, maybe)
+        with atomic_output(denoiser.config_path_for_weights(shipped), ".tmp.json") as config_tmp, \
+                atomic_output(shipped, ".tmp.weights.h5") as tmp:
             shutil.copyfile(candidate, tmp)
-        run_config.save(denoiser.config_path_for_weights(shipped))
+            run_config.save(config_tmp)
         top = {k: v for k, v in summary.items() if k != "weights"}
         top["weights"] = os.path.relpath(shipped, os.path.dirname(weights_dir))
         top["fromRun"] = run

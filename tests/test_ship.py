@@ -158,3 +158,16 @@ def test_a_damaged_training_record_is_one_error_naming_it(tmp_path):
     (tmp_path / "dataset.json").write_text("[1]")             # not a traceback
     config = ship.Config.defaults(inputDir=str(tmp_path / "input"))
     assert ship.training_families(config, str(tmp_path / "training.weights.h5")) is None
+
+
+def test_a_ship_killed_while_writing_leaves_no_weights_without_their_config(trained_run, tmp_path, monkeypatch):
+    weights_dir = tmp_path / "weights"
+    weights_dir.mkdir()
+
+    def killed(self, path):
+        raise KeyboardInterrupt("killed while the config is written")
+
+    monkeypatch.setattr(ship.Config, "save", killed)
+    with pytest.raises(KeyboardInterrupt):
+        ship.ship(trained_run.checkpointDir, trained_run.outputDir, "tiny", weights_dir=str(weights_dir))
+    assert os.listdir(weights_dir) == []   # neither file, and no temporary one
