@@ -48,7 +48,7 @@ from initialize import Command, UsageError
 from kpcnlib import exr
 # The exposure rule lives beside its inverse in kpcnlib/exposure.py (evaluation applies it too).
 from kpcnlib.exposure import expose, exposure_for
-from kpcnlib.files import make_folder, write_text_atomic
+from kpcnlib.files import make_folder, read_json, write_text_atomic
 from renderer import render, scenes
 
 # Its own flag set: these names (outputDir, width, ...) mean other things in initialize.py.
@@ -145,15 +145,9 @@ def read_settings(output_dir: str, required: tuple[str, ...] = ()) -> dict:
     """The settings a dataset folder was rendered with (its dataset.json); RenderError naming the
     file when it is missing, unreadable, not an object or lacks one of `required`."""
     path = os.path.join(output_dir, SETTINGS_FILE)
-    try:
-        with open(path) as f:
-            settings = json.load(f)
-    except FileNotFoundError:
-        raise render.RenderError(f"{path}: no such file (not a dataset folder of `python -m renderer dataset`)") from None
-    except (OSError, ValueError) as e:
-        raise render.RenderError(f"{path}: unreadable dataset settings ({e})") from e
-    if not isinstance(settings, dict):
-        raise render.RenderError(f"{path}: unreadable dataset settings (not a JSON object)")
+    if not os.path.exists(path):
+        raise render.RenderError(f"{path}: no such file (not a dataset folder of `python -m renderer dataset`)")
+    settings = read_json(path)
     missing = [key for key in required if key not in settings]
     if missing:
         raise render.RenderError(f"{path}: dataset settings without {', '.join(missing)}")

@@ -52,18 +52,10 @@ class ShipError(KpcnError, ValueError):
 
 
 def _load_json(path: str, required: tuple[str, ...] = ()) -> dict:
-    """A JSON object with the `required` keys; ShipError naming the file otherwise."""
-    try:
-        with open(path) as f:
-            value = json.load(f)
-    except FileNotFoundError:
-        raise ShipError(f"{path}: missing (has the run stopped once?)") from None
-    except json.JSONDecodeError as e:
-        raise ShipError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
-    except (OSError, ValueError) as e:   # unreadable, or bytes that are not text
-        raise ShipError(f"{path}: cannot be read ({e})") from None
-    if not isinstance(value, dict):
-        raise ShipError(f"{path}: not a JSON object")
+    """A JSON object with the `required` keys (files.read_json); a KpcnError naming the file otherwise."""
+    if not os.path.exists(path):
+        raise ShipError(f"{path}: missing (has the run stopped once?)")
+    value = files.read_json(path)
     missing = [key for key in required if key not in value]
     if missing:
         raise ShipError(f"{path}: not as written (no {', '.join(missing)})")

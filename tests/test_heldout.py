@@ -13,6 +13,7 @@ from baselines.nfor import halves_from_layers, nfor
 from conftest import ROOT
 from initialize import SHIPPED_WEIGHTS
 from kpcnlib import exr
+from kpcnlib.errors import KpcnError
 from kpcnlib.files import write_text_atomic
 from renderer import dataset
 from reports import compare
@@ -160,10 +161,10 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     with pytest.raises(refine.UsageError, match="rendered with renderer mitsuba 0.0.1 scalar_rgb, this refine would use"):
         refine.refine(str(tmp_path), "tabletop_0000", 128)
     assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"   # untouched
-    for text, message in (("[1, 2]", "not a JSON object"), ("{", "unreadable dataset settings"),
+    for text, message in (("[1, 2]", "not a JSON object"), ("{", "not JSON"),
                           (json.dumps({"width": 16}), "dataset settings without height, passes, families")):
         write_text_atomic(f"{tmp_path}/dataset.json", text)
-        with pytest.raises(render.RenderError, match=f"dataset.json: .*{message}"):
+        with pytest.raises(KpcnError, match=f"dataset.json: .*{message}"):
             refine.refine(str(tmp_path), "tabletop_0000", 128)
     os.remove(f"{tmp_path}/dataset.json")
     with pytest.raises(render.RenderError, match="dataset.json: no such file"):

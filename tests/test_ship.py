@@ -149,10 +149,10 @@ def test_a_damaged_training_record_is_one_error_naming_it(tmp_path):
     for text, message in (("[]", "not a JSON object"), ('{"steps": 3}', r"not as written \(no patches, seconds\)"),
                           ('{"steps":', "not JSON"), ("", "not JSON")):
         path.write_text(text)
-        with pytest.raises(ship.ShipError, match=f"training.json: {message}"):
+        with pytest.raises(ship.KpcnError, match=f"training.json: {message}"):
             ship._load_json(str(path), ("steps", "patches", "seconds"))
-    path.write_bytes(b"\xff\xfe")
-    with pytest.raises(ship.ShipError, match="training.json: cannot be read"):
+    path.write_bytes(b"\xff\xfe")   # bytes that are not text
+    with pytest.raises(ship.KpcnError, match="training.json: not JSON"):
         ship._load_json(str(path))
     (tmp_path / "training.training.json").write_text("[1]")   # records of another shape: no families known,
     (tmp_path / "dataset.json").write_text("[1]")             # not a traceback
