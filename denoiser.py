@@ -242,7 +242,8 @@ class Trainer:
         by the seed; the batches a resumed run has already consumed are skipped.
 
         stop_after_steps: return after this many steps of this call (tests simulate a kill).
-        Returns a summary (steps, patches, seconds, last losses).
+        Returns a summary: steps, patches, seconds, and losses (the last step's diffuse, specular and
+        final losses, then the diffuse and specular gradient norms), among others.
         """
         config = self.config
         start_step, total = int(self.step.numpy()), self.total_steps()
@@ -564,8 +565,9 @@ def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference:
 
     reference: a folder of references, paired with each input as for training data
     (utilities.reference_for). A frame whose outputs were made from the same input, weights,
-    precision and reference is skipped (unless overwrite), so an interrupted batch resumes. A frame
-    that cannot be read is reported and the others go on. Writes output_dir/summary.json after
+    precision, converged passthrough, exposure and reference (frames.made_from) is skipped (unless
+    overwrite), so an interrupted batch resumes. A frame that cannot be read is reported and the
+    others go on. Writes output_dir/summary.json after
     every frame: each frame's status (denoised, skipped, failed), seconds and relMSE, and the
     means over frames with a reference. progress: a bar over the frames (and the options' over
     each frame's tiles). Returns the summary."""
@@ -604,7 +606,8 @@ def evaluate_frames(inputs: list[str], output_dir: str, weights: str, reference:
 # ================================================================================================
 
 def main(command, arguments) -> int:
-    """The three modes of the release's denoiser.py (DENOISER's flags, initialize.py)."""
+    """The modes of DENOISER's flags (initialize.py): the release's data, train and evaluate, and
+    export (not in the release)."""
     config = Config.from_flags(command.flags)
     if command.threads:   # before TensorFlow's runtime starts (the first operation)
         tf.config.threading.set_intra_op_parallelism_threads(command.threads)

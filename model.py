@@ -55,7 +55,8 @@ def compress_network_input(network_input, mode: str):
 
 def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Model:
     """One component network: `numLayers` 5x5 convolutions, stride 1, SAME padding but for the last
-    config.validLayers, which are VALID (format §4): [B, H, W, 27] -> [B, H - 2 t, W - 2 t, C] with
+    config.validLayers, which are VALID (format §4): [B, H, W, config.inputChannels] ->
+    [B, H - 2 t, W - 2 t, config.finalLayerSize] with
     t = config.outputTrim. A VALID convolution computes the central values of the SAME one, and the
     trimmed border holds only outputs that the crop to the kernel's region (reconstruct_component)
     would drop: the outputs kept are those of the all-SAME network, for ~30% fewer operations.
@@ -64,7 +65,7 @@ def FeedForward(config: Config, name: str, initialise: bool = True) -> keras.Mod
     Widths config.layers (27 -> 100 x 8 -> finalLayerSize), ReLU after each but the last,
     Glorot-uniform weights (seeded from config.seed, the network's name and the layer, so a run is
     reproducible) and zero biases; with initialise=False every weight is zero, for a model whose
-    weights are loaded next (drawing 2.4 M random numbers is half of building the two networks).
+    weights are loaded next (drawing 2.9 M random numbers a network is half of building the two).
     The output, [B, H - 2 t, W - 2 t, finalLayerSize], is in the compute dtype (bfloat16 under
     mixed_bfloat16, whose variables stay float32), or float32 with config.logitsPrecision = 'float32'.
     """
@@ -97,15 +98,18 @@ def ApplyKernel(logits: tf.Tensor, colour: tf.Tensor, trim: int = 0) -> tf.Tenso
     logits: [B, H - 2 trim, W - 2 trim, k*k] for an H x W input (trim: config.outputTrim for
     FeedForward's output); colour: [B, H, W, C].
     Returns [B, H-k+1, W-k+1, C] float32. Softmax and weighted sum run in float32.
-    The crop, softmax and weighted_average are fused (weighted_average.softmax_weighted_average),
-    so bfloat16 logits are read once, with no float32 copy or softmax tensor in memory.
+    The crop, softmax and weighted_average are one call (weighted_average.softmax_weighted_average):
+    the native op (CPU, implementation 'auto') fuses them, reading bfloat16 logits once with no
+    float32 copy or softmax tensor in memory; the XLA path builds the float32 softmax
+    [B, H-k+1, W-k+1, k*k].
     """
     return softmax_weighted_average(colour, logits, trim=trim)
 
 
 def reconstruct_component(network_output: tf.Tensor, colour: tf.Tensor, config: Config) -> tf.Tensor:
     """A component's denoised colour in its transformed space, [B, H-k+1, W-k+1, 3] float32:
-    ApplyKernel for KPCN, the cropped network output for DPCN. network_output: FeedForward's
+    ApplyKernel (eq. 2-3) for KPCN, the cropped network output for DPCN (direct prediction,
+    unnumbered in the paper). network_output: FeedForward's
     [B, H - 2 t, W - 2 t, C] (t = config.outputTrim) for the [B, H, W, 3] colour."""
     if config.model == "KPCN":
         return ApplyKernel(network_output, colour, config.outputTrim)
@@ -114,7 +118,8 @@ def reconstruct_component(network_output: tf.Tensor, colour: tf.Tensor, config: 
 
 
 def combine_components(diffuse: tf.Tensor, specular: tf.Tensor, albedo: tf.Tensor) -> tf.Tensor:
-    """Eq. 4: c^ = (albedo + eps) * c^_diffuse + exp(c^_specular) - 1, all [B, h, w, 3] float32.
+    """Eq. 4: c^ = (albedo + eps) * c^_diffuse + exp(min(c^_specular, 88)) - 1, all [B, h, w, 3] float32
+    (the clamp: exp(88) is near float32's largest value, so an extreme log colour stays finite).
 
     The inverses of utilities.demodulate_albedo and utilities.log_transform, applied to tensors.
     """
@@ -128,7 +133,8 @@ def crop_to_output(t: tf.Tensor, config: Config) -> tf.Tensor:
 
 
 def noisy_final(batch: dict, config: Config) -> tf.Tensor:
-    """The noisy image of a batch on the output region (eq. 4 applied to the noisy components)."""
+    """The noisy image of a batch on the output region (eq. 4 applied to the noisy components):
+    diffInput, specInput [B, P, P, 27] -> [B, P-k+1, P-k+1, 3] float32."""
     c = config.outputChannels
     return combine_components(crop_to_output(batch["diffInput"][..., :c], config),
                               crop_to_output(batch["specInput"][..., :c], config),

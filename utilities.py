@@ -69,7 +69,8 @@ def _xp(x):
 
 
 def CalcGrad(image):
-    """Finite differences of an H x W x C image -> H x W x 2C: [Gx (C), Gy (C)].
+    """Finite differences (the gradient channels of eq. 6's input) of an H x W x C image -> H x W x 2C:
+    [Gx (C), Gy (C)].
 
     Gx[:, x] = I[:, x] - I[:, x-1], Gy[y, :] = I[y, :] - I[y-1, :]; first column of Gx and first
     row of Gy are 0 (format §2). NumPy arrays or tensors alike.
@@ -86,7 +87,8 @@ def demodulate_albedo(diffuse, albedo):
 
 
 def ApplyAlbedo(irradiance, albedo):
-    """Inverse of demodulate_albedo (the diffuse term of eq. 4): (albedo + eps) * c~."""
+    """Inverse of demodulate_albedo (the diffuse term of eq. 4): (albedo + eps) * c~, elementwise
+    (H x W x 3 arrays or [B, h, w, 3] tensors)."""
     return irradiance * (albedo + EPSILON)
 
 
@@ -102,14 +104,16 @@ def exp_transform(log_specular):
 
 
 def demodulated_diffuse_variance(diffuse_variance: np.ndarray, albedo: np.ndarray) -> np.ndarray:
-    """Variance of the demodulated diffuse colour (eq. 5): var * mean_c((albedo + eps)^-2). H x W x 1."""
+    """Variance of the demodulated diffuse colour (eq. 5): var * mean_c((albedo + eps)^-2);
+    diffuse_variance H x W x 1, albedo H x W x 3 -> H x W x 1."""
     return diffuse_variance * np.mean((albedo + EPSILON) ** -2.0, axis=-1, keepdims=True)
 
 
 def log_specular_variance(specular_variance: np.ndarray, specular: np.ndarray, mode: str = "paper") -> np.ndarray:
     """Variance of the log specular colour (eq. 5), H x W x 1.
 
-    mode 'paper': var / (mean_c(log(1 + specular)) + 1e-5)^2 (the paper's approximation).
+    specular_variance H x W x 1 (or [..., 1]), specular H x W x 3 -> H x W x 1.
+    mode 'paper': var / (mean_c(log(1 + max(specular, 0))) + 1e-5)^2 (the paper's approximation).
     mode 'delta': var / (1 + mean_c(max(specular, 0)))^2 (first-order exact: d log(1+x)/dx = 1/(1+x)).
     NumPy arrays or tensors alike.
     """
@@ -126,7 +130,8 @@ def log_specular_variance(specular_variance: np.ndarray, specular: np.ndarray, m
 
 def specular_features(specular, specular_variance, mode: str = "paper"):
     """The channels of the specular input that depend on the brightness (eq. 5-6), from its linear
-    colour and variance: (c~ = log(1 + specular), CalcGrad(c~), v~). NumPy (the evaluation, in
+    colour and variance, specular H x W x 3 and specular_variance H x W x 1 -> (c~ = log(1 +
+    max(specular, 0)) H x W x 3, CalcGrad(c~) H x W x 6, v~ H x W x 1). NumPy (the evaluation, in
     float64) or tensors (the training input at another exposure, expose_patch) alike: one formula."""
     colour = log_transform(specular)
     return colour, CalcGrad(colour), log_specular_variance(specular_variance, specular, mode)
@@ -159,7 +164,8 @@ def merge_components(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The layers of a frame without the diffuse/specular split (the ablation --decomposition=none).
 
     The whole colour becomes the specular component (so it goes through the log transform and the
-    specular network) and the diffuse component is zero (its tiles are skipped in evaluation). The
+    specular network) and the diffuse component is zero (KPCN's evaluation skips its tiles; DPCN and
+    the export run its network). The
     inverse is eq. 4 itself: albedo * 0 + exp(log(1 + default)) - 1 = default. The colour variance
     is defaultVariance where the file has it, else diffuseVariance + specularVariance (the
     covariance of the two components is not in the files). Works on noisy and reference layers.
@@ -250,8 +256,9 @@ def ConvertExrToTensor(noisyPath: str, referencePath: str | None = None,
                        decomposition: str = "diffuse-specular") -> dict[str, np.ndarray]:
     """Network inputs (and targets, when a reference is given) of one frame, from buffer files.
 
-    Returns float32 arrays keyed diffInput, specInput [H, W, 27]; finalInput, albedo [H, W, 3];
-    and with a reference also diffGt, specGt, finalGt [H, W, 3].
+    Returns float32 arrays keyed diffInput, specInput [H, W, 27]; finalInput, albedo, specular
+    [H, W, 3]; specularVariance [H, W, 1]; and with a reference also diffGt, specGt, finalGt,
+    specGtLinear [H, W, 3].
     """
     return _read_frame(noisyPath, referencePath, specularVarianceMode, decomposition)[0]
 
@@ -476,6 +483,8 @@ def serialize_patch(patch: dict[str, np.ndarray], frame: int) -> bytes:
 
 
 def patch_feature_description(config) -> dict:
+    """tf.io.parse_single_example's description of a record (format §7): each feature of
+    patch_shapes as raw float32 bytes, frame an int64, position int64 [2] (y, x)."""
     description = {name: tf.io.FixedLenFeature([], tf.string) for name in patch_shapes(config)}
     description["frame"] = tf.io.FixedLenFeature([], tf.int64)
     description["position"] = tf.io.FixedLenFeature([2], tf.int64)
@@ -503,7 +512,9 @@ def expose_patch(patch: dict, factor, specular_variance_mode: str = "paper") -> 
     variance by specular_features (eq. 5-6), the gradient on the window with the row above and the
     column to the left; targets diffGt, finalGt x factor, specGt = log(1 + factor x reference
     specular). Exact for a power of two, up to the float32 rounding of the log, and clamped to
-    float32's range. Tensors; returns the network's data dict (specInput built here)."""
+    float32's range. Tensors: patch_shapes' features (diffInput [P, P, 27], specular [P+1, P+1, 3],
+    specularVariance [P, P, 1], albedo [P, P, 3], targets [c, c, 3]) -> the network's data dict,
+    diffInput and specInput (built here) [P, P, 27], albedo [P, P, 3], diffGt, specGt, finalGt [c, c, 3]."""
     s = tf.cast(factor, tf.float32)
     clip = lambda x: tf.clip_by_value(x, -FLOAT32_MAX, FLOAT32_MAX)  # noqa: E731
     powers = np.zeros(INPUT_CHANNELS, np.float32)   # how each diffInput channel scales with the exposure
@@ -722,7 +733,7 @@ def check_record_files(files: list[str]) -> None:
 def patch_exposure(config, index) -> tf.Tensor:
     """The exposure of the index-th patch of the training stream: 2^k, k an integer drawn uniformly
     from [-config.exposureAugmentation, +config.exposureAugmentation] by a generator seeded with
-    (config.seed, index), so the stream stays a function of the seed (a resumed run sees what an
+    (config.seed + 2, index), so the stream stays a function of the seed (a resumed run sees what an
     uninterrupted one would have)."""
     stops = config.exposureAugmentation
     k = tf.random.stateless_uniform([], seed=tf.stack([tf.cast(config.seed, tf.int64) + 2, tf.cast(index, tf.int64)]),

@@ -206,7 +206,7 @@ def softmax_weighted_average(image: tf.Tensor, logits: tf.Tensor, implementation
 
 
 def weighted_average(image: tf.Tensor, weights: tf.Tensor, implementation: str = "auto") -> tf.Tensor:
-    """Apply per-pixel k x k kernels (format §3).
+    """Apply per-pixel k x k kernels: eq. 3, the weighted average of each pixel's neighbourhood (format §3).
 
     image: [B, H, W, C] float32 or bfloat16. weights: [B, H-k+1, W-k+1, k*k], k odd.
     implementation: 'auto', 'native' or 'xla' (module docstring).
