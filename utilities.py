@@ -161,7 +161,8 @@ DECOMPOSITIONS = ("diffuse-specular", "none")
 
 
 def merge_components(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The layers of a frame without the diffuse/specular split (the ablation --decomposition=none).
+    """The layers of a frame without the diffuse/specular split (the ablation --decomposition=none):
+    format §1's layers, H x W x 3 (colours, albedo, normal) or H x W x 1 (depth, variances), in and out.
 
     The whole colour becomes the specular component (so it goes through the log transform and the
     specular network) and the diffuse component is zero (KPCN's evaluation skips its tiles; DPCN and
@@ -192,7 +193,8 @@ def _decompose(layers: dict[str, np.ndarray], decomposition: str) -> dict[str, n
 def make_network_inputs(layers: dict[str, np.ndarray], specular_variance_mode: str = "paper",
                       depth_scale: float | None = None,
                       decomposition: str = "diffuse-specular") -> dict[str, np.ndarray]:
-    """The network inputs of eq. 6 from the layers of a noisy buffer file.
+    """The network inputs of eq. 6 from the layers of a noisy buffer file (format §1's layers,
+    H x W x 3 or H x W x 1).
 
     Every channel is per pixel except the gradients (CalcGrad: the pixel above and to the left)
     and the depth scale (the image's maximum depth). A tile of an image therefore gets the
@@ -236,7 +238,8 @@ def make_network_inputs(layers: dict[str, np.ndarray], specular_variance_mode: s
 def make_targets(layers: dict[str, np.ndarray], decomposition: str = "diffuse-specular") -> dict[str, np.ndarray]:
     """Training targets from a reference buffer file (format §2), float32 H x W x 3.
 
-    diffGt: reference diffuse / (reference albedo + eps); specGt: log(1 + reference specular);
+    diffGt: the diffuse demodulation of the reference, diffuse / (reference albedo + eps); specGt:
+    the specular log transform of the reference, log(1 + max(specular, 0));
     finalGt: reference `default`; specGtLinear: the reference specular. decomposition: as
     make_network_inputs.
     """
@@ -474,7 +477,8 @@ def patch_shapes(config) -> dict[str, tuple[int, ...]]:
 
 
 def serialize_patch(patch: dict[str, np.ndarray], frame: int) -> bytes:
-    """One tf.train.Example: each float32 array as raw bytes, plus the frame index and position."""
+    """One tf.train.Example (format §7): each float32 array of sample_patches' patch (the shapes of
+    patch_shapes) as raw bytes, plus the frame index and the position (y, x)."""
     feature = {name: tf.train.Feature(bytes_list=tf.train.BytesList(value=[np.ascontiguousarray(
         value, dtype=np.float32).tobytes()])) for name, value in patch.items() if name != "position"}
     feature["frame"] = tf.train.Feature(int64_list=tf.train.Int64List(value=[frame]))
