@@ -508,9 +508,8 @@ def run(name: str, command, deadline: float | None) -> bool:
     call = {"cpu": cpu_description(), "precision": resolve_precision(config.precision)}
     make_folder(config.checkpointDir)
     hardware = os.path.join(config.checkpointDir, "hardware.jsonl")
-    with open(hardware, "a") as f:
-        f.write(json.dumps(call | {"fromStep": checkpoint_step(tf.train.latest_checkpoint(
-            checkpoints_dir(name, command)))}) + "\n")
+    append_line(hardware, json.dumps(call | {"fromStep": checkpoint_step(tf.train.latest_checkpoint(
+        checkpoints_dir(name, command)))}))
     try:
         summary = denoiser.train(config)
     except DivergedError as e:
@@ -520,9 +519,15 @@ def run(name: str, command, deadline: float | None) -> bool:
                           json.dumps({"step": e.step, "error": str(e), "cpu": cpu_description()}, indent=2) + "\n")
         print(f"{name}: diverged at step {e.step}; recorded in {DIVERGED}, the other runs go on", flush=True)
         return True
-    with open(hardware, "a") as f:
-        f.write(json.dumps(call | {"steps": summary["steps"], "seconds": summary["seconds"]}) + "\n")
+    append_line(hardware, json.dumps(call | {"steps": summary["steps"], "seconds": summary["seconds"]}))
     return bool(summary["complete"])
+
+
+def append_line(path: str, line: str) -> None:
+    """Add a line to a small text file atomically (the file rewritten whole): a kill leaves the old
+    lines or all of them, never a partial last one."""
+    old = open(path).read() if os.path.exists(path) else ""
+    write_text_atomic(path, old + ("" if not old or old.endswith("\n") else "\n") + line + "\n")
 
 
 # --- the report ---------------------------------------------------------------------------------

@@ -663,3 +663,20 @@ def test_read_json_names_the_file_of_what_is_not_a_json_object(tmp_path):
                 read_json(str(path))
     with pytest.raises(KpcnError, match="missing.json: cannot be read"):
         read_json(str(tmp_path / "missing.json"))
+
+
+def test_append_line_keeps_every_line_and_adds_one_whole(tmp_path, monkeypatch):
+    path = str(tmp_path / "hardware.jsonl")
+    experiments.append_line(path, '{"a": 1}')
+    experiments.append_line(path, '{"b": 2}')
+    assert open(path).read() == '{"a": 1}\n{"b": 2}\n'
+    real = experiments.write_text_atomic
+
+    def killed(target, text):   # killed while the new file is written: the old one stays
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiments, "write_text_atomic", killed)
+    with pytest.raises(KeyboardInterrupt):
+        experiments.append_line(path, '{"c": 3}')
+    assert open(path).read() == '{"a": 1}\n{"b": 2}\n'
+    monkeypatch.setattr(experiments, "write_text_atomic", real)
