@@ -569,11 +569,18 @@ def load_sidecar(records_dir: str, data_name: str, config, keys=RECORD_CONFIG_KE
                            f"(format {RECORDS_FORMAT}, docs/format.md §7)")
     if sidecar.get("format") != RECORDS_FORMAT:
         raise RecordsError(f"{path}: format {sidecar.get('format')!r}, expected {RECORDS_FORMAT!r}")
-    broken = [key for key, kind in (("config", dict), ("shards", list))
-              if not isinstance(sidecar.get(key), kind)]
-    if broken or not all(isinstance(s, dict) and isinstance(s.get("file"), str) and isinstance(s.get("bytes"), int)
-                         for s in sidecar["shards"]):
-        raise RecordsError(f"{path}: a damaged TFRecord sidecar ({', '.join(broken) or 'shards'} not as written); "
+    broken = [key for key, kind in (("config", dict), ("shards", list), ("skippedFrames", list))
+              if not isinstance(sidecar.get(key, []), kind)]
+    frame = lambda f: isinstance(f, dict) and isinstance(f.get("noisy"), str)  # noqa: E731
+    if not broken:
+        if not all(isinstance(s, dict) and isinstance(s.get("file"), str) and isinstance(s.get("bytes"), int)
+                   and isinstance(s.get("frames", []), list) and all(map(frame, s.get("frames", [])))
+                   for s in sidecar["shards"]):
+            broken.append("shards")
+        if not all(map(frame, sidecar.get("skippedFrames", []))):
+            broken.append("skippedFrames")
+    if broken:
+        raise RecordsError(f"{path}: a damaged TFRecord sidecar ({', '.join(broken)} not as written); "
                            "make the records again with --mode=data")
     made_with = LEGACY_RECORD_CONFIG | sidecar["config"]
     different = {k: (made_with.get(k), getattr(config, k)) for k in keys if made_with.get(k) != getattr(config, k)}

@@ -136,7 +136,10 @@ def test_damaged_records_and_sidecars_name_the_file(records, tmp_path):  # noqa:
     sidecar = json.loads(text)
     for damaged, what in (([sidecar], "not a JSON object"), (sidecar | {"config": None}, r"config not as written"),
                           (sidecar | {"shards": [{"file": 3}]}, r"shards not as written"),
-                          (sidecar | {"shards": "x"}, r"shards not as written")):
+                          (sidecar | {"shards": "x"}, r"shards not as written"),
+                          (sidecar | {"shards": [sidecar["shards"][0] | {"frames": [{"noisy": 1}]}]}, "shards not as written"),
+                          (sidecar | {"skippedFrames": {}}, "skippedFrames not as written"),
+                          (sidecar | {"skippedFrames": [3]}, "skippedFrames not as written")):
         open(sidecar_file, "w").write(json.dumps(damaged))
         with pytest.raises(RecordsError, match=f"TrainData.json: .*{what}"):
             U.InputExr(config.outputDir, config)
