@@ -246,8 +246,7 @@ def make_dataset(output_dir, families, variants, first_variant, spp_list, passes
     # before dataset.json is written: a refused value there would make every corrected rerun "other settings"
     if passes != render.AUTO and passes < 2:
         raise render.RenderError(f"--passes must be 0 (the renderer's rule) or at least 2 (got {passes})")
-    if width < 1 or height < 1:
-        raise render.RenderError(f"--width and --height must be at least 1 (got {width}x{height})")
+    render.check_size(width, height)
     # one number when every family has it (as datasets made before per-family counts record it)
     reference_spp = reference_spp["*"] if set(reference_spp) == {"*"} else dict(sorted(reference_spp.items()))
     render.mitsuba()

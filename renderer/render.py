@@ -111,8 +111,7 @@ def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes
     mi = mitsuba()
     if variance_method not in VARIANCE_METHODS:
         raise RenderError(f"--varianceMethod must be one of {VARIANCE_METHODS} (got {variance_method!r})")
-    if width < 1 or height < 1:
-        raise RenderError(f"--width and --height must be at least 1 (got {width}x{height})")
+    check_size(width, height)
     sizes = pass_sizes(spp, passes, variance_method)
     estimate = variance_estimate(spp, passes, variance_method)
     if half_buffers and (estimate != "passes" or len(sizes) % 2 or len(set(sizes)) > 1):
@@ -153,6 +152,12 @@ def render_layers(scene, camera: dict, width: int, height: int, spp: int, passes
     if half_buffers:
         layers |= _half_buffers(means)
     return {name: value.astype(np.float32) for name, value in layers.items()}
+
+
+def check_size(width: int, height: int) -> None:
+    """RenderError unless the image is at least 1 x 1 (render_layers, and a dataset before its settings)."""
+    if width < 1 or height < 1:
+        raise RenderError(f"--width and --height must be at least 1 (got {width}x{height})")
 
 
 def pass_sizes(spp: int, passes: int, variance_method: str = "passes") -> list[int]:
