@@ -476,13 +476,18 @@ class Config:
 
     def __post_init__(self):
         problems = []
-        for field in dataclasses.fields(self):   # a loaded config's "numLayers": 9.0 fails here, not deep inside
+        # a Config built in code or loaded is checked as a flag is: a loaded config's "numLayers": 9.0
+        # fails here, not deep inside, and so does a --model it was not given through the flag's parser
+        for field in dataclasses.fields(self):
             value, kind = getattr(self, field.name), str(field.type)
             boolean = type(value).__name__ in ("bool", "bool_")   # Python's and NumPy's
             allowed = {"int": numbers.Integral, "float": numbers.Real, "str": str, "str | None": (str, type(None))}.get(kind)
+            choices = getattr(FLAGS[field.name].parser, "enum_values", None) if field.name in FLAGS else None
             if (not boolean if kind == "bool" else allowed and (boolean or not isinstance(value, allowed))):
                 problems.append(f"--{field.name} must be {FIELD_KINDS[kind]} (got {value!r})")
-        if problems:
+            elif choices and value not in choices:
+                problems.append(f"--{field.name} must be one of {', '.join(choices)} (got {value!r})")
+        if problems:   # the comparisons below need the types right
             raise ConfigError("; ".join(problems))
         for name in ("numPatchSamples", "patchSize", "reconPatchSize", "inputChannels",
                      "outputChannels", "numLayers", "numKernels", "kernelSize", "trainBatchSize",
@@ -490,10 +495,6 @@ class Config:
                      "validationEvery", "tileSize"):
             if getattr(self, name) < 1 and name != "numLayers":   # numLayers: at least 2, below
                 problems.append(f"--{name} must be at least 1 (got {getattr(self, name)})")
-        for field in dataclasses.fields(self):   # a Config built in code or loaded is checked as a flag is
-            allowed = getattr(FLAGS[field.name].parser, "enum_values", None) if field.name in FLAGS else None
-            if allowed and getattr(self, field.name) not in allowed:
-                problems.append(f"--{field.name} must be one of {', '.join(allowed)} (got {getattr(self, field.name)!r})")
         if self.seed < 0:
             problems.append(f"--seed must not be negative (got {self.seed})")
         for name, allowed in (("inputChannels", INPUT_CHANNELS), ("outputChannels", OUTPUT_CHANNELS)):

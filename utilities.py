@@ -21,9 +21,9 @@ import tensorflow as tf
 from tqdm import tqdm
 
 import metrics
-from kpcnlib.errors import BufferFileError, OutputError, RecordsError
+from kpcnlib.errors import BufferFileError, KpcnError, OutputError, RecordsError
 from kpcnlib.exr import REQUIRED_NOISY_LAYERS, REQUIRED_REFERENCE_LAYERS, check_same_size, read_buffers
-from kpcnlib.files import atomic_output, make_folder, write_text_atomic
+from kpcnlib.files import atomic_output, make_folder, read_json, write_text_atomic
 from kpcnlib.numeric import FLOAT32_MAX, concatenate_float32, finite, to_float32
 
 __all__ = ["EPSILON", "SPECULAR_VARIANCE_EPS", "SPECULAR_VARIANCE_MODES", "INPUT_CHANNEL_LAYOUT", "INPUT_CHANNELS",
@@ -554,15 +554,12 @@ def load_sidecar(records_dir: str, data_name: str, config, keys=RECORD_CONFIG_KE
     """Read the JSON sidecar of a TFRecord set; refuses one made with other values of `keys`
     or another channel layout (RecordsError naming the file and the differences)."""
     path = sidecar_path(records_dir, data_name)
+    if not os.path.exists(path):
+        raise RecordsError(f"{path}: no TFRecord sidecar (make the records with --mode=data first)")
     try:
-        with open(path) as f:
-            sidecar = json.load(f)
-    except FileNotFoundError as e:
-        raise RecordsError(f"{path}: no TFRecord sidecar (make the records with --mode=data first)") from e
-    except (OSError, ValueError) as e:   # JSONDecodeError, and UnicodeDecodeError for bytes that are not text
-        raise RecordsError(f"{path}: unreadable TFRecord sidecar ({e})") from e
-    if not isinstance(sidecar, dict):
-        raise RecordsError(f"{path}: unreadable TFRecord sidecar (not a JSON object)")
+        sidecar = read_json(path)
+    except KpcnError as e:   # unreadable, not JSON (cut short, not text) or not an object
+        raise RecordsError(f"{e} (an unreadable TFRecord sidecar; make the records again with --mode=data)") from e
     if sidecar.get("format") in RETIRED_RECORDS_FORMATS:
         raise RecordsError(f"{path}: records of format {sidecar['format']}: "
                            f"{RETIRED_RECORDS_FORMATS[sidecar['format']]}; make them again with --mode=data "

@@ -154,19 +154,28 @@ def read_settings(output_dir: str, required: tuple[str, ...] = ()) -> dict:
     return settings
 
 
+# the settings a render must share with the dataset it is added to, and what a dataset made before
+# a key existed was made with: left as rendered (before the exposure rule), the random family's one
+# seed, no rooms lit through a gap
+SHARED_SETTINGS = ("width", "height", "referenceSpp", "passes", "renderer", "assets", "exposure", "sceneSeed",
+                   "gapRooms")
+SETTINGS_BEFORE = {"exposure": "none", "sceneSeed": 0, "gapRooms": 0.0}
+
+
+def different_settings(existing: dict, requested: dict, keys=SHARED_SETTINGS) -> dict:
+    """{key: (existing, requested)} for each of `keys` whose value in a dataset's settings differs
+    from the one requested (a key the dataset predates: its SETTINGS_BEFORE value)."""
+    existing = SETTINGS_BEFORE | existing
+    requested = {k: requested.get(k, SETTINGS_BEFORE.get(k)) for k in keys}
+    return {k: (existing.get(k), requested[k]) for k in keys if existing.get(k) != requested[k]}
+
+
 def check_settings(output_dir: str, settings: dict) -> None:
     """Write the dataset's settings, or refuse to add to a dataset made with other settings."""
     path = os.path.join(output_dir, SETTINGS_FILE)
     if os.path.exists(path):
-        existing = read_settings(output_dir)
-        keys = ("width", "height", "referenceSpp", "passes", "renderer", "assets", "exposure", "sceneSeed",
-                "gapRooms")
-        # what a dataset made before a key existed was made with: left as rendered (before the exposure
-        # rule), the random family's one seed, no rooms lit through a gap
-        before = {"exposure": "none", "sceneSeed": 0, "gapRooms": 0.0}
-        existing = before | existing
-        requested = {k: settings.get(k, before.get(k)) for k in keys}
-        different = {k: (existing.get(k), requested[k]) for k in keys if existing.get(k) != requested[k]}
+        existing = SETTINGS_BEFORE | read_settings(output_dir)
+        different = different_settings(existing, settings)
         if different:
             raise render.RenderError(f"{path}: this dataset was made with other settings "
                                      f"(existing, requested): {different}; use another --outputDir")

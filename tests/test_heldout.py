@@ -161,6 +161,9 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     with pytest.raises(refine.UsageError, match="rendered with renderer mitsuba 0.0.1 scalar_rgb, this refine would use"):
         refine.refine(str(tmp_path), "tabletop_0000", 128)
     assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"   # untouched
+    older = {k: v for k, v in settings.items() if k not in ("assets", "renderer")}   # a dataset older than the keys
+    write_text_atomic(f"{tmp_path}/dataset.json", json.dumps(older))
+    assert refine.refine(str(tmp_path), "tabletop_0000", 80)["after"] == 80
     for text, message in (("[1, 2]", "not a JSON object"), ("{", "not JSON"),
                           (json.dumps({"width": 16}), "dataset settings without height, passes, families")):
         write_text_atomic(f"{tmp_path}/dataset.json", text)

@@ -144,7 +144,7 @@ def test_damaged_records_and_sidecars_name_the_file(records, tmp_path):  # noqa:
         with pytest.raises(RecordsError, match=f"TrainData.json: .*{what}"):
             U.InputExr(config.outputDir, config)
     open(sidecar_file, "wb").write(b"\xff\xfe{")   # bytes that are not text
-    with pytest.raises(RecordsError, match="TrainData.json: unreadable TFRecord sidecar"):
+    with pytest.raises(RecordsError, match=r"TrainData.json: not JSON .*\(an unreadable TFRecord sidecar"):
         U.InputExr(config.outputDir, config)
 
 
