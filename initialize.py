@@ -218,13 +218,23 @@ def cpu_flags() -> set[str]:
 
 
 def cpu_description() -> str:
-    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed)."""
+    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed). A model
+    name without a number (a virtual machine's "AMD EPYC") gets its family and model numbers:
+    two such CPUs here trained the same float32 claims step in 4.3 s and in 1.3 s (family 26)."""
     model = platform.processor() or "unknown CPU"
+    fields = {}
     try:
         with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+            for line in f:
+                key, _, value = line.partition(":")
+                if not key.strip():   # the first processor's block ends at its blank line
+                    break
+                fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
+    model = fields.get("model name", model)
+    if not any(c.isdigit() for c in model) and "cpu family" in fields and "model" in fields:
+        model += f" (family {fields['cpu family']}, model {fields['model']})"
     flags = cpu_flags()
     extras = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX512-BF16", "avx512_bf16")) if flag in flags]
     return f"{model}, {os.cpu_count()} cores" + (f", {' and '.join(extras)}" if extras else ", no AMX")

@@ -172,6 +172,24 @@ def test_the_cpu_flags_are_read_from_proc_cpuinfo(monkeypatch):
     assert initialize.cpu_flags() == set()
 
 
+def test_the_cpu_description_names_a_model_without_a_number_by_its_family(monkeypatch):
+    """A virtual machine's "AMD EPYC" stood for two CPUs of 3x each other's training speed: its
+    family and model numbers tell them apart; a model name with a number is left as it is."""
+    import io
+    text = {"cpuinfo": ""}
+    monkeypatch.setattr(initialize, "open", lambda path, *a, **k: io.StringIO(text["cpuinfo"]), raising=False)
+    monkeypatch.setattr(initialize.os, "cpu_count", lambda: 2)
+    block = "processor\t: {n}\ncpu family\t: {family}\nmodel\t\t: 2\nmodel name\t: {name}\nflags\t\t: {flags}\n\n"
+    text["cpuinfo"] = (block.format(n=0, family=26, name="AMD EPYC", flags="avx2 avx512_bf16")
+                       + block.format(n=1, family=25, name="other", flags="avx2"))
+    assert initialize.cpu_description() == "AMD EPYC (family 26, model 2), 2 cores, AVX512-BF16"
+    text["cpuinfo"] = block.format(n=0, family=6, name="Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz",
+                                   flags="avx2 amx_bf16")
+    assert initialize.cpu_description() == "Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz, 2 cores, AMX-BF16"
+    text["cpuinfo"] = "processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: avx2\n"   # no family line
+    assert initialize.cpu_description() == "AMD EPYC, 2 cores, no AMX"
+
+
 def test_a_ctrl_c_while_the_imports_load_is_one_line_not_a_traceback():
     """Before Command.run can catch it, a KeyboardInterrupt (Ctrl-C during `import tensorflow`) still
     ends as the line "<program>: interrupted"; any other exception keeps its traceback."""
