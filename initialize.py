@@ -205,23 +205,8 @@ def load_tensorflow_quietly() -> None:
 PRECISIONS = ("auto", "float32", "mixed_bfloat16")
 
 
-def cpu_flags() -> set[str]:
-    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
-def cpu_description() -> str:
-    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed). A model
-    name without a number (a virtual machine's "AMD EPYC") gets its family and model numbers:
-    two such CPUs here trained the same float32 claims step in 4.3 s and in 1.3 s (family 26)."""
-    model = platform.processor() or "unknown CPU"
+def cpuinfo() -> dict[str, str]:
+    """The first processor's fields of Linux /proc/cpuinfo ({} elsewhere)."""
     fields = {}
     try:
         with open("/proc/cpuinfo") as f:
@@ -232,10 +217,23 @@ def cpu_description() -> str:
                 fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    model = fields.get("model name", model)
+    return fields
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
+    return set(cpuinfo().get("flags", "").split())
+
+
+def cpu_description() -> str:
+    """The CPU model and whether it has AMX / AVX512-BF16 (what decides bfloat16's speed). A model
+    name without a number (a virtual machine's "AMD EPYC") gets its family and model numbers:
+    two such CPUs here trained the same float32 claims step in 4.3 s and in 1.3 s (family 26)."""
+    fields = cpuinfo()
+    model = fields.get("model name") or platform.processor() or "unknown CPU"
     if not any(c.isdigit() for c in model) and "cpu family" in fields and "model" in fields:
         model += f" (family {fields['cpu family']}, model {fields['model']})"
-    flags = cpu_flags()
+    flags = set(fields.get("flags", "").split())
     extras = [name for name, flag in (("AMX-BF16", "amx_bf16"), ("AVX512-BF16", "avx512_bf16")) if flag in flags]
     return f"{model}, {os.cpu_count()} cores" + (f", {' and '.join(extras)}" if extras else ", no AMX")
 

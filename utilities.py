@@ -594,9 +594,8 @@ def records_setting(records_dir: str, data_name: str, key: str):
     """The value of `key` a record set was made with (its sidecar's config), None where the
     sidecar is missing, unreadable or lacks it (load_sidecar names what is wrong)."""
     try:
-        with open(sidecar_path(records_dir, data_name)) as f:
-            return json.load(f)["config"][key]
-    except (OSError, ValueError, KeyError, TypeError):
+        return read_json(sidecar_path(records_dir, data_name))["config"][key]
+    except (KpcnError, KeyError, TypeError):
         return None
 
 

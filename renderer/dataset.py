@@ -174,12 +174,12 @@ def check_settings(output_dir: str, settings: dict) -> None:
     """Write the dataset's settings, or refuse to add to a dataset made with other settings."""
     path = os.path.join(output_dir, SETTINGS_FILE)
     if os.path.exists(path):
-        existing = SETTINGS_BEFORE | read_settings(output_dir)
+        existing = read_settings(output_dir)
         different = different_settings(existing, settings)
         if different:
             raise render.RenderError(f"{path}: this dataset was made with other settings "
                                      f"(existing, requested): {different}; use another --outputDir")
-        merged = dict(existing)
+        merged = SETTINGS_BEFORE | existing
         merged["families"] = sorted(set(existing.get("families", [])) | set(settings["families"]))
         merged["spp"] = sorted(set(existing.get("spp", [])) | set(settings["spp"]))
         settings = merged
