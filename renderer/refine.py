@@ -92,9 +92,12 @@ def refine(output_dir: str, name: str, target: int, assets_dir: str | None = Non
     # samples of another scene (other assets) or renderer would be averaged in without a trace; a
     # dataset that predates a key is taken as made with it
     now = {"assets": scenes.Assets(assets_dir).identity, "renderer": render.renderer_name()}
-    for key, (then, _) in dataset.different_settings(now | settings, now, keys=tuple(now)).items():
+    different = dataset.different_settings(now | settings, now, keys=tuple(now))
+    if different:
         raise UsageError(f"{os.path.join(output_dir, dataset.SETTINGS_FILE)}: the dataset was rendered with "
-                         f"{key} {then}, this refine would use {now[key]}" + (" (--assetsDir)" if key == "assets" else ""))
+                         + "; ".join(f"{key} {then}, this refine would use {now[key]}"
+                                     + (" (--assetsDir)" if key == "assets" else "")
+                                     for key, (then, _) in different.items()))
     scene, camera, _ = dataset.load_scene(family, variant, settings, assets_dir, output_dir)
     m = target - n
     passes, seed = settings["passes"], render.stream_seed(dataset.scene_stem(family), variant, "reference", n)

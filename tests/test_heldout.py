@@ -160,6 +160,9 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
     write_text_atomic(f"{tmp_path}/dataset.json", json.dumps(settings | {"renderer": "mitsuba 0.0.1 scalar_rgb"}))
     with pytest.raises(refine.UsageError, match="rendered with renderer mitsuba 0.0.1 scalar_rgb, this refine would use"):
         refine.refine(str(tmp_path), "tabletop_0000", 128)
+    with pytest.raises(refine.UsageError, match=r"with assets assets-\w+, this refine would use procedural "
+                                                 r"\(--assetsDir\); renderer mitsuba 0.0.1 scalar_rgb, this"):
+        refine.refine(str(tmp_path), "tabletop_0000", 128, assets_dir=str(empty))   # both named in one line
     assert exr.read_buffers(path).attributes["kpcn.refinements"] == "16+32+16"   # untouched
     older = {k: v for k, v in settings.items() if k not in ("assets", "renderer")}   # a dataset older than the keys
     write_text_atomic(f"{tmp_path}/dataset.json", json.dumps(older))
