@@ -52,16 +52,20 @@ class Command:
     another's --help and lets two commands use one name for different things (--outputDir).
     Arguments that are not flags are refused (exit 2) unless `takes_arguments` (the files of
     `converters.convert` and `renderer contact-sheet`): a word left over, as in `--halfBuffers false`
-    (a boolean is --name or --noname), would otherwise be dropped silently.
+    (a boolean is --name or --noname), would otherwise be dropped silently. `--verbose` (TensorFlow's
+    start-up lines) exists where the command loads TensorFlow (`tensorflow`, the default; its script
+    then calls `start` or `quiet_start` before its imports); the renderer's and the converters'
+    commands pass tensorflow=False and have no such flag.
     """
 
-    def __init__(self, program: str, usage: str, takes_arguments: bool = False):
+    def __init__(self, program: str, usage: str, takes_arguments: bool = False, tensorflow: bool = True):
         self.program = program
         self.usage = textwrap.dedent(usage).strip()
         self.takes_arguments = takes_arguments
         self.flags = flags.FlagValues()
         self.flag("boolean", "help", False, "Show this help (usage and every flag) and exit.", short_name="?")
-        self.flag("boolean", "verbose", False, "Show TensorFlow's start-up lines (hidden otherwise).")
+        if tensorflow:
+            self.flag("boolean", "verbose", False, "Show TensorFlow's start-up lines (hidden otherwise).")
 
     def flag(self, kind: str, name: str, default, *arguments, **options) -> None:
         """Define a flag with absl's DEFINE_<kind> (string, integer, float, boolean, enum, list, ...):
@@ -109,7 +113,7 @@ class Command:
         if self.flags["help"].value:
             print(self.help_text(), end="")
             return 0
-        if not self.flags["verbose"].value:
+        if "verbose" not in self.flags or not self.flags["verbose"].value:
             load_tensorflow_quietly()
         return None
 

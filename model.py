@@ -189,13 +189,13 @@ def Loss(output: tf.Tensor, target: tf.Tensor, errorFunc: str = "L1",
 EXPOSURE_POWER = {"L1": 1.0, "L2": 2.0, "relL2": 0.0}
 
 
-def exposure_loss_weights(exposure: tf.Tensor, errorFunc: str = "L1") -> tf.Tensor:
+def exposure_loss_weights(exposure: tf.Tensor, error_func: str = "L1") -> tf.Tensor:
     """Patch weights [B] that undo the exposure augmentation's weighting of a loss of linear
     colour (the diffuse and the final loss): exposure [B] (2^k, utilities.patch_exposure) ->
-    exposure^-p, p = EXPOSURE_POWER[errorFunc]. Without them a patch at +4 stops counts 16x in
+    exposure^-p, p = EXPOSURE_POWER[error_func] (config.errorFunc). Without them a patch at +4 stops counts 16x in
     the L1 and one at -4 stops 1/16x (the mean weight over -4..+4 is 3.5). The specular loss is of
     log colour, nearly a shift for bright pixels and linear for dark ones, and keeps weight 1."""
-    return tf.pow(tf.cast(exposure, tf.float32), -EXPOSURE_POWER[errorFunc])
+    return tf.pow(tf.cast(exposure, tf.float32), -EXPOSURE_POWER[error_func])
 
 
 class Denoiser(keras.Model):

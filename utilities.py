@@ -645,10 +645,10 @@ def GenerateTrainingData(config, framesPerShard: int = 8, progress: bool = True,
     """
     make_folder(config.outputDir)
     with _sole_writer(config.outputDir, config.dataName, wait):
-        return _generate_training_data(config, framesPerShard, progress)
+        return _generate_training_data(config, frames_per_shard=framesPerShard, progress=progress)
 
 
-def _generate_training_data(config, framesPerShard: int, progress: bool) -> dict:
+def _generate_training_data(config, frames_per_shard: int, progress: bool) -> dict:
     frames = list_frames(config.inputDir, config.gtDir)
     if config.shuffleFiles:
         order = np.random.default_rng(config.seed).permutation(len(frames))
@@ -699,7 +699,7 @@ def _generate_training_data(config, framesPerShard: int, progress: bool) -> dict
         records += [serialize_patch(patch, i) for patch in patches]
         shard_frames.append({"noisy": os.path.basename(noisy), "reference": os.path.basename(reference),
                              "size": [width, height], "id": i, **counts})
-        if len(shard_frames) >= framesPerShard:
+        if len(shard_frames) >= frames_per_shard:
             flush()
     if shard_frames:
         flush()

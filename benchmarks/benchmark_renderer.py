@@ -31,7 +31,7 @@ def samples_per_second(mi, scene, sensor, integrator, size, spp, repeats):
     return size * size * spp / best
 
 
-COMMAND = Command("python benchmarks/benchmark_renderer.py", __doc__)
+COMMAND = Command("python benchmarks/benchmark_renderer.py", __doc__, tensorflow=False)
 COMMAND.flag("integer", "size", 256, "Image side.", lower_bound=1)
 COMMAND.flag("integer", "spp", 64, "Samples per pixel.", lower_bound=1)
 COMMAND.flag("integer", "repeats", 3, "Timed renders per integrator (the best is reported).", lower_bound=1)

@@ -34,7 +34,7 @@ from kpcnlib.variance import SPATIAL, single_render_variances
 
 FORMATS = ("cycles", "mitsuba-aov", "exr")
 
-COMMAND = Command("python -m converters.convert", __doc__, takes_arguments=True)
+COMMAND = Command("python -m converters.convert", __doc__, takes_arguments=True, tensorflow=False)
 COMMAND.flag("enum", "from", "cycles", list(FORMATS), "What made the renders: Blender Cycles (multilayer "
              "EXR), Mitsuba 3's aov integrator, or any EXR described by --channelMap.")
 COMMAND.flag("string", "output", None, "The buffer file to write.")

@@ -27,7 +27,8 @@ __all__ = ["COLOUR_LAYERS", "FEATURE_LAYERS", "ALL_LAYERS", "REQUIRED_NOISY_LAYE
 COLOUR_LAYERS = ("default", "diffuse", "specular", "albedo", "normal")
 FEATURE_LAYERS = COLOUR_LAYERS + ("depth",)
 ALL_LAYERS = FEATURE_LAYERS + tuple(name + "Variance" for name in FEATURE_LAYERS)
-# What the network input and the targets need; `defaultVariance` is written but not used.
+# What the network input and the targets need; `defaultVariance` is optional (read by the converged
+# test, by --decomposition=none and by NFOR, format §1; the sum of the split's variances otherwise).
 REQUIRED_NOISY_LAYERS = tuple(name for name in ALL_LAYERS if name != "defaultVariance")
 REQUIRED_REFERENCE_LAYERS = ("default", "diffuse", "specular", "albedo")
 # Optional (format §1): the two half buffers, each the mean of half of the passes, with their

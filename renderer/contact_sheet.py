@@ -70,7 +70,7 @@ def contact_sheet(paths: list[str], output: str, layers: list[str] | None = None
     plt.close(figure)
 
 
-COMMAND = Command("python -m renderer contact-sheet", __doc__, takes_arguments=True)
+COMMAND = Command("python -m renderer contact-sheet", __doc__, takes_arguments=True, tensorflow=False)
 COMMAND.flag("string", "output", "out/contact_sheet.png", "PNG to write.")
 COMMAND.flag("list", "layers", None, "Layers to show, in this order (default: every layer of format §1).")
 

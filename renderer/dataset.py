@@ -52,7 +52,7 @@ from kpcnlib.files import make_folder, read_json, write_text_atomic
 from renderer import render, scenes
 
 # Its own flag set: these names (outputDir, width, ...) mean other things in initialize.py.
-COMMAND = Command("python -m renderer dataset", __doc__)
+COMMAND = Command("python -m renderer dataset", __doc__, tensorflow=False)
 COMMAND.flag("string", "outputDir", "data/train", "Dataset folder (input/, gt/ and dataset.json go there).")
 COMMAND.flag("list", "families", ["cornell", "studio", "caustics", "textured", "clutter"],
              "Built-in scene families (renderer/scenes.py FAMILIES) or Mitsuba XML files.")

@@ -29,7 +29,7 @@ from kpcnlib import exr
 from kpcnlib.exposure import expose
 from renderer import dataset, render, scenes
 
-COMMAND = Command("python -m renderer refine", __doc__)
+COMMAND = Command("python -m renderer refine", __doc__, tensorflow=False)
 COMMAND.flag("string", "outputDir", "data/heldout", "The dataset folder (its gt/ and dataset.json).")
 COMMAND.flag("list", "references", [], "name=target_spp pairs: a reference's file name without .exr and "
              "the samples it should have in all.")

@@ -294,7 +294,7 @@ def render_to_file(output: str, scene_name: str, spp: int, passes: int, seed: in
 # Command line
 # ================================================================================================
 
-COMMAND = Command("python -m renderer render", __doc__)
+COMMAND = Command("python -m renderer render", __doc__, tensorflow=False)
 COMMAND.flag("string", "scene", "cornell", "A built-in scene family (renderer/scenes.py) or a Mitsuba 3 XML file.")
 COMMAND.flag("integer", "variant", 0, "Randomized variant of a built-in family.")
 COMMAND.flag("integer", "spp", 16, "Samples per pixel (all passes together).")

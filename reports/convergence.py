@@ -33,7 +33,7 @@ from kpcnlib.files import write_text_atomic
 from renderer import render, scenes
 
 
-COMMAND = Command("python -m reports.convergence", __doc__)
+COMMAND = Command("python -m reports.convergence", __doc__, tensorflow=False)
 COMMAND.flag("list", "families", [], "Families to measure (default: every family of renderer/scenes.py).")
 COMMAND.flag("integer", "variants", 2, "Variants per family.", lower_bound=1)
 COMMAND.flag("integer", "firstVariant", 0, "Index of the first variant.", lower_bound=0)

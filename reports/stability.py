@@ -29,11 +29,16 @@ import tempfile
 import time
 import warnings
 
-import numpy as np
-import OpenEXR
+if __name__ == "__main__":   # a command: TensorFlow loaded with its start-up lines hidden (--verbose shows them)
+    import initialize
 
-import denoiser
-from initialize import Command, Config, UsageError
+    initialize.quiet_start(sys.argv)
+
+import numpy as np  # noqa: E402
+import OpenEXR  # noqa: E402
+
+import denoiser  # noqa: E402
+from initialize import Command, Config, UsageError  # noqa: E402
 from kpcnlib import exr, tiling
 import model as kpcn
 import utilities

@@ -213,10 +213,36 @@ def test_a_stray_argument_is_one_line_and_status_2_unless_the_command_takes_file
     if command.takes_arguments:
         return
     ran = []
-    assert command.run(lambda c, a: ran.append(a), [command.program, "--verbose", "false"]) == 2
+    assert command.run(lambda c, a: ran.append(a), [command.program, "--nohelp", "false"]) == 2
     err = capsys.readouterr().err
     assert err == f"{command.program}: unexpected arguments ['false'] (every option is a --flag; a boolean is --name " \
                   "or --noname)\n" and not ran
+
+
+# the commands that never load TensorFlow (Command(..., tensorflow=False)): no --verbose
+WITHOUT_TENSORFLOW = {"renderer.render", "renderer.dataset", "renderer.refine", "renderer.contact_sheet",
+                      "converters.convert", "reports.convergence", "benchmarks.benchmark_renderer"}
+
+
+def test_verbose_exists_exactly_where_the_command_hides_tensorflows_start_up_lines():
+    """--verbose is read by Command.start / quiet_start only: a command that calls neither must not offer
+    it (a flag nothing reads), and one that loads TensorFlow must call one of them before its imports."""
+    for name in COMMAND_MODULES:
+        module = importlib.import_module(name)
+        command = module.DENOISER if name == "denoiser" else module.COMMAND
+        source = open(project_modules()[name]).read()
+        hides = bool(re.search(r"quiet_start\(sys\.argv\)|\b[A-Z]+\.start\(sys\.argv\)", source))
+        assert ("verbose" in command.flags) == hides == (name not in WITHOUT_TENSORFLOW), name
+
+
+def test_the_commands_without_verbose_do_not_load_tensorflow():
+    import subprocess
+    import sys
+    code = ("import sys\n" + "".join(f"import {name}\n" for name in sorted(WITHOUT_TENSORFLOW))
+            + "print(sorted(m for m in sys.modules if m.split('.')[0] in ('tensorflow', 'keras')))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip().splitlines()[-1] == "[]"
 
 
 def make_command():
