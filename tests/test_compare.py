@@ -97,7 +97,12 @@ def test_inset_is_where_the_error_is_largest():
 def test_relative_error_map_is_per_pixel_relmse():
     rng = np.random.default_rng(1)
     image, reference = rng.random((6, 7, 3)), rng.random((6, 7, 3))
-    assert compare.relative_error_map(image, reference).mean() == pytest.approx(metrics.relmse(image, reference))
+    error = compare.relative_error_map(image, reference)
+    expected = np.array([[np.mean([(image[i, j, c] - reference[i, j, c]) ** 2 / (reference[i, j, c] ** 2 + 0.01)
+                                   for c in range(3)]) for j in range(7)] for i in range(6)])   # format §5, a pixel at a time
+    assert error.shape == (6, 7)
+    np.testing.assert_allclose(error, expected, rtol=1e-12)
+    assert error.mean() == pytest.approx(metrics.relmse(image, reference))
 
 
 def test_error_against_time_report(tmp_path, tiny_weights):

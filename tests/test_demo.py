@@ -5,6 +5,7 @@ import json
 import pytest
 
 import demo
+import metrics
 from initialize import SHIPPED_WEIGHTS
 from kpcnlib import exr
 
@@ -19,5 +20,9 @@ def test_the_demo_runs_at_an_spp_that_four_passes_do_not_divide(tmp_path, spp):
     assert exr.read_buffers(f"{tmp_path}/reference.exr").attributes["kpcn.spp"] == 10   # 3 + 3 + 2 + 2
     assert json.load(open(tmp_path / "metrics.json")) == json.loads(json.dumps(summary))
     assert set(summary["metrics"]) == {"noisy", "KPCN", "OIDN"}
-    assert all(m["relMSE"] >= 0 for m in summary["metrics"].values())
+    # the figures are those of the images written, against the reference written
+    reference = exr.read_buffers(f"{tmp_path}/reference.exr").layers["default"]
+    for method, name in (("noisy", "noisy"), ("KPCN", "kpcn"), ("OIDN", "oidn")):
+        image = exr.read_buffers(f"{tmp_path}/{name}.exr", ("default",)).layers["default"]
+        assert summary["metrics"][method]["relMSE"] == pytest.approx(metrics.relmse(image, reference), rel=1e-6), method
     assert (tmp_path / "comparison.png").stat().st_size > 0

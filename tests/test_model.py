@@ -102,14 +102,26 @@ def test_the_valid_last_layers_give_the_all_same_networks_outputs_on_the_kernels
                                    rtol=1e-5, atol=1e-6)
 
 
-def test_kernel_weights_sum_to_one_and_output_stays_in_the_neighbourhood():
-    k = 5
-    rng = np.random.default_rng(0)
-    logits = tf.constant(5 * rng.normal(size=(2, 11, 9, k * k)), tf.float32)
+@pytest.mark.parametrize("trim", [0, 1, 2])
+def test_apply_kernel_is_eq_2_and_3_and_stays_in_the_neighbourhood(trim):
+    """ApplyKernel against a NumPy loop of eq. 2 (softmax over the k x k logits of each pixel) and
+    eq. 3 (their weighted average of the noisy neighbourhood), for logits that cover the whole input
+    (trim 0) or only the kernels' region (trim = config.outputTrim); its output, a convex combination,
+    lies between the neighbourhood's minimum and maximum."""
+    k, r = 5, 2
+    rng = np.random.default_rng(trim)
+    logits = (5 * rng.normal(size=(2, 11 - 2 * trim, 9 - 2 * trim, k * k))).astype(np.float32)
     colour = rng.normal(size=(2, 11, 9, 3)).astype(np.float32)
-    weights = tf.nn.softmax(M.crop_to_valid(logits, k))
-    np.testing.assert_allclose(tf.reduce_sum(weights, -1).numpy(), 1, rtol=1e-6)
-    out = M.ApplyKernel(logits, colour).numpy()
+    out = M.ApplyKernel(tf.constant(logits), colour, trim).numpy()
+    expected = np.zeros((2, 11 - 2 * r, 9 - 2 * r, 3))
+    for b in range(2):
+        for y in range(11 - 2 * r):
+            for x in range(9 - 2 * r):
+                z = logits[b, y + r - trim, x + r - trim].astype(np.float64)   # pixel (y + r, x + r) of the input
+                w = np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+                window = colour[b, y:y + k, x:x + k].reshape(k * k, 3)            # row-major, as the logits
+                expected[b, y, x] = w @ window
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-6)
     low, high = neighbourhood_min_max(colour, k)
     assert out.shape == low.shape
     assert np.all(out >= low - 1e-5) and np.all(out <= high + 1e-5)

@@ -121,14 +121,17 @@ def test_streams_of_every_output_trim_equal_tiles(tmp_path, network, k, kernel_s
 
 def test_strips_bounded_by_the_tile_and_sized_to_the_frame(tiny):
     _, config = tiny
-    m = config.receptiveRadius
-    for shape, tile in [((1224, 1632), 256), ((512, 768), 256), ((37, 23), 8), ((5000, 300), 64), ((3, 4000), 16)]:
-        strip = strip_rows(config, shape, tile)
-        largest = max(8, (tile + 2 * m) ** 2 // (shape[1] + 2 * m) - 2 * (config.kernelSize // 2))
-        steps = -(-(shape[0] + 2 * m) // strip)
-        assert 8 <= strip and (strip <= largest or strip == 8), (shape, tile)
-        assert steps == -(-(shape[0] + 2 * m) // largest) or strip == 8      # no more steps than needed
-        assert steps * strip - (shape[0] + 2 * m) < steps or strip == 8      # under a row of waste a step
+    assert (config.receptiveRadius, config.kernelSize // 2) == (5, 1)   # m and the halo the cases below use
+    # by hand: largest = max(8, (t + 2m)^2 // (W + 2m) - 2 halo); steps = ceil((H + 2m) / largest);
+    # strip = max(8, ceil((H + 2m) / steps))
+    cases = [((1224, 1632), 256, 40),   # 266^2 // 1642 - 2 = 41; 1234 rows: 31 steps of 40 (not 41)
+             ((512, 768), 256, 87),     # 266^2 // 778 - 2 = 88; 522 rows: 6 steps of 87
+             ((100, 50), 40, 37),       # 50^2 // 60 - 2 = 39; 110 rows: 3 steps of 37, 1 row past
+             ((5000, 300), 64, 15),     # 74^2 // 310 - 2 = 15; 5010 rows: 334 steps of 15
+             ((37, 23), 8, 8),          # 18^2 // 33 - 2 = 7 < 8: the floor
+             ((3, 4000), 16, 8)]        # a frame wider than the tile's window: the floor (ceil(13 / 2) = 7)
+    for shape, tile, expected in cases:
+        assert strip_rows(config, shape, tile) == expected, (shape, tile)
 
 
 def test_auto_streams_frames_larger_than_a_tile(tiny):
