@@ -117,8 +117,13 @@ def test_error_against_time_report(tmp_path, tiny_weights):
     assert noisy[2] < noisy[0]                    # more samples, less error
     for row in rows:
         assert row["totalSeconds"] == pytest.approx(row["renderSeconds"] + row["denoiseSeconds"])
-    assert all(r["method"].startswith("noisy at KPCN's time") for r in rows[11:])
-    assert all(r["spp"] >= 1 for r in rows[11:])
+    # the noisy render at KPCN's time: the samples that KPCN's render + denoise seconds buy at the
+    # per-sample render time of the larger counts (the median over 2 and 4 spp here)
+    kpcn = [r for r in rows if r["method"] == "KPCN"]
+    per_sample = float(np.median([r["renderSeconds"] / r["spp"] for r in rows if r["method"] == "noisy"][1:]))
+    assert [r["method"] for r in rows[11:]] == [f"noisy at KPCN's time ({r['spp']} spp)" for r in kpcn]
+    assert [r["spp"] for r in rows[11:]] == [max(1, round(r["totalSeconds"] / per_sample)) for r in kpcn]
+    assert all(r["denoiseSeconds"] == 0 and r["totalSeconds"] == r["renderSeconds"] for r in rows[11:])
     assert os.path.exists(tmp_path / "timing.csv") and os.path.exists(tmp_path / "timing.png")
 
 

@@ -36,7 +36,11 @@ def test_the_command_measures_a_family(tmp_path):
     result = json.load(open(out))
     errors = result["families"]["cornell"]["variants"]["0"]
     assert errors["8"] > errors["32"] > 0   # more samples, less error
-    assert result["families"]["cornell"]["referenceSpp"] >= 1024
+    # 1/N from the largest count: the smallest power of two from --minSpp (1024) whose error, scaled
+    # from 32 spp, is within --target (5e-4), at most --maxSpp (16384)
+    needed = errors["32"] * 32 / 5e-4
+    expected = min(16384, 1024 * 2 ** max(0, int(np.ceil(np.log2(needed / 1024)))))
+    assert result["families"]["cornell"]["referenceSpp"] == expected
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -493,7 +493,7 @@ def test_stopped_and_resumed_training_ends_with_the_same_weights(records):
     assert resumed["steps"] == whole["steps"] == 9 and resumed["complete"] and resumed["phase"] == 2
     again = denoiser.Trainer(records)
     again.model.load_weights(resumed["weights"])
-    for a, b in zip(weights_of(reference), weights_of(again)):
+    for a, b in zip(weights_of(reference), weights_of(again), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
     assert os.path.exists(f"{records.checkpointDir}/training.json")
     from reports import plot_training
@@ -553,7 +553,7 @@ def test_killed_training_process_resumes_to_the_same_weights(records):
     a, b = denoiser.Trainer(records), denoiser.Trainer(records)
     a.model.load_weights(f"{run_dir}/model.weights.h5")
     b.model.load_weights(f"{run_dir}_whole/model.weights.h5")
-    for x, y in zip(weights_of(a), weights_of(b)):
+    for x, y in zip(weights_of(a), weights_of(b), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
 
 
@@ -569,7 +569,7 @@ def test_a_new_run_can_start_from_shipped_weights(records):
     after.model.load_weights(summary["weights"])
     # one fine-tuning step from the shipped weights: close to them, not to a fresh initialisation
     fresh = denoiser.Trainer(second.replace(seed=1))
-    for a, b, c in zip(weights_of(after), weights_of(start), weights_of(fresh)):
+    for a, b, c in zip(weights_of(after), weights_of(start), weights_of(fresh), strict=True):
         if a.ndim == 4:
             assert np.abs(a - b).max() < 0.01 < np.abs(a - c).max()
     with pytest.raises(errors.TrainingError, match="weights of another architecture"):
@@ -589,10 +589,11 @@ def test_init_networks_loads_only_the_named_network(records):
     started.model.load_weights(denoiser.train(second, progress=False)["weights"])
     fresh = denoiser.Trainer(second)   # the seeded initialisation of a new run
     for network, expected in (("diffuseNetwork", shipped), ("specularNetwork", fresh)):
-        for a, b in zip(getattr(started.model, network).get_weights(), getattr(expected.model, network).get_weights()):
+        for a, b in zip(getattr(started.model, network).get_weights(), getattr(expected.model, network).get_weights(),
+                        strict=True):
             np.testing.assert_array_equal(a, b)
     assert any(np.abs(a - b).max() > 0.01 for a, b in zip(started.model.specularNetwork.get_weights(),
-                                                         shipped.model.specularNetwork.get_weights()))
+                                                         shipped.model.specularNetwork.get_weights(), strict=True))
 
 
 def test_each_network_trains_at_its_own_learning_rate_and_on_its_own(records):
@@ -752,10 +753,11 @@ def test_validation_ratio_is_one_for_identity_kernels_and_per_patch_against_nump
         noisy = (crop("albedo") + 0.00316) * crop("diffInput") + np.exp(crop("specInput")) - 1
         reference = batch["finalGt"].numpy().astype(np.float64)
         expected += list(np.mean((noisy - reference) ** 2 / (reference ** 2 + 0.01), axis=(1, 2, 3)))
-    np.testing.assert_allclose(values["perPatch"]["relMSENoisy"], expected, rtol=1e-3)
-    np.testing.assert_allclose(values["perPatch"]["relMSE"], expected, rtol=2e-2)
+    # float32 in the graph against float64 here (measured 4e-8 apart)
+    np.testing.assert_allclose(values["perPatch"]["relMSENoisy"], expected, rtol=1e-5)
+    np.testing.assert_allclose(values["perPatch"]["relMSE"], expected, rtol=1e-5)
     assert values["patches"] == len(expected)
-    assert values["relMSERatio"] == pytest.approx(1.0, abs=2e-2)
+    assert values["relMSERatio"] == pytest.approx(1.0, abs=1e-5)
     # and a ratio is a geometric mean: one patch ten times worse moves it by 10 ** (1 / patches)
     worse = dict(values["perPatch"], relMSE=values["perPatch"]["relMSE"].copy())
     worse["relMSE"][0] *= 10

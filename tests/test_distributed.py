@@ -90,7 +90,8 @@ def test_two_workers_write_one_run_folder_and_train_as_one_process(records, tmp_
 
     one = records.replace(checkpointDir=str(tmp_path / "one"))
     denoiser.train(one, progress=False)
-    for a, b in zip(weights(str(run / "model.weights.h5")), weights(str(tmp_path / "one" / "model.weights.h5"))):
+    for a, b in zip(weights(str(run / "model.weights.h5")), weights(str(tmp_path / "one" / "model.weights.h5")),
+                    strict=True):
         np.testing.assert_allclose(a, b, **TOLERANCE)
 
 
@@ -124,5 +125,5 @@ def test_a_killed_worker_stops_the_other_and_both_resume(records, tmp_path):
     for code, out, err in finish(start_workers(uninterrupted)):
         assert code == 0, err[-3000:]
     for a, b in zip(weights(str(tmp_path / "run" / "model.weights.h5")),
-                    weights(str(tmp_path / "uninterrupted" / "model.weights.h5"))):
+                    weights(str(tmp_path / "uninterrupted" / "model.weights.h5")), strict=True):
         np.testing.assert_allclose(a, b, **TOLERANCE)

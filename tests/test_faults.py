@@ -239,7 +239,7 @@ def test_a_full_disk_stops_training_with_the_last_good_checkpoint_and_it_resumes
     uninterrupted = _tiny_run(tiny_records, "uninterrupted", numIterations=30, fineTuneIterations=0, checkpointEvery=5)
     denoiser.train(uninterrupted, progress=False)
     for a, b in zip(_weights(f"{config.checkpointDir}/model.weights.h5"),
-                    _weights(f"{uninterrupted.checkpointDir}/model.weights.h5")):
+                    _weights(f"{uninterrupted.checkpointDir}/model.weights.h5"), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
@@ -280,5 +280,5 @@ def test_records_that_disappear_mid_run_stop_training_and_it_resumes(tiny_record
                               checkpointEvery=10)
     denoiser.train(uninterrupted, progress=False)
     for a, b in zip(_weights(f"{config.checkpointDir}/model.weights.h5"),
-                    _weights(f"{uninterrupted.checkpointDir}/model.weights.h5")):
+                    _weights(f"{uninterrupted.checkpointDir}/model.weights.h5"), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

@@ -59,24 +59,29 @@ def test_top_level_holds_the_release_modules_and_at_most_three_others():
     assert len(top) <= 8, sorted(top)
 
 
-def test_no_module_imports_a_module_that_imports_it_back():
-    modules = project_modules()
-    graph = {name: imports_of(path, modules) - {name} for name, path in modules.items()}
-    cycles = []
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of a module graph {module: modules it imports}, each as a path that ends
+    where it starts (a depth-first search)."""
+    cycles, done = [], set()
 
     def visit(node, stack):
-        for child in graph[node]:
+        for child in sorted(graph[node]):
             if child in stack:
                 cycles.append(stack[stack.index(child):] + [child])
             elif child not in done:
                 visit(child, stack + [child])
         done.add(node)
 
-    done: set[str] = set()
-    for name in graph:
+    for name in sorted(graph):
         if name not in done:
             visit(name, [name])
-    assert not cycles, cycles
+    return cycles
+
+
+def test_no_module_imports_a_module_that_imports_it_back():
+    modules = project_modules()
+    graph = {name: imports_of(path, modules) - {name} for name, path in modules.items()}
+    assert not import_cycles(graph), import_cycles(graph)
 
 
 def test_the_machinery_modules_are_the_package_index_and_each_has_its_all():
@@ -183,9 +188,16 @@ def test_every_flag_of_every_command_is_read_somewhere():
 
 def test_the_cycle_check_finds_a_lazy_cycle(tmp_path):
     # the check must see imports inside functions, which is how the old render <-> scenes loop hid
-    a = tmp_path / "a.py"
+    a, b, c = (tmp_path / f"{n}.py" for n in "abc")
     a.write_text("def f():\n    import b\n")
-    assert imports_of(str(a), {"a": str(a), "b": "b.py"}) == {"b"}
+    b.write_text("import a\nimport c\n")
+    c.write_text("import os\n")
+    modules = {"a": str(a), "b": str(b), "c": str(c)}
+    assert imports_of(str(a), modules) == {"b"}
+    graph = {name: imports_of(path, modules) for name, path in modules.items()}
+    assert import_cycles(graph) == [["a", "b", "a"]]
+    assert import_cycles(graph | {"b": {"c"}}) == []
+    assert import_cycles({"x": {"y"}, "y": {"z"}, "z": {"x"}}) == [["x", "y", "z", "x"]]
 
 
 @pytest.mark.parametrize("name", COMMAND_MODULES)

@@ -258,16 +258,16 @@ def test_gradients_reach_every_weight(inputs):
     assert all(g is not None and np.isfinite(g.numpy()).all() and np.any(g.numpy()) for g in grads)
 
 
-@pytest.mark.parametrize("name, reference", [
-    ("L1", lambda x, r: np.abs(x - r)),
-    ("L2", lambda x, r: (x - r) ** 2),
-    ("relL2", lambda x, r: (x - r) ** 2 / (r ** 2 + 0.01)),
-])
-def test_losses(name, reference):
+LOSS_REFERENCES = {"L1": lambda x, r: np.abs(x - r), "L2": lambda x, r: (x - r) ** 2,
+                   "relL2": lambda x, r: (x - r) ** 2 / (r ** 2 + 0.01)}
+
+
+@pytest.mark.parametrize("name", LOSS_REFERENCES)
+def test_losses(name):
     rng = np.random.default_rng(8)
     x, r = rng.normal(size=(2, 4, 5, 3)), rng.normal(size=(2, 4, 5, 3))
     got = M.Loss(tf.constant(x, tf.float32), tf.constant(r, tf.float32), name).numpy()
-    np.testing.assert_allclose(got, reference(x, r).mean(), rtol=1e-5)
+    np.testing.assert_allclose(got, LOSS_REFERENCES[name](x, r).mean(), rtol=1e-5)
 
 
 @pytest.mark.parametrize("name, power", [("L1", 1), ("L2", 2), ("relL2", 0)])
@@ -278,11 +278,11 @@ def test_patch_weights_weigh_each_patch_mean(name, power):
     weights = M.exposure_loss_weights(tf.constant(exposure, tf.float32), name).numpy()
     np.testing.assert_allclose(weights, exposure ** -power, rtol=1e-6)
     got = M.Loss(tf.constant(x, tf.float32), tf.constant(r, tf.float32), name, tf.constant(weights)).numpy()
-    per_patch = M.Loss(tf.constant(x[:1], tf.float32), tf.constant(r[:1], tf.float32), name).numpy()
-    expected = np.mean([float(M.Loss(tf.constant(x[i:i + 1], tf.float32), tf.constant(r[i:i + 1], tf.float32),
-                                     name)) * weights[i] for i in range(3)])
+    # NumPy: the mean over patches of each patch's mean error times its weight
+    expected = np.mean([weights[i] * LOSS_REFERENCES[name](x[i], r[i]).mean() for i in range(3)])
     np.testing.assert_allclose(got, expected, rtol=1e-5)
-    assert per_patch != pytest.approx(got)
+    if power:   # the weights change the loss (relL2 keeps weight 1 for every exposure)
+        assert LOSS_REFERENCES[name](x, r).mean() != pytest.approx(got, rel=1e-3)
 
 
 def test_unknown_loss_is_refused():

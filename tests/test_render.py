@@ -749,7 +749,20 @@ def test_a_contact_sheet_shows_each_file_and_refuses_one_without_buffer_layers(t
     out = tmp_path / "sheet.png"
     argv = ["contact-sheet", f"--output={out}", str(tmp_path / "a.exr"), str(tmp_path / "b.exr")]
     assert contact_sheet.COMMAND.run(contact_sheet.main, argv) == 0
-    assert Image.open(out).size[0] > Image.open(out).size[1] > 0   # two rows, a column per layer
+    # a column per layer (the 12 of format §1), a row per file: figsize (columns x 1.6 + 0.2,
+    # rows x 1.6 x 12 / 16 + 0.6) inches at 100 dpi
+    assert Image.open(out).size == (round(100 * (12 * 1.6 + 0.2)), round(100 * (2 * 1.6 * 12 / 16 + 0.6)))
+    assert contact_sheet.COMMAND.run(contact_sheet.main, argv[:1] + ["--layers=albedo,default"] + argv[1:]) == 0
+    assert Image.open(out).size == (round(100 * (2 * 1.6 + 0.2)), round(100 * (2 * 1.6 * 12 / 16 + 0.6)))
+    # what each tile shows: normals as 0.5 n + 0.5, depth over its maximum, a variance as log10
+    # spread over its range, colour as the LDR image
+    n = np.array([[[-1.0, 0.0, 1.0]]])
+    np.testing.assert_allclose(contact_sheet.layer_image("normal", n), [[[0.0, 0.5, 1.0]]])
+    np.testing.assert_allclose(contact_sheet.layer_image("depth", np.array([[[2.0], [8.0]]])), [[[0.25] * 3, [1.0] * 3]])
+    variance = contact_sheet.layer_image("diffuseVariance", np.array([[[1e-4], [1e-2], [1.0], [0.0]]]))
+    np.testing.assert_allclose(variance[0, :, 0], [0.0, 0.5, 1.0, 0.0])   # 0: shown as the lowest
+    colour = np.array([[[0.5, 2.0, -1.0]]])
+    np.testing.assert_allclose(contact_sheet.layer_image("default", colour), [[[0.5 ** (1 / 2.2), 1.0, 0.0]]], rtol=1e-6)
     from test_convert import write_exr
     write_exr(tmp_path / "cycles.exr", {f"ViewLayer.Combined.{c}": np.ones((12, 16), np.float32) for c in "RGB"})
     assert contact_sheet.COMMAND.run(contact_sheet.main, argv[:2] + [str(tmp_path / "cycles.exr")]) == 1

@@ -57,7 +57,21 @@ def test_a_stream_has_no_overlap_and_lags_by_the_receptive_radius(tiny):
     # the whole pass: SAME convolutions, then the kernel cropped by k // 2: row i is row i + half
     whole = kpcn.reconstruct_component(network(x), x[..., :3], config).numpy()[0]
     stream = ComponentStream(network, config, strip=8, width=19)
+    convolved = []   # (input rows, output rows) of each convolution: the 2h-row tail kept + the strip
+    convolve = stream._convolve
+
+    def recorded(layer, tail, x):
+        y, kept = convolve(layer, tail, x)
+        convolved.append((tail.shape[1] + x.shape[1], y.shape[1]))
+        return y, kept
+
+    stream._convolve = recorded
     streamed = np.concatenate([stream.step(tf.constant(x[:, i:i + 8])).numpy()[0] for i in range(0, 40, 8)])
+    # each convolution's input is its 2h rows kept from the strip before and the 8 new ones, so it
+    # computes 8 rows a step: each row of the frame once (traced from the second step: the Python
+    # wrapper sees the first, eager, step and the trace)
+    h = config.kernelSize // 2
+    assert convolved == [(8 + 2 * h, 8)] * (2 * config.numLayers), convolved
     assert streamed.shape == (40, 19 - 2 * half, 3)   # row j: row j - m of the input
     # exact from row m of the input on (the zero tails reach m rows), up to the whole pass's own
     # bottom margin of m rows

@@ -502,3 +502,9 @@ def test_features_are_assembled_in_float32_as_the_float64_concatenation_cast():
     got = concatenate_float32(parts)
     assert got.dtype == np.float32 and got.shape == (5, 7, 10) and np.all(np.isfinite(got))
     np.testing.assert_array_equal(got, expected)
+    # and by hand, not through to_float32: the values beyond float32 at its largest, the others cast
+    top = np.finfo(np.float32).max
+    assert (got[0, 0, 0], got[1, 1, 3], got[2, 2, 5]) == (top, -top, top)
+    inside = np.ones(got.shape, bool)
+    inside[0, 0, 0] = inside[1, 1, 3] = inside[2, 2, 5] = False
+    np.testing.assert_array_equal(got[inside], np.concatenate(parts, axis=-1)[inside].astype(np.float32))
