@@ -61,9 +61,14 @@ def test_non_finite_input_is_counted_and_warned_about(tmp_path):
     layers, _ = stability.case_layers("NaN in every layer")
     path = str(tmp_path / "nan.exr")
     exr.write_buffers(path, layers)
-    with pytest.warns(errors.NonFiniteInputWarning, match="nan.exr: layer 'default' has"):
+    with pytest.warns(errors.NonFiniteInputWarning) as warned:
         buffer = exr.read_buffers(path)
     assert set(buffer.nonfinite) == set(layers) and all(v > 0 for v in buffer.nonfinite.values())
+    # one warning a layer, naming the file, the layer and its count
+    messages = [str(w.message) for w in warned]
+    assert len(messages) == len(layers)
+    for name, count in buffer.nonfinite.items():
+        assert sum(m.startswith(f"{path}: layer '{name}' has {count} non-finite values") for m in messages) == 1, name
 
 
 def test_half_float_fireflies_overflow_to_inf_and_are_zeroed(tmp_path):
