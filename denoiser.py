@@ -95,6 +95,14 @@ def learning_rate(rate: float, steps: int, warmup: int = 0, schedule: str = "con
         warmup_target=rate if warmup else None, warmup_steps=warmup)
 
 
+def _gradients(tape: tf.GradientTape, loss: tf.Tensor, variables: list) -> list[tf.Tensor]:
+    """The loss's gradients, zeros (not None) for a network it does not reach (the diffuse one under
+    model.skips_diffuse_network), so that every optimiser step and gradient norm is as if it ran.
+    (tape.gradient's unconnected_gradients=ZERO does not take Keras 3 variables.)"""
+    gradients = tape.gradient(loss, variables)
+    return [tf.zeros_like(v) if g is None else g for g, v in zip(gradients, variables, strict=True)]
+
+
 class Trainer:
     """The paper's two-phase schedule over a tf.data stream of patch batches, resumable.
 
@@ -175,7 +183,7 @@ class Trainer:
             # one backward pass: the diffuse loss depends on the diffuse network alone and the
             # specular loss on the specular one, so the sum's gradient holds each loss's own
             scaled = (diffuse + specular) / self.replicas
-        gradients = tape.gradient(scaled, self.all_vars)
+        gradients = _gradients(tape, scaled, self.all_vars)
         n = len(self.diffuse_vars)
         diffuse_gradients, specular_gradients = gradients[:n], gradients[n:]
         self.diffuse_optimizer.apply_gradients(zip(diffuse_gradients, self.diffuse_vars))
@@ -189,7 +197,7 @@ class Trainer:
         with tf.GradientTape() as tape:
             diffuse, specular, final = self._losses(batch)
             scaled = final / self.replicas
-        gradients = tape.gradient(scaled, self.all_vars)
+        gradients = _gradients(tape, scaled, self.all_vars)
         self.fine_tune_optimizer.apply_gradients(zip(gradients, self.all_vars))
         n = len(self.diffuse_vars)
         return diffuse, specular, final, tf.linalg.global_norm(gradients[:n]), tf.linalg.global_norm(gradients[n:])

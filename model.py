@@ -141,19 +141,33 @@ def noisy_final(batch: dict, config: Config) -> tf.Tensor:
                               crop_to_output(batch["albedo"], config))
 
 
+def skips_diffuse_network(config: Config) -> bool:
+    """Whether the diffuse network never runs: KPCN without the decomposition (--decomposition=none),
+    whose diffuse component is zero everywhere (utilities.merge_components), as the tiling's skip of
+    empty components does at evaluation. DPCN's network predicts colour itself and always runs."""
+    return config.decomposition == "none" and config.model == "KPCN"
+
+
 def EvaluateNetwork(data: dict[str, tf.Tensor], diffuseNetwork: keras.Model, specularNetwork: keras.Model,
                     config: Config, training: bool = False) -> dict[str, tf.Tensor]:
     """Both networks on a batch and eq. 4.
 
     data: diffInput, specInput [B, H, W, 27]; albedo [B, H, W, 3] (the noisy albedo).
     Returns diffuse, specular (transformed spaces) and final (linear radiance), each
-    [B, H-k+1, W-k+1, 3] float32, on the central region (the crop of the targets).
+    [B, H-k+1, W-k+1, 3] float32, on the central region (the crop of the targets). Without the
+    decomposition (skips_diffuse_network) the diffuse output is zero and its network is not run.
     """
     k = config.reconPatchSize
     outputs = {}
     for component, network, key in (("diffuse", diffuseNetwork, "diffInput"),
                                     ("specular", specularNetwork, "specInput")):
         network_input = data[key]
+        if component == "diffuse" and skips_diffuse_network(config):
+            # eq. 2 on a zero colour is zero whatever the kernel: the same output (and, with
+            # unconnected gradients as zeros, the same training step) without half the convolutions
+            outputs[component] = crop_to_valid(tf.zeros_like(network_input[..., 0:config.outputChannels],
+                                                             tf.float32), k)
+            continue
         colour = network_input[..., 0:config.outputChannels]  # c~, channels 0-2 (format §2)
         outputs[component] = reconstruct_component(network(network_input, training=training), colour, config)
     albedo = crop_to_valid(tf.cast(data["albedo"], tf.float32), k)

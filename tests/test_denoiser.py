@@ -1510,3 +1510,22 @@ def test_evaluation_reads_and_writes_by_bands(tiny_model, tmp_path, monkeypatch)
     assert report["previewStep"] == 2
     preview = np.asarray(Image.open(f"{tmp_path}/den.png"))
     np.testing.assert_allclose(preview / 255, metrics.ldr(expected[::2, ::2]), atol=1 / 255 + 1e-6)
+
+
+def test_without_the_decomposition_training_leaves_the_skipped_diffuse_network_as_initialised(tmp_path):
+    """KPCN without the decomposition trains one network: both phases run with the diffuse network
+    skipped (its gradients zeros, not None), so its weights stay the seeded initialisation and its
+    gradient norm is 0, while the specular network learns."""
+    write_frames(tmp_path)
+    config = tiny_config(tmp_path, decomposition="none", outputDir=f"{tmp_path}/records-none",
+                         learningRate=1e-3, fineTuneLearningRate=1e-3)
+    U.GenerateTrainingData(config, framesPerShard=2, progress=False)
+    summary = denoiser.train(config, progress=False)
+    assert summary["steps"] == config.numIterations + config.fineTuneIterations
+    assert summary["losses"][0] == 0 and summary["losses"][3] == 0   # the diffuse loss and gradient norm
+    trained, fresh = denoiser.Trainer(config.replace(checkpointDir=f"{tmp_path}/other")), denoiser.Trainer(config)
+    trained.model.load_weights(summary["weights"])
+    for a, b in zip(trained.model.diffuseNetwork.get_weights(), fresh.model.diffuseNetwork.get_weights(), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert any(np.abs(a - b).max() > 1e-4 for a, b in zip(trained.model.specularNetwork.get_weights(),
+                                                         fresh.model.specularNetwork.get_weights(), strict=True))

@@ -288,3 +288,40 @@ def test_patch_weights_weigh_each_patch_mean(name, power):
 def test_unknown_loss_is_refused():
     with pytest.raises(ValueError, match="errorFunc 'L3'"):
         M.Loss(tf.zeros([1]), tf.zeros([1]), "L3")
+
+
+def test_without_the_decomposition_kpcn_skips_the_diffuse_network_with_the_same_outputs_and_gradients():
+    """--decomposition=none: the diffuse colour is zero, so eq. 2 gives zero whatever the diffuse
+    network predicts. EvaluateNetwork does not run it (half a step's convolutions) and gives the
+    outputs and the specular and final losses' gradients of running it; DPCN still runs it."""
+    config = Config.defaults(**TINY, decomposition="none")
+    merged = [U.merge_components(random_layers(13, 13, seed=s)) for s in (3, 4)]
+    batch = {key: tf.constant(np.stack([U.make_network_inputs(layers, decomposition="none")[key]
+                                        for layers in merged])) for key in ("diffInput", "specInput", "albedo")}
+    assert M.skips_diffuse_network(config) and not M.skips_diffuse_network(config.replace(model="DPCN"))
+    assert not M.skips_diffuse_network(config.replace(decomposition="diffuse-specular"))
+    denoiser = M.Denoiser(config)
+    calls = []
+    diffuse = denoiser.diffuseNetwork
+    counting = lambda x, training=False: calls.append(1) or diffuse(x, training=training)  # noqa: E731
+    both = config.replace(decomposition="diffuse-specular")   # the same networks, both run
+    with tf.GradientTape(persistent=True) as tape:
+        skipped = M.EvaluateNetwork(batch, counting, denoiser.specularNetwork, config)
+        assert not calls
+        ran = M.EvaluateNetwork(batch, counting, denoiser.specularNetwork, both)
+        assert calls
+        losses = [M.Loss(out["final"], tf.ones_like(out["final"])) + M.Loss(out["specular"], tf.zeros_like(out["specular"]))
+                  for out in (skipped, ran)]
+    for name in ("diffuse", "specular", "final"):
+        np.testing.assert_array_equal(skipped[name].numpy(), ran[name].numpy())
+    assert not np.any(skipped["diffuse"].numpy())
+    variables = denoiser.diffuseNetwork.trainable_variables + denoiser.specularNetwork.trainable_variables
+    skipped_gradients = tape.gradient(losses[0], variables)
+    ran_gradients = tape.gradient(losses[1], variables)
+    n = len(denoiser.diffuseNetwork.trainable_variables)
+    assert all(g is None for g in skipped_gradients[:n])   # denoiser._gradients makes them zeros
+    skipped_gradients = [tf.zeros_like(v) if g is None else g for g, v in zip(skipped_gradients, variables)]
+    assert all(not np.any(g.numpy()) for g in ran_gradients[:n])   # the diffuse network never mattered
+    for a, b in zip(skipped_gradients, ran_gradients, strict=True):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-6, atol=1e-12)
+    assert np.any(ran_gradients[-1].numpy())
