@@ -282,6 +282,52 @@ def test_variance_layers_match_the_spread_of_independent_renders(mi, method):
         assert 0.7 < ratio < 1.4, f"{method} {layer}: empirical / estimated variance = {ratio:.3f}"
 
 
+@pytest.mark.parametrize("method, spp, passes", [("moments", 6, 0), ("passes", 6, 3), ("passes", 6, 0)])
+def test_variance_layers_are_exactly_the_sample_variance_of_the_mean(mi, monkeypatch, method, spp, passes):
+    """The variance arithmetic on known samples: Mitsuba's render is replaced by one that returns
+    the integrator's channels (per-sample means, then with `moments` the means of each layer's
+    sum of x_c^2) of samples drawn here. Each layer's variance must be the NumPy variance of its
+    pixel mean: moments, mean_c var(x_c, ddof=1) / spp; equal passes, mean_c var(pass means,
+    ddof=1) / passes; unequal passes (6 spp in AUTO's 4: 2, 2, 1, 1), sum_i n_i (m_i - m)^2 /
+    ((P - 1) spp)."""
+    from renderer.integrator import MOMENT_LAYERS
+    height, width = 4, 5
+    drawn = []   # each call's samples, layer -> n x H x W x C
+
+    def fake_render(scene, sensor, integrator, spp, seed):
+        rng = np.random.default_rng(seed)
+        samples = {"default": rng.lognormal(0, 1.0, (spp, height, width, 3)),
+                   "albedo": rng.uniform(0, 1, (spp, height, width, 3)),
+                   "normal": rng.normal(0, 1, (spp, height, width, 3)),
+                   "depth": rng.uniform(1, 9, (spp, height, width, 1))}
+        samples["diffuse"] = samples["default"] * rng.uniform(0, 1, (spp, height, width, 3))
+        samples["specular"] = samples["default"] - samples["diffuse"]
+        drawn.append(samples)
+        channels = [samples[name].mean(axis=0) for name in ("default", "diffuse", "albedo", "normal", "depth")]
+        channels += [np.square(samples[name]).sum(axis=-1, keepdims=True).mean(axis=0) for name in MOMENT_LAYERS]
+        channels = channels if method == "moments" else channels[:5]
+        return np.concatenate(channels, axis=-1).astype(np.float32)
+
+    monkeypatch.setattr(mi, "render", fake_render)
+    layers = render.render_layers(None, {"fov": 40, "to_world": mi.ScalarTransform4f()}, width, height,
+                                  spp=spp, passes=passes, seed=3, variance_method=method)
+    sizes = render.pass_sizes(spp, passes, method)
+    assert [len(d["default"]) for d in drawn] == sizes
+    for name in ("default", "diffuse", "specular", "albedo", "normal", "depth"):
+        every = np.concatenate([d[name] for d in drawn])                     # spp x H x W x C
+        np.testing.assert_allclose(layers[name], every.mean(axis=0), rtol=1e-5, atol=1e-6)
+        if method == "moments":
+            expected = every.var(axis=0, ddof=1).mean(axis=-1) / spp
+        else:
+            means = np.stack([d[name].mean(axis=0) for d in drawn])            # P x H x W x C
+            n = np.asarray(sizes, np.float64)[:, None, None, None]
+            expected = (n * np.square(means - every.mean(axis=0))).sum(axis=0).mean(axis=-1) / ((len(sizes) - 1) * spp)
+            if len(set(sizes)) == 1:   # the same, as the textbook's variance of the passes' means
+                np.testing.assert_allclose(expected, means.var(axis=0, ddof=1).mean(axis=-1) / len(sizes), rtol=1e-9)
+        np.testing.assert_allclose(layers[name + "Variance"][..., 0], expected, rtol=2e-4, atol=1e-7, err_msg=name)
+    assert sizes == {"moments": [6], "passes": [2, 2, 2] if passes else [2, 2, 1, 1]}[method]
+
+
 def test_distinct_seeds_give_independent_noise_and_equal_seeds_repeat(mi):
     scene, camera = mixed_scene(mi)
     a = render.render_layers(scene, camera, 12, 12, spp=4, passes=2, seed=1)
