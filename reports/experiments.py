@@ -679,6 +679,13 @@ def other_l1(name: str) -> bool:
     return name in CONFIGURATIONS and any(key in CONFIGURATIONS[name][1] for key in OTHER_L1)
 
 
+def other_component(name: str) -> bool:
+    """Whether a configuration's networks denoise other components than the base's (one network on
+    the whole colour): their ratios to the noisy input, normalised as they are, are of another
+    image, and only the final image's compares with the base."""
+    return name in CONFIGURATIONS and "decomposition" in CONFIGURATIONS[name][1]
+
+
 def early_step(runs: dict[str, list[dict]], names) -> int | None:
     """The validation step that every run of `names` has nearest a third of the shortest of them
     (how fast a configuration learns: the paper's KPCN-against-DPCN claim), None where there is
@@ -935,7 +942,8 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         "The final weights by seed: each configuration's mean and the spread of its seeds",
         "The ratios of the table above", ratios,
         (("diffuse", "diffuse ratio"), ("specular", "specular ratio"), ("final", "final relMSE ratio"),
-         ("finalMedian", "final relMSE median ratio")))[:-1]
+         ("finalMedian", "final relMSE median ratio")),
+        incomparable=lambda name, key: key in NETWORKS and other_component(name))[:-1]
     chosen = command.backgroundOf
     if chosen in errors and len(set(errors[chosen]["family"])) > 1:   # one family (the random scenes): nothing to split
         lines += ["", f"Where the validation L1 of `{chosen}` comes from: its mean absolute error per family "

@@ -439,6 +439,7 @@ def test_final_weights_by_seed_compare_the_final_image_with_the_base(tmp_path, m
     base_final = (0.4 + 0.5) / 2   # geometric means sqrt(0.2 * 0.8) and sqrt(0.25 * 1.0)
     cells = [c.strip() for c in other.strip("|").split("|")]
     assert cells[1] == "2" and cells[2] == "—" and cells[6] == "—", cells
+    assert cells[7] == "not comparable", cells   # its "specular" network denoises the whole colour
     assert cells[4] == f"{math.sqrt(0.36):.4f} (0%)", cells
     assert cells[8] == f"{math.sqrt(0.36) / base_final - 1:+.0%} (25%): separates", cells
     base_cells = [c.strip() for c in base.strip("|").split("|")]
