@@ -126,6 +126,26 @@ def reduce_patch_errors(per_patch: dict[str, np.ndarray]) -> dict:
     return values
 
 
+def log_validation(values: dict, writer, step: int) -> None:
+    """reduce_patch_errors' figures as TensorBoard scalars under validation/. Each is passed as a
+    float64: a Python float beyond float32's range (an untrained DPCN's exp(log colour) gives mean
+    relMSEs of 1e39) is refused by TensorFlow's conversion, while a float64 is cast by the summary
+    to float32 and logged as inf."""
+    def scalar(name, value):
+        tf.summary.scalar(f"validation/{name}", np.float64(value))
+
+    with writer.as_default(step=step):
+        scalar("relMSE", values["relMSE"])
+        scalar("relMSE_ratio_to_noisy", values["relMSERatio"])
+        scalar("relMSE_ratio_to_noisy_median", values["relMSERatioMedian"])
+        scalar("share_worse_than_noisy", values["relMSEWorseShare"])
+        for stop, ratio in values.get("relMSERatioByStop", {}).items():
+            scalar(f"relMSE_ratio_to_noisy_at_{stop}_stops", ratio)
+        for name in ("diffuse", "specular"):
+            scalar(f"{name}_L1", values[name])
+            scalar(f"{name}_L1_noisy_input", values[f"{name}Noisy"])
+
+
 def validate(model, config: Config, validation: tf.data.Dataset, writer=None, step: int = 0,
              per_patch: bool = False) -> dict:
     """Metrics over a validation set (reduce_patch_errors); with a writer, logs them and images of
@@ -151,14 +171,5 @@ def validate(model, config: Config, validation: tf.data.Dataset, writer=None, st
         raise TrainingError("the validation set has no patches")
     values = reduce_patch_errors(arrays)
     if writer is not None:
-        with writer.as_default(step=step):
-            tf.summary.scalar("validation/relMSE", values["relMSE"])
-            tf.summary.scalar("validation/relMSE_ratio_to_noisy", values["relMSERatio"])
-            tf.summary.scalar("validation/relMSE_ratio_to_noisy_median", values["relMSERatioMedian"])
-            tf.summary.scalar("validation/share_worse_than_noisy", values["relMSEWorseShare"])
-            for stop, ratio in values.get("relMSERatioByStop", {}).items():
-                tf.summary.scalar(f"validation/relMSE_ratio_to_noisy_at_{stop}_stops", ratio)
-            for name in ("diffuse", "specular"):
-                tf.summary.scalar(f"validation/{name}_L1", values[name])
-                tf.summary.scalar(f"validation/{name}_L1_noisy_input", values[f"{name}Noisy"])
+        log_validation(values, writer, step)
     return values | ({"perPatch": arrays} if per_patch else {})

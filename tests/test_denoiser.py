@@ -1529,3 +1529,27 @@ def test_without_the_decomposition_training_leaves_the_skipped_diffuse_network_a
         np.testing.assert_array_equal(a, b)
     assert any(np.abs(a - b).max() > 1e-4 for a, b in zip(trained.model.specularNetwork.get_weights(),
                                                          fresh.model.specularNetwork.get_weights(), strict=True))
+
+
+def test_validation_figures_beyond_float32_are_logged_as_inf(tmp_path):
+    """An untrained DPCN's validation relMSE (a mean of exp(log colour) errors, 1e39) is beyond
+    float32: TensorFlow refuses such a Python float, which stopped a DPCN run at its first
+    validation. log_validation logs it as inf and every other figure as it is."""
+    from kpcnlib.validation import log_validation
+    from reports import plot_training
+
+    values = {"relMSE": 1e39, "relMSERatio": 2.5, "relMSERatioMedian": 1.5, "relMSEWorseShare": 0.25,
+              "relMSERatioByStop": {"-4": 3.0, "+4": 0.5}, "diffuse": 0.125, "diffuseNoisy": 0.5,
+              "specular": 1e300, "specularNoisy": 0.75}
+    with pytest.raises(ValueError):   # what the summary refused before
+        tf.constant(values["relMSE"])
+    writer = tf.summary.create_file_writer(str(tmp_path))
+    log_validation(values, writer, step=300)
+    writer.close()
+    scalars = plot_training.read_scalars(str(tmp_path))
+    assert scalars["validation/relMSE"] == [(300, float("inf"))] == scalars["validation/specular_L1"]
+    assert scalars["validation/relMSE_ratio_to_noisy_at_-4_stops"] == [(300, 3.0)]
+    for name, key in (("relMSE_ratio_to_noisy", "relMSERatio"), ("relMSE_ratio_to_noisy_median", "relMSERatioMedian"),
+                      ("share_worse_than_noisy", "relMSEWorseShare"), ("diffuse_L1", "diffuse"),
+                      ("diffuse_L1_noisy_input", "diffuseNoisy"), ("specular_L1_noisy_input", "specularNoisy")):
+        assert scalars[f"validation/{name}"] == [(300, values[key])], name
