@@ -162,13 +162,12 @@ def EvaluateNetwork(data: dict[str, tf.Tensor], diffuseNetwork: keras.Model, spe
     for component, network, key in (("diffuse", diffuseNetwork, "diffInput"),
                                     ("specular", specularNetwork, "specInput")):
         network_input = data[key]
+        colour = network_input[..., 0:config.outputChannels]  # c~, channels 0-2 (format §2)
         if component == "diffuse" and skips_diffuse_network(config):
             # eq. 2 on a zero colour is zero whatever the kernel: the same output (and, with
             # unconnected gradients as zeros, the same training step) without half the convolutions
-            outputs[component] = crop_to_valid(tf.zeros_like(network_input[..., 0:config.outputChannels],
-                                                             tf.float32), k)
+            outputs[component] = crop_to_valid(tf.zeros_like(colour, tf.float32), k)
             continue
-        colour = network_input[..., 0:config.outputChannels]  # c~, channels 0-2 (format §2)
         outputs[component] = reconstruct_component(network(network_input, training=training), colour, config)
     albedo = crop_to_valid(tf.cast(data["albedo"], tf.float32), k)
     outputs["final"] = combine_components(outputs["diffuse"], outputs["specular"], albedo)

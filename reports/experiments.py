@@ -676,14 +676,19 @@ OTHER_L1 = ("reconPatchSize", "decomposition", "model")
 
 def other_l1(name: str) -> bool:
     """Whether a configuration's validation L1 measures other pixels or another space than the base's."""
-    return name in CONFIGURATIONS and any(key in CONFIGURATIONS[name][1] for key in OTHER_L1)
+    return overrides_any(name, OTHER_L1)
+
+
+def overrides_any(name: str, keys) -> bool:
+    """Whether configuration `name` (a CONFIGURATIONS key, not a run name) overrides any of the flags `keys`."""
+    return name in CONFIGURATIONS and any(key in CONFIGURATIONS[name][1] for key in keys)
 
 
 def other_component(name: str) -> bool:
     """Whether a configuration's networks denoise other components than the base's (one network on
     the whole colour): their ratios to the noisy input, normalised as they are, are of another
     image, and only the final image's compares with the base."""
-    return name in CONFIGURATIONS and "decomposition" in CONFIGURATIONS[name][1]
+    return overrides_any(name, ("decomposition",))
 
 
 def early_step(runs: dict[str, list[dict]], names) -> int | None:
