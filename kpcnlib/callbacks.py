@@ -117,8 +117,8 @@ class Validation(TrainingCallback):
         if step % self.every and step != self.total:
             return
         v = self.validate(self.writer, step)
-        if self.verbose:
-            tqdm.write(f"step {step} validation: relMSE {v['relMSE']:.4f} (ratio to noisy {v['relMSERatio']:.4f}); "
+        if self.verbose:   # %g: a diverging DPCN's relMSE reaches 1e74
+            tqdm.write(f"step {step} validation: relMSE {v['relMSE']:.4g} (ratio to noisy {v['relMSERatio']:.5g}); "
                        f"L1 diffuse {v['diffuse']:.4f} (noisy {v['diffuseNoisy']:.4f}), specular "
                        f"{v['specular']:.4f} (noisy {v['specularNoisy']:.4f})")
 

@@ -1553,3 +1553,16 @@ def test_validation_figures_beyond_float32_are_logged_as_inf(tmp_path):
                       ("share_worse_than_noisy", "relMSEWorseShare"), ("diffuse_L1", "diffuse"),
                       ("diffuse_L1_noisy_input", "diffuseNoisy"), ("specular_L1_noisy_input", "specularNoisy")):
         assert scalars[f"validation/{name}"] == [(300, values[key])], name
+
+
+def test_the_validation_line_stays_one_short_line_for_a_diverging_run(capsys):
+    """A diverging DPCN's validation relMSE reached 1e74: printed as a fixed-point number it was a
+    75-digit line. relMSE and its ratio are printed in significant digits (%g), the L1s to 4 decimals."""
+    from kpcnlib import callbacks
+
+    values = {"relMSE": 3.8019670031450453e74, "relMSERatio": 3592.3718, "diffuse": 0.40343,
+              "diffuseNoisy": 0.70841, "specular": 0.48212, "specularNoisy": 0.087512}
+    callbacks.Validation(lambda writer, step: values, writer=None, every=300, total=3000,
+                         verbose=True).on_step(2700, losses=None)
+    assert capsys.readouterr().out == ("step 2700 validation: relMSE 3.802e+74 (ratio to noisy 3592.4); "
+                                       "L1 diffuse 0.4034 (noisy 0.7084), specular 0.4821 (noisy 0.0875)\n")
