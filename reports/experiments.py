@@ -40,6 +40,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import os
 import re
 import shutil
@@ -670,8 +671,10 @@ def seed_lines(runs: dict[str, list[dict]], last_steps: dict[str, int], title: s
 
 
 # Overrides whose networks' L1 is not the base's figure: of other pixels (a kernel size crops its
-# patches to a region of its own) or of another space (one network on the whole colour; DPCN's).
-OTHER_L1 = ("reconPatchSize", "decomposition", "model")
+# patches to a region of its own) or of another space (one network on the whole colour). DPCN's
+# networks predict the base's targets (albedo-divided diffuse, log specular) on the base's crop, so
+# their L1 is the base's figure (the paper compares the two networks' training losses).
+OTHER_L1 = ("reconPatchSize", "decomposition")
 
 
 def other_l1(name: str) -> bool:
@@ -712,8 +715,22 @@ def seed_groups(figures: dict) -> dict[str, list]:
 
 
 def separation(difference: float, bracket: float) -> str:
-    """A difference of means against its bracket (the larger spread): the table's verdict."""
+    """A difference of means against its bracket (the larger spread): the table's verdict; none where
+    either is not finite (a mean beyond float32's range: a diverging DPCN's relMSE of 1e74)."""
+    if not (math.isfinite(difference) and math.isfinite(bracket)):
+        return "not finite, no verdict"
     return "separates" if abs(difference) > bracket else "inside the spread"
+
+
+def change(difference: float) -> str:
+    """A relative difference of means: a percentage, or as a factor from 10x up (+1294614% is 1.29e+04x)."""
+    return f"{difference:+.0%}" if abs(difference) < 9 or not math.isfinite(difference) else f"{difference + 1:.3g}x"
+
+
+def figure(value: float, decimals: int) -> str:
+    """A table's figure: `decimals` places below 1e4, three significant digits above (a diverging
+    run's 1e10 frame ratios and 1e74 relMSE stay one short cell)."""
+    return f"{value:.{decimals}f}" if abs(value) < 1e4 or not math.isfinite(value) else f"{value:.2e}"
 
 
 def seed_table(title: str, what: str, figures: dict[str, dict], keys: tuple[tuple[str, str], ...],
@@ -734,14 +751,15 @@ def seed_table(title: str, what: str, figures: dict[str, dict], keys: tuple[tupl
              "the base: the relative difference of the means, and in brackets the larger of the two "
              "configurations' spreads (for a configuration of one seed, the base's); a difference inside its "
              "bracket does not separate the two. \"not comparable\": an L1 of other pixels or of another space than "
-             "the base's (a kernel size's own crop, one network on the whole colour, DPCN): the relMSE ratio "
-             "compares those.", "",
+             "the base's (a kernel size's own crop, one network on the whole colour): the relMSE ratio "
+             "compares those (DPCN's networks predict the base's targets on its crop: their L1 compares). "
+             "\"not finite, no verdict\": a mean beyond float32's range (a diverging run's).", "",
              "| config | seeds | " + " | ".join(f"{label} mean (spread)" for _, label in keys) + " | "
              + " | ".join(f"{label} vs base" for _, label in keys) + " |",
              "|---|---|" + "---|" * (2 * len(keys))]
     for name, means in summary.items():
         single = len(groups[name]) == 1   # one seed: no spread of its own (mean_and_spread gives 0)
-        cells = ["—" if means[key] is None else f"{means[key][0]:.4f} ({'—' if single else f'{means[key][1]:.0%}'})"
+        cells = ["—" if means[key] is None else f"{figure(means[key][0], 4)} ({'—' if single else f'{means[key][1]:.0%}'})"
                  for key, _ in keys]
         if "base" in summary and name != "base":
             base = summary["base"]
@@ -753,7 +771,7 @@ def seed_table(title: str, what: str, figures: dict[str, dict], keys: tuple[tupl
                     cells.append("not comparable")
                     continue
                 difference, bracket = means[key][0] / base[key][0] - 1, max(means[key][1], base[key][1])
-                cells.append(f"{difference:+.0%} ({bracket:.0%}): {separation(difference, bracket)}")
+                cells.append(f"{change(difference)} ({bracket:.0%}): {separation(difference, bracket)}")
         else:
             cells += [""] * len(keys)
         lines.append(f"| {name} | {len(groups[name])} | " + " | ".join(cells) + " |")
@@ -822,9 +840,9 @@ def results_table(rows: list[dict], names: list[str], command) -> str:
                 lines.append(f"| {name} | {question(name)} | not run | | | | | |")
                 continue
             lines.append(f"| {name} | {question(name)} | {at_step(name)} | {figures['seconds']:.0f} | "
-                         f"{figures['diffuse']:.4f} ({figures['diffuse_noisy']:.4f}) | "
-                         f"{figures['specular']:.4f} ({figures['specular_noisy']:.4f}) | {figures['relMSE']:.4f} | "
-                         f"{figures['relMSERatio']:.4f} |")
+                         f"{figure(figures['diffuse'], 4)} ({figures['diffuse_noisy']:.4f}) | "
+                         f"{figure(figures['specular'], 4)} ({figures['specular_noisy']:.4f}) | "
+                         f"{figure(figures['relMSE'], 4)} | {figure(figures['relMSERatio'], 4)} |")
         lines.append("")
     diverged = {name: record for name in names if (record := run_json(name, command, DIVERGED)) is not None}
     if diverged:
@@ -918,8 +936,8 @@ def final_weights_lines(names: list[str], command) -> list[str]:
         the median over patches of the final image's ratio."""
         geometric = {n: geometric_mean_ratio(result[n], result[n + "Noisy"]) for n in columns}
         geometric["finalMedian"] = median_ratio(result["final"], result["finalNoisy"])
-        lines.append(f"| {label} | {steps} | {geometric['diffuse']:.3f} | {geometric['specular']:.3f} | "
-                     f"{geometric['final']:.3f} | {geometric['finalMedian']:.3f} | "
+        lines.append(f"| {label} | {steps} | {figure(geometric['diffuse'], 3)} | {figure(geometric['specular'], 3)} | "
+                     f"{figure(geometric['final'], 3)} | {figure(geometric['finalMedian'], 3)} | "
                      f"{worse_share(result['final'], result['finalNoisy']):.1%} |")
         return geometric
 
@@ -1093,7 +1111,7 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
                      "specular fireflies that a one-hot kernel keeps in place at one checkpoint and copies onto a "
                      "neighbour at the next, docs/experiments/findings.md, eleventh session).", ""] + header("checkpoint")
     for name, result in results.items():
-        cells = [f"{median([ratio(e, spp) for e in result.values()]):.3f}"
+        cells = [figure(median([ratio(e, spp) for e in result.values()]), 3)
                  if any(spp in e["spp"] for e in result.values()) else "—" for spp in spps]
         tails = {step: tail(entry) for step, entry in result.items()}
         overall[name] = {"frames": median([ratio(e, None) for e in result.values()]),
@@ -1101,12 +1119,12 @@ def whole_frame_lines(names: list[str], command) -> list[str]:
         worse = median([share for _, share in tails.values()])
         frames = len(next(iter(result.values()))["spp"])
         lines.append(f"| {name} | {', '.join(str(step) for step in result)} | {frames} | " + " | ".join(cells)
-                     + f" | {overall[name]['frames']:.3f} | {overall[name]['framesMedian']:.3f} | {worse:.1%} |")
+                     + f" | {figure(overall[name]['frames'], 3)} | {figure(overall[name]['framesMedian'], 3)} | {worse:.1%} |")
         for step, entry in result.items():
-            cells = [f"{ratio(entry, spp):.3f}" if spp in entry["spp"] else "—" for spp in spps]
+            cells = [figure(ratio(entry, spp), 3) if spp in entry["spp"] else "—" for spp in spps]
             median_frame, worse = tails[step]
             by_checkpoint.append(f"| {name} | ckpt-{step} | {len(entry['spp'])} | " + " | ".join(cells)
-                                 + f" | {ratio(entry, None):.3f} | {median_frame:.3f} | {worse:.1%} |")
+                                 + f" | {figure(ratio(entry, None), 3)} | {figure(median_frame, 3)} | {worse:.1%} |")
     return lines + [""] + by_checkpoint + [""] + seed_table(
         "The whole frames by seed: each configuration's mean and the spread of its seeds",
         "The all-frames ratios of the table above", overall,

@@ -611,6 +611,30 @@ def test_the_seeds_are_also_compared_a_third_of_the_way():
     dpcn = next(line for line in lines if line.startswith("| dpcn |"))
     # the median of the validations at 300, 600 and 900 of the seeds: 0.8 and 0.2, mean 0.5
     assert "0.5000 (300%)" in dpcn and "+144% (300%): inside the spread" in dpcn, dpcn
+    # DPCN's networks predict the base's targets on its crop: their L1s are compared, not left out
+    cells = [c.strip() for c in dpcn.strip("|").split("|")]
+    assert cells[6] == cells[7] == "+0% (0%): inside the spread", cells
+
+
+def test_a_mean_beyond_float32_gets_no_verdict_and_a_short_cell():
+    """A diverging DPCN's validation relMSE (1e74) is kept as float32: inf, and so is its seeds'
+    spread. Its comparison with the base is "not finite", not "inside the spread"; a large finite figure
+    is one short cell."""
+    def rows(name, relmse):
+        return [{"config": name, "network": network, "step": 300, "seconds": 1.0, "validation_L1": 0.1,
+                 "noisy_input_L1": 0.2, "validation_relMSE": relmse, "validation_relMSE_ratio": 0.2}
+                for network in ("diffuse", "specular")]
+    runs = {"base": rows("base", 0.5), "base@1": rows("base@1", 0.6), "dpcn": rows("dpcn", float("inf")),
+            "dpcn@1": rows("dpcn@1", 6354489.46)}
+    row = next(line for line in experiments.seed_lines(runs, {name: 300 for name in runs}) if line.startswith("| dpcn |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[4] == "inf (inf%)" and cells[8] == "+inf% (inf%): not finite, no verdict", cells
+    assert experiments.separation(float("nan"), 0.1) == experiments.separation(0.5, float("inf")) == "not finite, no verdict"
+    assert experiments.separation(0.5, 0.2) == "separates" and experiments.separation(-0.1, 0.2) == "inside the spread"
+    assert experiments.change(12946.14) == "1.29e+04x" and experiments.change(9.5) == "10.5x"
+    assert experiments.change(-0.23) == "-23%" and experiments.change(8.5) == "+850%"
+    assert experiments.figure(6354489.46, 3) == "6.35e+06" and experiments.figure(9999.5, 1) == "9999.5"
+    assert experiments.figure(0.1234, 3) == "0.123" and experiments.figure(float("inf"), 3) == "inf"
 
 
 def test_whole_frames_score_the_regular_checkpoints_not_a_time_limited_calls(tmp_path):
