@@ -97,9 +97,9 @@ class Summaries(TrainingCallback):
             tf.summary.scalar("speed/data_wait_fraction", self.times.wait_fraction)
             # training seconds so far (across resumed calls): curves against time
             tf.summary.scalar("time/train_seconds", self.train_seconds())
-        if self.progress is not None:
-            self.progress.describe(f"phase {1 if step <= self.fine_tune_from else 2} loss d={mean[0]:.4f} "
-                                   f"s={mean[1]:.4f} f={mean[2]:.4f} {rate:.1f} patches/s "
+        if self.progress is not None:   # %g: a diverging DPCN's final loss reaches 1e12 and more
+            self.progress.describe(f"phase {1 if step <= self.fine_tune_from else 2} loss d={mean[0]:.5g} "
+                                   f"s={mean[1]:.5g} f={mean[2]:.5g} {rate:.1f} patches/s "
                                    f"data wait {100 * self.times.wait_fraction:.1f}%")
         self._restart()
 

@@ -1566,3 +1566,19 @@ def test_the_validation_line_stays_one_short_line_for_a_diverging_run(capsys):
                          verbose=True).on_step(2700, losses=None)
     assert capsys.readouterr().out == ("step 2700 validation: relMSE 3.802e+74 (ratio to noisy 3592.4); "
                                        "L1 diffuse 0.4034 (noisy 0.7084), specular 0.4821 (noisy 0.0875)\n")
+
+
+def test_the_progress_bar_text_stays_short_for_a_diverging_run(tmp_path):
+    """The progress bar's window losses in %g: a diverging DPCN's final loss (2e12) was a 17-character
+    fixed-point figure, the twin of the validation line above."""
+    from types import SimpleNamespace
+
+    from kpcnlib import callbacks
+
+    shown = []
+    summaries = callbacks.Summaries(tf.summary.create_file_writer(str(tmp_path)), every=2, total=10, batch_size=5,
+                                    fine_tune_from=10, times=SimpleNamespace(wait_fraction=0.0),
+                                    train_seconds=lambda: 1.0, progress=SimpleNamespace(describe=shown.append))
+    for step, losses in ((1, (1.0, 0.25, 2e12)), (2, (1.0448, 0.25, 2.193609483438e12))):
+        summaries.on_step(step, losses)
+    assert shown[0].startswith("phase 1 loss d=1.0224 s=0.25 f=2.0968e+12 "), shown
