@@ -240,7 +240,7 @@ heldout-data: $(STAMP) llvm
 # References the table measured above 5e-4 at their first count, given the samples 1/N says they
 # need (renderer refine adds them to the ones there; measured at 128x128). narrow_opening: 0.016 at
 # 16,384, 0.0040 at 65,536 (1/N holds), so 655,360 for 0.0004 (some 2 h on the 2-core CPU; refine
-# resumes only between targets, so give it in steps when time is short). The random variants are
+# writes it every 65,536 samples, --chunkSpp, so an interrupted run resumes there). The random variants are
 # 1001-1008: random_1000's reference (0.15 at 4,096 spp, caustic fireflies) would need ~300x, some
 # 6 h of this CPU, so that variant was replaced by the next one (issue 27: every reference <= 5e-4).
 HELDOUT_REFINE := random_1003=8192,random_1004=8192,random_1006=16384,random_1007=16384,random_1008=8192,hallway_0000=32768,\

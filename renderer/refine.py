@@ -13,8 +13,9 @@ the file as one estimate of N + M samples:
     variance = (N^2 * old_var + M^2 * new_var) / (N + M)^2         every <layer>Variance (of a mean)
 
 The file is replaced atomically (an interrupted run leaves the old reference) and its header says
-kpcn.spp = N + M, with kpcn.refinements: the earlier counts, e.g. "4096+4096". A reference that
-already has the target's samples is skipped, so the command resumes.
+kpcn.spp = N + M, with kpcn.refinements: the earlier counts, e.g. "4096+4096". A large M is rendered
+in pieces of at most --chunkSpp samples, the file replaced after each (an interrupted run keeps the
+pieces done). A reference that already has the target's samples is skipped, so the command resumes.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ COMMAND = Command("python -m renderer refine", __doc__, tensorflow=False)
 COMMAND.flag("string", "outputDir", "data/heldout", "The dataset folder (its gt/ and dataset.json).")
 COMMAND.flag("list", "references", [], "name=target_spp pairs: a reference's file name without .exr and "
              "the samples it should have in all.")
+COMMAND.flag("integer", "chunkSpp", 65536, "At most this many samples a piece: a reference is written after each, so "
+             "a long refinement interrupted keeps its pieces (each piece's stream named by the samples before it).",
+             lower_bound=1)
 COMMAND.flag("string", "assetsDir", None, "Assets folder (default: the repository's assets/; the dataset's must match).")
 
 
@@ -74,9 +78,11 @@ def combine(old: dict[str, np.ndarray], n: int, new: dict[str, np.ndarray], m: i
     return out
 
 
-def refine(output_dir: str, name: str, target: int, assets_dir: str | None = None) -> dict:
-    """Bring <output_dir>/gt/<name>.exr to `target` samples (module docstring). Returns
-    {"name", "before", "after", "seconds"} (after == before: nothing to do)."""
+def refine(output_dir: str, name: str, target: int, assets_dir: str | None = None,
+           chunk: int | None = None) -> dict:
+    """Bring <output_dir>/gt/<name>.exr to `target` samples (module docstring), in pieces of at most
+    `chunk` samples (None: one piece), the file written after each, so an interrupted run keeps the
+    pieces done. Returns {"name", "before", "after", "seconds"} (after == before: nothing to do)."""
     path = os.path.join(output_dir, "gt", f"{name}.exr")
     if not os.path.isfile(path):
         raise UsageError(f"{path}: no such reference")
@@ -99,27 +105,36 @@ def refine(output_dir: str, name: str, target: int, assets_dir: str | None = Non
                                      + (" (--assetsDir)" if key == "assets" else "")
                                      for key, (then, _) in different.items()))
     scene, camera, _ = dataset.load_scene(family, variant, settings, assets_dir, output_dir)
-    m = target - n
-    passes, seed = settings["passes"], render.stream_seed(dataset.scene_stem(family), variant, "reference", n)
-    method = dataset.variance_method(m, passes)
-    start = time.perf_counter()
-    new = render.render_layers(scene, camera, settings["width"], settings["height"], m, passes, seed, method)
-    seconds = time.perf_counter() - start
     factor = float(old.attributes.get("kpcn.exposure", 1.0))
-    new = expose(new, factor)
-    missing = sorted(set(old.layers) - set(new))
-    if missing:
-        raise UsageError(f"{path}: layers {', '.join(missing)} that a render does not make")
-    attributes = dict(old.attributes) | {
-        "kpcn.spp": target, "kpcn.refinements": str(old.attributes.get("kpcn.refinements", n)) + f"+{m}",
-        "kpcn.renderSeconds": float(old.attributes.get("kpcn.renderSeconds", 0.0)) + seconds}
-    exr.write_buffers(path, combine(old.layers, n, {k: new[k] for k in old.layers}, m), attributes)
-    return {"name": name, "before": n, "after": target, "seconds": seconds}
+    before, seconds = n, 0.0
+    while n < target:
+        m = min(target - n, chunk or target)
+        # each piece's stream is named by the samples already there, as a second refine's would be
+        seed = render.stream_seed(dataset.scene_stem(family), variant, "reference", n)
+        method = dataset.variance_method(m, settings["passes"])
+        start = time.perf_counter()
+        new = render.render_layers(scene, camera, settings["width"], settings["height"], m,
+                                   settings["passes"], seed, method)
+        piece_seconds = time.perf_counter() - start
+        seconds += piece_seconds
+        new = expose(new, factor)
+        missing = sorted(set(old.layers) - set(new))
+        if missing:
+            raise UsageError(f"{path}: layers {', '.join(missing)} that a render does not make")
+        attributes = dict(old.attributes) | {
+            "kpcn.spp": n + m, "kpcn.refinements": str(old.attributes.get("kpcn.refinements", n)) + f"+{m}",
+            "kpcn.renderSeconds": float(old.attributes.get("kpcn.renderSeconds", 0.0)) + piece_seconds}
+        exr.write_buffers(path, combine(old.layers, n, {k: new[k] for k in old.layers}, m), attributes)
+        n += m
+        if n < target:
+            print(f"{name}: {n} of {target} spp ({seconds:.0f} s so far)", flush=True)
+            old = exr.read_buffers(path)
+    return {"name": name, "before": before, "after": target, "seconds": seconds}
 
 
 def main(command: Command, arguments: list[str]) -> int:
     for name, target in parse_targets(command.references).items():
-        result = refine(command.outputDir, name, target, command.assetsDir)
+        result = refine(command.outputDir, name, target, command.assetsDir, command.chunkSpp)
         if result["after"] == result["before"]:
             print(f"{name}: {result['before']} spp already (target {target}); skipped")
         else:

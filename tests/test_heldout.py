@@ -177,3 +177,36 @@ def test_refining_a_reference_adds_samples_from_a_stream_of_its_own(tmp_path):
         refine.refine(str(tmp_path), "tabletop_0000", 128)
     with pytest.raises(refine.UsageError, match="gt/random_0001.exr: no such reference"):
         refine.refine(str(tmp_path), "random_0001", 64)
+
+
+def test_a_refinement_in_pieces_is_the_refinements_one_after_another_and_keeps_what_it_did(tmp_path, monkeypatch):
+    """refine(chunk=16) from 16 to 48 spp renders two pieces of 16, each from the stream its N names,
+    so it writes the file 16 -> 32 -> 48 that two refine calls would; killed in its second piece, the
+    file holds the first (32 spp), and a rerun finishes from there."""
+    from renderer import refine, render
+    for folder in ("pieces", "calls", "killed"):
+        dataset.make_dataset(str(tmp_path / folder), [SCENE], 1, 0, [4], 0, 16, 16, 16, progress=False)
+    assert refine.refine(str(tmp_path / "pieces"), "tabletop_0000", 48, chunk=16)["after"] == 48
+    refine.refine(str(tmp_path / "calls"), "tabletop_0000", 32)
+    refine.refine(str(tmp_path / "calls"), "tabletop_0000", 48)
+    pieces = exr.read_buffers(f"{tmp_path}/pieces/gt/tabletop_0000.exr")
+    calls = exr.read_buffers(f"{tmp_path}/calls/gt/tabletop_0000.exr")
+    assert pieces.attributes["kpcn.refinements"] == calls.attributes["kpcn.refinements"] == "16+16+16"
+    for layer in calls.layers:   # to 1e-4: the renderer's threads sum in their own order
+        np.testing.assert_allclose(pieces.layers[layer], calls.layers[layer], rtol=1e-4, atol=1e-6, err_msg=layer)
+    real, rendered = render.render_layers, []
+
+    def killed_in_the_second_piece(*arguments, **options):
+        if rendered:
+            raise KeyboardInterrupt
+        rendered.append(1)
+        return real(*arguments, **options)
+
+    monkeypatch.setattr(render, "render_layers", killed_in_the_second_piece)
+    with pytest.raises(KeyboardInterrupt):
+        refine.refine(str(tmp_path / "killed"), "tabletop_0000", 48, chunk=16)
+    assert exr.read_buffers(f"{tmp_path}/killed/gt/tabletop_0000.exr").attributes["kpcn.spp"] == 32
+    monkeypatch.setattr(render, "render_layers", real)
+    assert refine.refine(str(tmp_path / "killed"), "tabletop_0000", 48, chunk=16)["before"] == 32
+    finished = exr.read_buffers(f"{tmp_path}/killed/gt/tabletop_0000.exr")
+    np.testing.assert_allclose(finished.layers["default"], calls.layers["default"], rtol=1e-4, atol=1e-6)
