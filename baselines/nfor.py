@@ -45,7 +45,10 @@ Where this departs from the paper, or fixes what it leaves open:
   docs/format.md has the variance of its two passes (at 2 spp, of the halves' difference): one
   degree of freedom a channel, whose noise makes the weights noisy too: unsmoothed, NFOR was
   barely below the noisy input at 16 spp on a held-out random scene (relMSE 0.0175 against
-  0.0200; smoothed 0.0074);
+  0.0200; smoothed 0.0074). Its cost: the box carries a bright pixel's variance onto dark
+  neighbours, which then take its colour (the held-out random_1005 at 2 spp, 13.9 against the
+  noisy 0.044; unsmoothed 0.023). Over the whole held-out set the box is still the best of box,
+  none and a 5 x 5 median from 4 spp up (docs/experiments/findings.md, 2026-12-25);
 - near the image border a patch distance is the mean over the patch pixels that lie inside (for
   both pixels of the pair), and a window holds only the pixels inside the image;
 - the normal equations are solved in float64 with the columns scaled to a unit diagonal and a
