@@ -128,7 +128,7 @@ def refine(output_dir: str, name: str, target: int, assets_dir: str | None = Non
         n += m
         if n < target:
             print(f"{name}: {n} of {target} spp ({seconds:.0f} s so far)", flush=True)
-            old = exr.read_buffers(path)
+            old = exr.read_buffers(path)   # as written (float32), so the next piece is what a rerun would add
     return {"name": name, "before": before, "after": target, "seconds": seconds}
 
 
