@@ -993,10 +993,11 @@ WHOLE_FRAMES = "whole_frames.json"   # in a run's folder: whole_frame_errors of 
 
 def checkpoint_weights(name: str, command, folder: str, wanted=lambda step, written: True
                        ) -> list[tuple[int, str | None, float]]:
-    """The run's last SMOOTHING checkpoints at its checkpointEvery (the steps of the curves' last
-    validations, the same steps in every run of a budget; not the one a time-limited call saves at
-    its own step, which the trainer keeps too, with four others): [(step, weights path, the
-    checkpoint's modification time)], oldest first. Those
+    """The run's last SMOOTHING checkpoints at its checkpointEvery and its last step (the steps of the
+    curves' last validations, the same steps in every run of a budget, whose last step need not be a
+    multiple of checkpointEvery: 4,001 steps validate at 801, ..., 3204 and 4001; not the one a
+    time-limited call saves at its own step, which the trainer keeps too, with four others):
+    [(step, weights path, the checkpoint's modification time)], oldest first. Those
     for which wanted(step, written) is true are written as weights files into `folder`, each with
     the run's config beside it; the others get None for a path (the model is loaded only if one is
     wanted)."""
@@ -1005,8 +1006,10 @@ def checkpoint_weights(name: str, command, folder: str, wanted=lambda step, writ
     state = tf.train.get_checkpoint_state(checkpoints_dir(name, command))
     if state is None or not os.path.exists(final):
         return []
-    every = read_json(os.path.join(run, "config.json"))["flags"]["checkpointEvery"]
-    regular = [path for path in state.all_model_checkpoint_paths if checkpoint_step(path) % every == 0]
+    flags = read_json(os.path.join(run, "config.json"))["flags"]
+    every, last = flags["checkpointEvery"], flags.get("numIterations", 0) + flags.get("fineTuneIterations", 0)
+    regular = [path for path in state.all_model_checkpoint_paths
+               if checkpoint_step(path) % every == 0 or checkpoint_step(path) == last]
     model, chosen = None, []
     for path in regular[-SMOOTHING:]:
         step, written = checkpoint_step(path), os.path.getmtime(path + ".index")

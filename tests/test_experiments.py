@@ -639,20 +639,22 @@ def test_a_mean_beyond_float32_gets_no_verdict_and_a_short_cell():
 
 def test_whole_frames_score_the_regular_checkpoints_not_a_time_limited_calls(tmp_path):
     """A call ended by --maxSeconds saves a checkpoint at its own step (750 here); the whole-frame
-    table scores the last three at checkpointEvery (300, 600, 900), the same steps in every run."""
+    table scores the last three at checkpointEvery and the run's last step (600, 900 and 1000, where
+    the last validation is), the same steps in every run."""
     import tensorflow as tf
     command = experiments.COMMAND
     command.parse(["experiments", f"--runsDir={tmp_path}/runs"])
     folder = experiments.run_dir("base", command)
     os.makedirs(folder)
-    json.dump({"flags": {"checkpointEvery": 300}}, open(os.path.join(folder, "config.json"), "w"))
+    json.dump({"flags": {"checkpointEvery": 300, "numIterations": 1000, "fineTuneIterations": 0}},
+              open(os.path.join(folder, "config.json"), "w"))
     open(os.path.join(folder, denoiser.WEIGHTS_NAME), "w").close()
     checkpoint = tf.train.Checkpoint(v=tf.Variable(1.0))
     manager = tf.train.CheckpointManager(checkpoint, experiments.checkpoints_dir("base", command), max_to_keep=5)
-    for step in (300, 600, 750, 900):
+    for step in (300, 600, 750, 900, 1000):
         manager.save(checkpoint_number=step)
     chosen = experiments.checkpoint_weights("base", command, str(tmp_path), wanted=lambda step, written: False)
-    assert [step for step, weights, _ in chosen] == [300, 600, 900]
+    assert [step for step, weights, _ in chosen] == [600, 900, 1000]
     assert all(weights is None for _, weights, _ in chosen)
 
 
